@@ -1,0 +1,115 @@
+"""Eager input checks at the Python boundary.
+
+Every check runs only on concrete arrays (NumPy or committed JAX arrays). Under ``jit``/``vmap``
+the inputs are tracers and the checks are skipped: validate once outside, then transform.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# Masked actions and unreachable goals get this log-value instead of -inf: logsumexp over a row
+# that is entirely -inf returns -inf and its gradient is NaN; a large finite negative keeps both
+# finite. |_NEG| * 1e3 still fits in float32, so sums of rewards on top of it cannot overflow.
+NEG = -1e30
+
+
+def float_dtype():
+    """float32 by default, float64 when ``jax_enable_x64`` is on."""
+    return jax.dtypes.canonicalize_dtype(jnp.float64)
+
+
+def is_concrete(*xs) -> bool:
+    """True when no leaf of ``xs`` is a tracer (we are outside jit/vmap/grad)."""
+    return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(xs))
+
+
+def as_float(x, name: str):
+    """Convert to the default float dtype; tracers pass through with a cast."""
+    if x is None:
+        return None
+    if isinstance(x, jax.core.Tracer):
+        return x.astype(float_dtype()) if not jnp.issubdtype(x.dtype, jnp.floating) else x
+    try:
+        arr = np.asarray(x)
+    except Exception as err:  # ragged lists and the like
+        raise ValueError(f"{name} must be an array of numbers: {err}") from None
+    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
+        raise ValueError(f"{name} must be numeric, got dtype {arr.dtype}")
+    return jnp.asarray(arr, dtype=float_dtype())
+
+
+def as_int(x, name: str):
+    if x is None:
+        return None
+    if isinstance(x, jax.core.Tracer):
+        return x
+    arr = np.asarray(x)
+    if arr.dtype == bool or not np.issubdtype(arr.dtype, np.integer):
+        if np.issubdtype(arr.dtype, np.floating) and np.all(np.isfinite(arr)) and np.all(arr == np.round(arr)):
+            arr = arr.astype(np.int64)
+        else:
+            raise ValueError(f"{name} must hold integers, got dtype {arr.dtype}")
+    return jnp.asarray(arr, dtype=jnp.int32)
+
+
+def as_bool(x, name: str):
+    if x is None:
+        return None
+    if isinstance(x, jax.core.Tracer):
+        return x
+    arr = np.asarray(x)
+    if arr.dtype != bool:
+        if not np.issubdtype(arr.dtype, np.number) or not np.all(np.isin(arr, (0, 1))):
+            raise ValueError(f"{name} must be boolean (or 0/1), got dtype {arr.dtype}")
+        arr = arr.astype(bool)
+    return jnp.asarray(arr)
+
+
+def where_str(index: Sequence[int], axis_names: Sequence[str]) -> str:
+    return ", ".join(f"{n} {int(i)}" for n, i in zip(axis_names, index))
+
+
+def first_bad(bad: np.ndarray) -> tuple[int, ...]:
+    return tuple(int(i) for i in np.argwhere(bad)[0])
+
+
+def check_finite(x, name: str, axis_names: Sequence[str]) -> None:
+    if x is None or not is_concrete(x):
+        return
+    arr = np.asarray(x)
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        idx = first_bad(bad)
+        raise ValueError(
+            f"{name} has a non-finite value ({arr[idx]}) at {where_str(idx, axis_names)}"
+            f" ({int(bad.sum())} non-finite entries in all)"
+        )
+
+
+def check_ndim(x, name: str, ndims: Sequence[int], shape_doc: str) -> None:
+    if np.ndim(x) not in ndims:
+        raise ValueError(f"{name} must have shape {shape_doc}, got shape {tuple(np.shape(x))}")
+
+
+def check_shape(shape: tuple, name: str, expected: tuple, shape_doc: str) -> None:
+    shape = tuple(shape)
+    if shape != tuple(expected):
+        raise ValueError(f"{name} must have shape {shape_doc} = {tuple(expected)}, got {shape}")
+
+
+def check_distribution(p, name: str, atol: float = 1e-5) -> None:
+    if not is_concrete(p):
+        return
+    arr = np.asarray(p, dtype=np.float64)
+    check_finite(arr, name, ("state",))
+    if (arr < 0).any():
+        (s,) = first_bad(arr < 0)
+        raise ValueError(f"{name} has a negative probability ({arr[s]}) at state {s}")
+    total = arr.sum()
+    if abs(total - 1.0) > atol:
+        raise ValueError(f"{name} must sum to 1, sums to {total:.8g}")

@@ -1,0 +1,75 @@
+"""The main job on an embedded default: learn a gridworld reward from simulated demonstrations.
+
+    python3 -m maxent_jax.demo [--size 8] [--slip 0.1] [--demos 200] [--horizon 20] ...
+
+A hidden linear reward over four interpretable features generates soft-optimal demonstrations;
+``fit`` recovers the weights by maximum causal entropy IRL and the script prints the true and the
+recovered weights, the log-likelihoods and the expected value difference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import maxent_jax as mj
+from maxent_jax.envs.gridworld import grid_coordinates, gridworld
+
+FEATURE_NAMES = ("goal", "puddle", "row / size", "col / size")
+
+
+def default_features(size: int) -> np.ndarray:
+    """``[S, 4]``: goal cell (bottom right), puddle cells (a band across the middle), coordinates."""
+    rc = grid_coordinates(size)
+    goal = (rc[:, 0] == size - 1) & (rc[:, 1] == size - 1)
+    puddle = (rc[:, 0] == size // 2) & (rc[:, 1] >= 1) & (rc[:, 1] < size - 1)
+    return np.stack([goal, puddle, rc[:, 0] / size, rc[:, 1] / size], axis=-1).astype(np.float64)
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(prog="maxent-jax gridworld", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--size", type=int, default=8, help="grid side length (S = size²)")
+    parser.add_argument("--slip", type=float, default=0.1, help="probability of moving in another direction")
+    parser.add_argument("--demos", type=int, default=200, help="number of demonstrations")
+    parser.add_argument("--horizon", type=int, default=20, help="decisions per demonstration (T)")
+    parser.add_argument("--steps", type=int, default=300, help="optimisation steps")
+    parser.add_argument("--lr", type=float, default=0.1, help="Adam learning rate")
+    parser.add_argument("--method", choices=["causal", "ziebart2008"], default="causal", help="MaxEnt variant")
+    parser.add_argument("--seed", type=int, default=0, help="PRNG seed for the demonstrations")
+    parser.add_argument("--weights", type=float, nargs=4, default=(2.0, -1.5, 0.5, 0.3),
+                        metavar=("GOAL", "PUDDLE", "ROW", "COL"), help="the hidden true reward weights")
+    parser.add_argument("--progress", action="store_true", help="show a progress bar")
+    args = parser.parse_args(argv)
+
+    mdp = gridworld(args.size, slip=args.slip, features=default_features(args.size))
+    theta_true = jnp.asarray(args.weights, mdp.features.dtype)
+    r_true = mdp.features @ theta_true
+    opts = dict(horizon=args.horizon, method=args.method)
+    expert = mj.soft_value_iteration(mdp, r_true, **opts)
+    demos = mj.sample_demonstrations(jax.random.PRNGKey(args.seed), mdp, expert.policy,
+                                     num_trajectories=args.demos)
+    t0 = time.perf_counter()
+    result = mj.fit(mdp, demos, steps=args.steps, learning_rate=args.lr, progress=args.progress, **opts)
+    jax.block_until_ready(result.params)
+    seconds = time.perf_counter() - t0
+    ll_true = float(mj.log_likelihood(mdp, r_true, demos, **opts))
+    ll_fit = float(mj.log_likelihood(mdp, result.reward, demos, **opts))
+    evd = float(mj.expected_value_difference(mdp, r_true, result.reward, horizon=args.horizon))
+    print(f"gridworld {args.size}x{args.size}, slip {args.slip}, {args.demos} demonstrations, "
+          f"T = {args.horizon}, method {args.method}; fit: {args.steps} Adam steps in {seconds:.2f} s")
+    print(f"{'feature':>12} {'true':>8} {'learned':>8}")
+    for name, t, l in zip(FEATURE_NAMES, np.asarray(theta_true), np.asarray(result.params)):
+        print(f"{name:>12} {t:8.3f} {l:8.3f}")
+    print(f"mean log-likelihood of the demonstrations: true reward {ll_true:.4f}, learned {ll_fit:.4f}")
+    print(f"expected value difference (true reward, hard-optimal policies): {evd:.4f}")
+    print(f"final feature-expectation gap: {float(result.history.feature_gap[-1]):.4f}")
+    return dict(theta_true=np.asarray(theta_true), theta=np.asarray(result.params), ll_true=ll_true,
+                ll_fit=ll_fit, evd=evd)
+
+
+if __name__ == "__main__":
+    main()

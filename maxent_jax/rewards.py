@@ -1,0 +1,79 @@
+"""Reward models: parameters -> a reward array on the MDP's states (or state-actions).
+
+A reward model is a pair of pure functions, ``init(key, features) -> params`` and
+``apply(params, features) -> reward``. With state features ``[S, K]`` the reward is ``[S]``; with
+state-action features ``[S, A, K]`` it is ``[S, A]``.
+
+The MLP is written in plain JAX (a list of ``(W, b)`` pairs): it is a dozen lines, its parameters
+are an ordinary pytree that ``vmap``, ``optax`` and checkpoints handle without a framework, and it
+adds no dependency. Use equinox or flax through ``reward_fn`` if you need more.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Callable, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+
+from maxent_jax import _validation as V
+
+Array = jax.Array
+
+
+class RewardModel(NamedTuple):
+    """``init(key, features) -> params`` and ``apply(params, features) -> reward``."""
+
+    init: Callable
+    apply: Callable
+
+
+def _linear_init(key, features):
+    del key
+    return jnp.zeros(features.shape[-1], features.dtype)
+
+
+def _linear_apply(params, features):
+    return features @ params
+
+
+_LINEAR = RewardModel(_linear_init, _linear_apply)
+
+
+def linear_reward() -> RewardModel:
+    """r = features @ θ with θ ``[K]`` initialised at 0 (Ziebart 2008)."""
+    return _LINEAR
+
+
+def mlp_reward(hidden_sizes: Sequence[int] = (32, 32), activation: Callable = jax.nn.relu) -> RewardModel:
+    """Deep MaxEnt IRL (Wulfmeier et al. 2016): an MLP from features ``[..., K]`` to a scalar.
+
+    Weights use LeCun-normal initialisation; the output layer starts at zero so the initial
+    reward is 0 everywhere (the same starting point as the linear model).
+    """
+    return _mlp_reward(tuple(int(h) for h in hidden_sizes), activation)
+
+
+@functools.lru_cache(maxsize=None)  # one object per configuration, so fit's jit cache hits
+def _mlp_reward(hidden_sizes: tuple, activation: Callable) -> RewardModel:
+
+    def init(key, features):
+        sizes = (features.shape[-1],) + hidden_sizes
+        keys = jax.random.split(key, len(hidden_sizes))
+        dtype = V.float_dtype()
+        params = []
+        for k, (n_in, n_out) in zip(keys, zip(sizes[:-1], sizes[1:])):
+            w = jax.random.normal(k, (n_in, n_out), dtype) / jnp.sqrt(n_in)
+            params.append((w, jnp.zeros(n_out, dtype)))
+        params.append((jnp.zeros((sizes[-1], 1), dtype), jnp.zeros(1, dtype)))
+        return params
+
+    def apply(params, features):
+        h = features
+        for w, b in params[:-1]:
+            h = activation(h @ w + b)
+        w, b = params[-1]
+        return (h @ w + b)[..., 0]
+
+    return RewardModel(init, apply)

@@ -1,0 +1,125 @@
+"""State and state-action visitation: the forward pass, a second ``lax.scan``.
+
+Terminal states absorb: mass that reaches them stays (so every row of D is a distribution) and
+makes no further decisions (state-action visitation is 0 there).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+
+from maxent_jax import _validation as V
+from maxent_jax.planning import _fixed_point_iterate, linear_fixed_point_solver
+
+Array = jax.Array
+
+
+def _initial(mdp, initial):
+    if initial is None:
+        return mdp.initial
+    d0 = V.as_float(initial, "initial") if V.is_concrete(initial) else initial
+    if V.is_concrete(d0):
+        V.check_shape(d0.shape, "initial", (mdp.num_states,), "[S]")
+        V.check_distribution(d0, "initial")
+    return d0
+
+
+def _check_policy(mdp, policy, ndim: int) -> None:
+    S, A = mdp.num_states, mdp.num_actions
+    if policy.ndim != ndim or policy.shape[-2:] != (S, A):
+        doc = "[T, S, A]" if ndim == 3 else "[S, A]"
+        raise ValueError(f"policy must have shape {doc} with S={S}, A={A}, got {tuple(policy.shape)}")
+    if V.is_concrete(policy):
+        V.check_finite(policy, "policy", ("time", "state", "action")[-ndim:])
+
+
+def _decisions(mdp, d: Array, pi: Array) -> Array:
+    """State-action mass ``[S, A]`` of the decisions taken from state mass ``d`` ``[S]``."""
+    return jnp.where(mdp.terminal_mask[:, None], 0.0, d[:, None] * pi)
+
+
+def _step(mdp, d: Array, pi: Array):
+    d_sa = _decisions(mdp, d, pi)
+    return mdp.push_forward(d_sa) + jnp.where(mdp.terminal_mask, d, 0.0), d_sa
+
+
+@jax.jit
+def _forward(mdp, policy, d0):
+    def step(d, pi_t):
+        d_next, d_sa = _step(mdp, d, pi_t)
+        return d_next, (d, d_sa)
+
+    d_T, (d, d_sa) = jax.lax.scan(step, d0.astype(policy.dtype), policy)
+    return jnp.concatenate([d, d_T[None]], axis=0), d_sa
+
+
+def state_visitation(mdp, policy, *, initial=None) -> Array:
+    """D[t, s] = Pr(s_t = s) for t = 0..T under a time-indexed policy.
+
+    Args:
+      mdp: ``TabularMDP`` or ``SparseMDP``.
+      policy: ``[T, S, A]``.
+      initial: ``[S]`` start distribution (default ``mdp.initial``).
+
+    Returns:
+      ``[T + 1, S]`` with ``D[0] = initial``.
+    """
+    _check_policy(mdp, policy, 3)
+    return _forward(mdp, policy, _initial(mdp, initial))[0]
+
+
+def state_action_visitation(mdp, policy, *, initial=None) -> Array:
+    """D[t, s, a] = Pr(s_t = s, a_t = a), ``[T, S, A]`` (0 at terminal states)."""
+    _check_policy(mdp, policy, 3)
+    return _forward(mdp, policy, _initial(mdp, initial))[1]
+
+
+@functools.partial(jax.jit, static_argnames=("tol", "max_iterations"))
+def _discounted(mdp, policy, d0, discount, *, tol, max_iterations):
+    def residual(d):
+        return d0 + discount * _step(mdp, d, policy)[0] - d
+
+    def solve(f, x0):
+        return _fixed_point_iterate(lambda d: f(d) + d, x0, tol, max_iterations)
+
+    d = jax.lax.custom_root(residual, d0.astype(policy.dtype), solve,
+                            linear_fixed_point_solver(tol, max_iterations))
+    return d, _decisions(mdp, d, policy)
+
+
+def discounted_occupancy(mdp, policy, *, discount, initial=None, tol=1e-7, max_iterations=100_000) -> Array:
+    """d(s) = Σ_t γ^t Pr(s_t = s) under a stationary policy ``[S, A]``; sums to 1 / (1 - γ).
+
+    Solved as the fixed point d = d0 + γ P_πᵀ d (implicit differentiation for ``jax.grad``).
+    """
+    _check_policy(mdp, policy, 2)
+    return _discounted(mdp, policy, _initial(mdp, initial), jnp.asarray(discount, policy.dtype),
+                       tol=float(tol), max_iterations=int(max_iterations))[0]
+
+
+def discounted_state_action_occupancy(mdp, policy, *, discount, initial=None, tol=1e-7,
+                                      max_iterations=100_000) -> Array:
+    """d(s, a) = Σ_t γ^t Pr(s_t = s, a_t = a), ``[S, A]`` (0 at terminal states)."""
+    _check_policy(mdp, policy, 2)
+    return _discounted(mdp, policy, _initial(mdp, initial), jnp.asarray(discount, policy.dtype),
+                       tol=float(tol), max_iterations=int(max_iterations))[1]
+
+
+def feature_expectations(mdp, policy, *, initial=None, discount=None, features=None) -> Array:
+    """Expected feature counts ``[K]``: Σ_t Σ_{s,a} D_t(s, a) f(s, a).
+
+    ``policy`` ``[T, S, A]`` (finite horizon) or ``[S, A]`` with ``discount`` (discounted counts).
+    ``features`` defaults to ``mdp.features`` (``[S, K]`` or ``[S, A, K]``).
+    """
+    f = mdp.state_action_features if features is None else mdp.replace(features=features).state_action_features
+    if policy.ndim == 3:
+        d_sa = state_action_visitation(mdp, policy, initial=initial).sum(0)
+    else:
+        if discount is None:
+            raise ValueError("a stationary policy [S, A] needs discount= for discounted feature counts")
+        d_sa = discounted_state_action_occupancy(mdp, policy, discount=discount, initial=initial)
+    return jnp.einsum("sa,sak->k", d_sa, f)
