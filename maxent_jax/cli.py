@@ -1,0 +1,99 @@
+"""The ``maxent-jax`` command line: one subcommand per experiment.
+
+    maxent-jax --help                 list the subcommands
+    maxent-jax gridworld [options]    learn a grid-world reward from simulated demonstrations
+    maxent-jax routes [options]       route choice on a road graph
+    maxent-jax intersection [options] the intersection-crossing experiment
+    maxent-jax highway [options]      highway-env driving
+    maxent-jax sweep [options]        a hyperparameter sweep as one compiled vmap
+    maxent-jax SUBCOMMAND --help      every option of one subcommand
+
+Each subcommand forwards the rest of the command line to the ``main(argv)`` of its module,
+imported only when that subcommand runs (so ``--help`` stays fast and a module that cannot be
+imported only breaks its own subcommand, with a clear message). Progress bars are on by default
+in these commands (``--no-progress`` where the subcommand offers it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from typing import Callable, Optional, Sequence
+
+# name -> (module, help line)
+SUBCOMMANDS = {
+    "gridworld": ("maxent_jax.demo",
+                  "learn a grid-world reward from simulated demonstrations (the main demo)"),
+    "routes": ("maxent_jax.experiments.routes",
+               "route-choice IRL on a road graph (goal-conditioned MaxEnt on a sparse MDP)"),
+    "intersection": ("maxent_jax.experiments.intersection",
+                     "learn to cross an intersection from demonstrations"),
+    "highway": ("maxent_jax.experiments.highway",
+                "IRL on highway-env driving demonstrations"),
+    "sweep": ("maxent_jax.experiments.sweep",
+              "fit a grid of learning rates x L2 x temperatures x seeds as one compiled vmap"),
+}
+
+
+def _parser() -> argparse.ArgumentParser:
+    try:
+        from importlib.metadata import version
+
+        ver = version("maxent-jax")
+    except Exception:  # not installed as a distribution (e.g. run from a checkout)
+        ver = "unknown"
+    p = argparse.ArgumentParser(
+        prog="maxent-jax",
+        description="JAX Maximum Entropy / Maximum Causal Entropy IRL experiments. Each "
+                    "subcommand runs one experiment on embedded defaults; "
+                    "'maxent-jax SUBCOMMAND --help' lists its options.",
+    )
+    p.add_argument("--version", action="version", version=f"maxent-jax {ver}")
+    sub = p.add_subparsers(dest="command", metavar="SUBCOMMAND", title="subcommands")
+    for name, (module, help_line) in SUBCOMMANDS.items():
+        sp = sub.add_parser(name, help=help_line, description=f"{help_line} ({module}.main)",
+                            add_help=False)
+        sp.add_argument("args", nargs=argparse.REMAINDER,
+                        help=f"options forwarded to {module}.main (see "
+                             f"'maxent-jax {name} --help')")
+    return p
+
+
+def _load(name: str) -> Callable[[Optional[Sequence[str]]], Optional[int]]:
+    module, _ = SUBCOMMANDS[name]
+    try:
+        mod = importlib.import_module(module)
+    except ImportError as e:
+        missing = getattr(e, "name", None)
+        if missing and (module == missing or module.startswith(missing + ".")):
+            raise SystemExit(f"maxent-jax {name}: the module {module} is not available in this "
+                             f"installation ({e}).")
+        raise SystemExit(f"maxent-jax {name}: importing {module} failed: {e}. Install the "
+                         f"missing dependency (e.g. pip install -e '.[test,routing]').")
+    fn = getattr(mod, "main", None)
+    if not callable(fn):
+        raise SystemExit(f"maxent-jax {name}: {module} has no main(argv) function")
+    return fn
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Entry point of ``maxent-jax``; returns the process exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = _parser()
+    if not argv:
+        parser.print_help()
+        return 2
+    # Dispatch by hand once the subcommand is known, so that everything after it (including
+    # --help) reaches the subcommand's own parser untouched.
+    if argv[0] in SUBCOMMANDS:
+        fn = _load(argv[0])
+        rc = fn(argv[1:])
+        return int(rc) if isinstance(rc, (int, bool)) else 0
+    parser.parse_args(argv)  # handles --help / --version / unknown names (exit 2)
+    parser.print_help()  # pragma: no cover - parse_args exits for anything but a subcommand
+    return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

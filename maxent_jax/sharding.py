@@ -1,0 +1,333 @@
+"""Spread batched IRL work over several devices with ``jax.sharding``.
+
+Everything in maxent-jax is written for one MDP and batched with ``jax.vmap``. This module runs such
+a vmap with its batch axis split across the devices of a one-axis ``Mesh``:
+
+* ``batch_mesh(devices=None)``             a 1-D ``Mesh`` over all (or the given) devices.
+* ``sharded_vmap(fn, in_axes=..., mesh=)``  ``jit(shard_map(vmap(fn)))``: each device runs the vmap
+  on its block of the batch, inputs marked ``None`` in ``in_axes`` are replicated, the batch is
+  padded to a multiple of the device count (by repeating its last entry) and the padding removed
+  from the outputs. No cross-device communication happens inside: the result equals one device.
+* ``shard_batch(tree, mesh)``              ``device_put`` a batched pytree with a ``NamedSharding``
+  that splits its leading axis (to keep sweep inputs resident across calls).
+* ``goal_conditioned_values`` / ``goal_conditioned_visitation``: the goal-conditioned passes of
+  route-choice IRL (one soft value iteration with ``boundary="goal"`` per destination), sharded
+  over destinations.
+* ``shard_states(mdp, mesh)`` / ``spatial_order(positions, parts)``: the state axis of one very
+  large ``SparseMDP`` split across devices (XLA's SPMD partitioner inserts the all-gather of the
+  value vector each backup needs); ``spatial_order`` relabels states so that each device holds a
+  spatially compact region of a road graph.
+
+On one host with several GPUs, ``jax.devices()`` lists them all and the code is unchanged. On a
+multi-host TPU or GPU cluster, call ``jax.distributed.initialize()`` first on every host;
+``batch_mesh()`` then spans ``jax.devices()`` of all hosts (see docs/sharding.md).
+
+Testing without accelerators: ``XLA_FLAGS=--xla_force_host_platform_device_count=8`` (set before
+``import jax``) makes the CPU appear as 8 devices.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Callable, Optional, Sequence, Union
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+__all__ = [
+    "batch_mesh",
+    "shard_batch",
+    "pad_batch",
+    "sharded_vmap",
+    "goal_conditioned_values",
+    "goal_conditioned_visitation",
+    "shard_states",
+    "spatial_order",
+    "permute_states",
+]
+
+AXIS = "batch"
+
+
+def batch_mesh(devices: Optional[Sequence[Any]] = None, *, axis_name: str = AXIS) -> Mesh:
+    """A one-axis ``Mesh`` named ``axis_name`` over ``devices`` (default: ``jax.devices()``)."""
+    devs = list(jax.devices() if devices is None else devices)
+    if not devs:
+        raise ValueError("batch_mesh: no devices given")
+    return Mesh(np.array(devs, dtype=object), (axis_name,))
+
+
+def _batch_size(tree: Any, where: str) -> int:
+    leaves = jax.tree_util.tree_leaves(tree)
+    if not leaves:
+        raise ValueError(f"{where}: batched argument has no array leaves")
+    sizes = {int(np.shape(x)[0]) if np.ndim(x) else -1 for x in leaves}
+    if -1 in sizes:
+        raise ValueError(f"{where}: a batched leaf is a scalar (needs a leading batch axis)")
+    if len(sizes) != 1:
+        raise ValueError(f"{where}: batched leaves have different leading sizes {sorted(sizes)}")
+    return sizes.pop()
+
+
+def pad_batch(tree: Any, multiple: int) -> tuple:
+    """Pad the leading axis of every leaf to a multiple of ``multiple`` by repeating the last entry.
+
+    Returns ``(padded_tree, original_size)``.
+    """
+    n = _batch_size(tree, "pad_batch")
+    if n == 0:
+        raise ValueError("pad_batch: empty batch")
+    extra = (-n) % multiple
+    if extra == 0:
+        return tree, n
+
+    def pad(x):
+        x = jnp.asarray(x)
+        return jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)], axis=0)
+
+    return jax.tree_util.tree_map(pad, tree), n
+
+
+def shard_batch(tree: Any, mesh: Optional[Mesh] = None, *, axis_name: str = AXIS) -> Any:
+    """Place ``tree`` on ``mesh`` with its leading axis split over ``axis_name``.
+
+    The leading size must be a multiple of the mesh size (see ``pad_batch``).
+    """
+    mesh = batch_mesh(axis_name=axis_name) if mesh is None else mesh
+    n = _batch_size(tree, "shard_batch")
+    k = mesh.shape[axis_name]
+    if n % k:
+        raise ValueError(f"shard_batch: batch of {n} does not split over {k} devices; pad it with "
+                         "pad_batch first")
+    sharding = NamedSharding(mesh, P(axis_name))
+    return jax.tree_util.tree_map(lambda x: jax.device_put(x, sharding), tree)
+
+
+def _normalise_in_axes(in_axes, nargs: int) -> tuple:
+    if isinstance(in_axes, (int, type(None))):
+        in_axes = (in_axes,) * nargs
+    in_axes = tuple(in_axes)
+    if len(in_axes) != nargs:
+        raise ValueError(f"sharded_vmap: in_axes has {len(in_axes)} entries for {nargs} arguments")
+    for a in in_axes:
+        if a not in (0, None):
+            raise ValueError(f"sharded_vmap: in_axes entries must be 0 or None, got {a!r}")
+    if all(a is None for a in in_axes):
+        raise ValueError("sharded_vmap: at least one argument must be batched (in_axes 0)")
+    return in_axes
+
+
+def sharded_vmap(fn: Callable, *, in_axes: Union[int, None, Sequence[Optional[int]]] = 0,
+                 mesh: Optional[Mesh] = None, axis_name: str = AXIS) -> Callable:
+    """``jax.vmap(fn, in_axes)`` with the batch split across the devices of ``mesh``.
+
+    Args:
+      fn: a function of positional arguments, written for one batch element.
+      in_axes: per positional argument, 0 (batched along its leading axis) or None (the same for
+        every element; replicated on every device). A single value applies to all arguments.
+      mesh: a one-axis mesh (default ``batch_mesh()``: all devices).
+      axis_name: the mesh axis to split the batch over.
+
+    Returns:
+      A jitted function with the signature of ``jax.vmap(fn, in_axes)``; its outputs have the
+      batch as leading axis and live sharded over the mesh. The batch needs no particular size:
+      it is padded internally to a multiple of the device count.
+    """
+    mesh_ = batch_mesh(axis_name=axis_name) if mesh is None else mesh
+    if axis_name not in mesh_.shape:
+        raise ValueError(f"sharded_vmap: mesh has axes {tuple(mesh_.shape)}, not {axis_name!r}")
+    k = mesh_.shape[axis_name]
+
+    @functools.lru_cache(maxsize=None)
+    def build(axes: tuple):
+        local = jax.vmap(fn, in_axes=axes)
+        specs = tuple(P(axis_name) if a == 0 else P() for a in axes)
+        mapped = jax.shard_map(local, mesh=mesh_, in_specs=specs, out_specs=P(axis_name),
+                               check_vma=False)
+        return jax.jit(mapped)
+
+    def wrapper(*args):
+        axes = _normalise_in_axes(in_axes, len(args))
+        batched = [a for a, ax in zip(args, axes) if ax == 0]
+        sizes = {_batch_size(a, "sharded_vmap") for a in batched}
+        if len(sizes) != 1:
+            raise ValueError(f"sharded_vmap: batched arguments have different sizes "
+                             f"{sorted(sizes)}")
+        padded = []
+        for a, ax in zip(args, axes):
+            padded.append(pad_batch(a, k)[0] if ax == 0 else a)
+        n = sizes.pop()
+        out = build(axes)(*padded)
+        if n % k:
+            out = jax.tree_util.tree_map(lambda x: x[:n], out)
+        return out
+
+    wrapper.__wrapped__ = fn
+    return wrapper
+
+
+# ----------------------------------------------------------------------------------------------
+# goal-conditioned passes
+
+
+def _with_goal(mdp, goal):
+    """``mdp`` whose only terminal state is ``goal`` (a traced int)."""
+    terminal = jnp.arange(mdp.num_states) == goal
+    return mdp.replace(terminal=terminal)
+
+
+def goal_conditioned_values(mdp, reward, goals, *, horizon: int, discount=1.0,
+                            method: str = "causal", mesh: Optional[Mesh] = None):
+    """Soft value iteration toward each destination in ``goals``, sharded over destinations.
+
+    For each goal ``g`` the MDP's terminal set is replaced by ``{g}`` and
+    ``soft_value_iteration(..., boundary="goal")`` runs (paths must end at ``g`` within
+    ``horizon`` steps).
+
+    Args:
+      mdp: ``TabularMDP`` or ``SparseMDP`` (shared by all goals).
+      reward: ``[S]`` or ``[S, A]`` (shared by all goals).
+      goals: int ``[G]`` destination states.
+      horizon: T.
+
+    Returns:
+      ``SoftValues`` whose leaves have a leading ``[G]`` axis (policy ``[G, T, S, A]``,
+      v ``[G, T + 1, S]``).
+    """
+    from maxent_jax import soft_value_iteration
+
+    goals = _check_goals(goals, mdp.num_states, "goal_conditioned_values")
+
+    def one(goal, mdp, reward, discount):
+        return soft_value_iteration(_with_goal(mdp, goal), reward, horizon=horizon,
+                                    discount=discount, method=method, boundary="goal")
+
+    run = sharded_vmap(one, in_axes=(0, None, None, None), mesh=mesh)
+    return run(goals, mdp, jnp.asarray(reward), jnp.asarray(discount))
+
+
+def goal_conditioned_visitation(mdp, reward, origins, goals, *, horizon: int, discount=1.0,
+                                method: str = "causal", mesh: Optional[Mesh] = None):
+    """State visitation of the goal-conditioned soft policy for each (origin, goal) pair.
+
+    Args:
+      origins, goals: int ``[N]`` start and destination states, paired.
+      Other arguments as ``goal_conditioned_values``.
+
+    Returns:
+      ``[N, T + 1, S]`` visitation (row 0 is the one-hot origin); mass reaching the goal stays
+      there.
+    """
+    from maxent_jax import soft_value_iteration, state_visitation
+
+    S = mdp.num_states
+    goals = _check_goals(goals, S, "goal_conditioned_visitation")
+    origins = _check_goals(origins, S, "goal_conditioned_visitation (origins)")
+    if origins.shape != goals.shape:
+        raise ValueError(f"goal_conditioned_visitation: origins {origins.shape} and goals "
+                         f"{goals.shape} must pair up")
+
+    def one(origin, goal, mdp, reward, discount):
+        m = _with_goal(mdp, goal)
+        sv = soft_value_iteration(m, reward, horizon=horizon, discount=discount, method=method,
+                                  boundary="goal")
+        init = jax.nn.one_hot(origin, S, dtype=sv.policy.dtype)
+        return state_visitation(m, sv.policy, initial=init)
+
+    run = sharded_vmap(one, in_axes=(0, 0, None, None, None), mesh=mesh)
+    return run(origins, goals, mdp, jnp.asarray(reward), jnp.asarray(discount))
+
+
+def _check_goals(goals, num_states: int, where: str):
+    g = np.asarray(goals)
+    if g.ndim != 1 or g.size == 0:
+        raise ValueError(f"{where}: goals must be a non-empty int [G] array, got shape {g.shape}")
+    if g.dtype.kind not in "iu":
+        raise ValueError(f"{where}: goals must be integers, got dtype {g.dtype}")
+    if g.min() < 0 or g.max() >= num_states:
+        raise ValueError(f"{where}: goals must lie in [0, {num_states}), got range "
+                         f"[{g.min()}, {g.max()}]")
+    return jnp.asarray(g, dtype=jnp.int32)
+
+
+# ----------------------------------------------------------------------------------------------
+# the state axis of one large graph
+
+
+def spatial_order(positions, parts: int) -> np.ndarray:
+    """A permutation of states that groups them into ``parts`` spatially compact blocks.
+
+    Recursive coordinate bisection: split the point set at the median of its wider coordinate,
+    recursively, until there are ``parts`` blocks (``parts`` a power of two); states are listed
+    block by block. With ``permute_states`` and ``shard_states`` each device then holds one
+    region of the road graph, so most successors of its states are its own.
+
+    Args:
+      positions: ``[S, 2]`` coordinates.
+      parts: number of blocks, a power of two (e.g. the device count).
+
+    Returns:
+      int ``[S]`` permutation ``order``: new state ``i`` is old state ``order[i]``.
+    """
+    pos = np.asarray(positions, dtype=float)
+    if pos.ndim != 2 or pos.shape[1] != 2 or not np.all(np.isfinite(pos)):
+        raise ValueError(f"spatial_order: positions must be finite [S, 2], got {pos.shape}")
+    if parts < 1 or parts & (parts - 1):
+        raise ValueError(f"spatial_order: parts must be a power of two, got {parts}")
+
+    def split(idx, k):
+        if k == 1 or idx.size <= 1:
+            return [idx]
+        p = pos[idx]
+        axis = int(np.argmax(p.max(0) - p.min(0)))
+        order = idx[np.argsort(p[:, axis], kind="stable")]
+        half = order.size // 2
+        return split(order[:half], k // 2) + split(order[half:], k // 2)
+
+    return np.concatenate(split(np.arange(pos.shape[0]), parts))
+
+
+def permute_states(mdp, order):
+    """Relabel the states of a ``SparseMDP``: new state ``i`` is old state ``order[i]``.
+
+    Returns ``(new_mdp, inverse)`` where ``inverse[old] = new``.
+    """
+    order = np.asarray(order)
+    S = mdp.num_states
+    if order.shape != (S,) or not np.array_equal(np.sort(order), np.arange(S)):
+        raise ValueError(f"permute_states: order must be a permutation of range({S})")
+    inverse = np.empty(S, dtype=np.int64)
+    inverse[order] = np.arange(S)
+    inv = jnp.asarray(inverse, dtype=jnp.int32)
+    o = jnp.asarray(order)
+
+    def rows(x):
+        return None if x is None else jnp.asarray(x)[o]
+
+    new = mdp.replace(
+        successors=inv[jnp.asarray(mdp.successors)[o]],
+        probabilities=rows(mdp.probabilities),
+        initial=rows(mdp.initial),
+        action_mask=rows(mdp.action_mask),
+        features=rows(mdp.features),
+        terminal=rows(mdp.terminal),
+    )
+    return new, inverse
+
+
+def shard_states(mdp, mesh: Optional[Mesh] = None, *, axis_name: str = AXIS):
+    """Place a ``SparseMDP``'s per-state arrays split along the state axis over ``mesh``.
+
+    ``S`` must be a multiple of the device count. Jitted planners and visitation run on the
+    result unchanged; XLA partitions the per-state work and all-gathers the ``[S]`` value vector
+    once per backup.
+    """
+    mesh = batch_mesh(axis_name=axis_name) if mesh is None else mesh
+    k = mesh.shape[axis_name]
+    S = mdp.num_states
+    if S % k:
+        raise ValueError(f"shard_states: {S} states do not split over {k} devices")
+    sharding = NamedSharding(mesh, P(axis_name))
+    return jax.tree_util.tree_map(lambda x: jax.device_put(x, sharding), mdp)

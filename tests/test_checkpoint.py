@@ -1,0 +1,151 @@
+"""Tests for maxent_jax.checkpoint: round trips, atomic writes, corruption, resumed fits."""
+
+import os
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from maxent_jax import checkpoint as ck
+
+
+class _Hist(NamedTuple):
+    loss: np.ndarray
+    grad_norm: np.ndarray
+
+
+def _tree_equal(a, b):
+    la, ta = jax.tree_util.tree_flatten(a)
+    lb, tb = jax.tree_util.tree_flatten(b)
+    assert ta == tb, (ta, tb)
+    for x, y in zip(la, lb):
+        x, y = np.asarray(x), np.asarray(y)
+        assert x.dtype == y.dtype and x.shape == y.shape
+        np.testing.assert_array_equal(x, y)
+
+
+def _adam_state(params):
+    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(1e-2))
+    state = opt.init(params)
+    grads = jax.tree_util.tree_map(jnp.ones_like, params)
+    _, state = opt.update(grads, state, params)
+    return state
+
+
+def test_round_trip_restores_structure_dtypes_and_values(tmp_path):
+    params = {"w": jnp.arange(6.0).reshape(2, 3), "layers": [jnp.ones(3), (jnp.zeros(2), None)]}
+    state = _adam_state(params)
+    hist = _Hist(loss=np.linspace(1, 0, 5, dtype=np.float32), grad_norm=np.ones(5, np.float32))
+    path = ck.save_checkpoint(tmp_path / "c.npz", params=params, opt_state=state, history=hist,
+                              metadata={"lr": 0.01, "tag": "x"})
+    out = ck.load_checkpoint(path)
+    _tree_equal(out.params, params)
+    _tree_equal(out.opt_state, state)  # optax NamedTuple states come back as themselves
+    assert type(out.history) is _Hist
+    _tree_equal(out.history, hist)
+    assert out.step == 5  # from len(history.loss)
+    assert out.metadata == {"lr": 0.01, "tag": "x"}
+    # the restored optimizer state is usable
+    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(1e-2))
+    jax.tree_util.tree_map(jnp.asarray, out.opt_state)
+    opt.update(jax.tree_util.tree_map(jnp.ones_like, params), out.opt_state, params)
+
+
+def test_like_template_checks_shapes_and_dtypes(tmp_path):
+    params = {"w": np.ones(3, np.float32)}
+    p = ck.save_checkpoint(tmp_path / "c.npz", params=params, step=7)
+    template = ck.Checkpoint(params={"w": np.zeros(3, np.float32)})
+    out = ck.load_checkpoint(p, like=template)
+    assert out.step == 7
+    np.testing.assert_array_equal(out.params["w"], 1.0)
+    with pytest.raises(ValueError, match="shape"):
+        ck.load_checkpoint(p, like=ck.Checkpoint(params={"w": np.zeros(4, np.float32)}))
+    with pytest.raises(ValueError, match="dtype"):
+        ck.load_checkpoint(p, like=ck.Checkpoint(params={"w": np.zeros(3, np.float64)}))
+    with pytest.raises(ValueError, match="leaves"):
+        ck.load_checkpoint(p, like=ck.Checkpoint(params={"w": np.zeros(3), "b": np.zeros(1)}))
+
+
+def test_crash_mid_save_leaves_previous_checkpoint_intact(tmp_path, monkeypatch):
+    path = tmp_path / "c.npz"
+    ck.save_checkpoint(path, params={"w": np.arange(4.0)}, step=1)
+    before = path.read_bytes()
+
+    real_savez = np.savez
+
+    def crashing_savez(f, **arrays):
+        real_savez(f, **arrays)  # bytes hit the temp file ...
+        f.seek(len(before) // 3)
+        f.truncate()  # ... a partial file ...
+        raise KeyboardInterrupt("killed mid-save")  # ... and the process dies
+
+    monkeypatch.setattr(np, "savez", crashing_savez)
+    with pytest.raises(KeyboardInterrupt):
+        ck.save_checkpoint(path, params={"w": np.arange(4.0) * 100}, step=2)
+    monkeypatch.undo()
+    assert path.read_bytes() == before
+    assert sorted(os.listdir(tmp_path)) == ["c.npz"]  # temp file cleaned up
+    out = ck.load_checkpoint(path)
+    assert out.step == 1
+    np.testing.assert_array_equal(out.params["w"], np.arange(4.0))
+
+
+def test_damaged_files_raise_value_error(tmp_path):
+    path = tmp_path / "c.npz"
+    ck.save_checkpoint(path, params={"w": np.arange(1000.0)})
+    data = bytearray(path.read_bytes())
+
+    truncated = tmp_path / "t.npz"
+    truncated.write_bytes(bytes(data[: len(data) // 2]))
+    with pytest.raises(ValueError, match="truncated or corrupt|corrupt"):
+        ck.load_checkpoint(truncated)
+
+    # flip bytes inside the stored array data (npz members are stored uncompressed)
+    flipped = tmp_path / "f.npz"
+    raw = bytes(data)
+    needle = np.arange(1000.0)[500:502].tobytes()
+    i = raw.index(needle)
+    damaged = bytearray(raw)
+    damaged[i] ^= 0xFF
+    flipped.write_bytes(bytes(damaged))
+    with pytest.raises(ValueError, match="corrupt"):
+        ck.load_checkpoint(flipped)
+
+    foreign = tmp_path / "other.npz"
+    np.savez(foreign, a=np.ones(2))
+    with pytest.raises(ValueError, match="not a maxent-jax checkpoint"):
+        ck.load_checkpoint(foreign)
+    with pytest.raises(ValueError, match="no checkpoint file"):
+        ck.load_checkpoint(tmp_path / "missing.npz")
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(params={1: np.ones(2)}), "keys must be str"),
+        (dict(params={"w": np.array(["a"])}), "dtype"),
+        (dict(params={"w": object()}), "cannot save a pytree node"),
+        (dict(params=np.ones(2), metadata={"f": object()}), "JSON"),
+        (dict(params=np.ones(2), step=-1), "step"),
+    ],
+)
+def test_save_rejects_bad_input(tmp_path, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        ck.save_checkpoint(tmp_path / "c.npz", **kwargs)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_save_rejects_missing_directory_and_traced_values(tmp_path):
+    with pytest.raises(ValueError, match="directory"):
+        ck.save_checkpoint(tmp_path / "nope" / "c.npz", params=np.ones(2))
+
+    @jax.jit
+    def inside(x):
+        ck.save_checkpoint(tmp_path / "c.npz", params=x)
+        return x
+
+    with pytest.raises(ValueError, match="traced"):
+        inside(jnp.ones(2))

@@ -1,0 +1,91 @@
+"""Tests for the ``maxent-jax`` command line (maxent_jax.cli)."""
+
+import subprocess
+import sys
+import types
+
+import pytest
+
+from maxent_jax import cli
+
+ALL = ("gridworld", "routes", "intersection", "highway", "sweep")
+
+
+def test_subcommand_table_names_every_experiment():
+    assert tuple(cli.SUBCOMMANDS) == ALL
+    assert cli.SUBCOMMANDS["gridworld"][0] == "maxent_jax.demo"
+    assert cli.SUBCOMMANDS["sweep"][0] == "maxent_jax.experiments.sweep"
+    for name in ("routes", "intersection", "highway"):
+        assert cli.SUBCOMMANDS[name][0] == f"maxent_jax.experiments.{name}"
+
+
+def test_help_lists_all_subcommands(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    for name in ALL:
+        assert name in out
+    assert "usage: maxent-jax" in out
+
+
+def test_no_arguments_prints_help_and_fails(capsys):
+    assert cli.main([]) == 2
+    assert "subcommands" in capsys.readouterr().out
+
+
+def test_unknown_subcommand_exits_2(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["frobnicate"])
+    assert e.value.code == 2
+    assert "invalid choice" in capsys.readouterr().err
+
+
+def test_dispatch_forwards_the_rest_of_argv(monkeypatch):
+    seen = {}
+    fake = types.ModuleType("fake_experiment")
+
+    def main(argv):
+        seen["argv"] = list(argv)
+        return 3
+
+    fake.main = main
+    monkeypatch.setitem(sys.modules, "fake_experiment", fake)
+    monkeypatch.setitem(cli.SUBCOMMANDS, "sweep", ("fake_experiment", "x"))
+    # --help after the subcommand belongs to the subcommand, not to maxent-jax
+    assert cli.main(["sweep", "--steps", "5", "--help"]) == 3
+    assert seen["argv"] == ["--steps", "5", "--help"]
+
+
+def test_missing_module_gives_a_clear_error(monkeypatch):
+    monkeypatch.setitem(cli.SUBCOMMANDS, "routes", ("maxent_jax.experiments.no_such_module", "x"))
+    with pytest.raises(SystemExit) as e:
+        cli.main(["routes"])
+    msg = str(e.value.code)
+    assert "maxent-jax routes" in msg and "no_such_module" in msg and "not available" in msg
+
+
+def test_module_without_main_is_reported(monkeypatch):
+    fake = types.ModuleType("fake_no_main")
+    monkeypatch.setitem(sys.modules, "fake_no_main", fake)
+    monkeypatch.setitem(cli.SUBCOMMANDS, "highway", ("fake_no_main", "x"))
+    with pytest.raises(SystemExit) as e:
+        cli.main(["highway"])
+    assert "no main(argv)" in str(e.value.code)
+
+
+def test_sweep_subcommand_help_explains_its_options(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["sweep", "--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    for opt in ("--learning-rates", "--l2", "--temperatures", "--seeds", "--steps", "--out"):
+        assert opt in out
+
+
+def test_module_entry_point_runs_in_a_fresh_process():
+    proc = subprocess.run([sys.executable, "-m", "maxent_jax.cli", "--help"], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    for name in ALL:
+        assert name in proc.stdout
