@@ -16,6 +16,10 @@ import numpy as np
 # that is entirely -inf returns -inf and its gradient is NaN; a large finite negative keeps both
 # finite. |_NEG| * 1e3 still fits in float32, so sums of rewards on top of it cannot overflow.
 NEG = -1e30
+# Log-values below this are "impossible" and are snapped back to NEG after every backup: without
+# the snap, discounting (γ·NEG) or a stochastic mixture (p·NEG) would shrink the penalty until an
+# impossible path looked merely unlikely. No real log-value comes near it.
+IMPOSSIBLE = -1e24
 
 
 def float_dtype():

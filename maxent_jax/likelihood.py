@@ -20,6 +20,7 @@ from maxent_jax.planning import (
     _soft_infinite,
     boundary_values,
     check_options,
+    log_policy_from,
     reward_to_sa,
     soft_backup,
 )
@@ -39,7 +40,7 @@ def _finite_log_probs(mdp, r_sa, discount, states, actions, step_mask, *, horizo
     def step(v_next, x):
         s_t, a_t, m_t = x
         q, v = soft_backup(mdp, r_sa, v_next, discount, method)
-        lp = jnp.where(m_t, q[s_t, a_t] - v[s_t], 0.0)
+        lp = jnp.where(m_t, log_policy_from(mdp, q, v)[s_t, a_t], 0.0)
         return v, lp
 
     xs = (states[:, :horizon].T, actions.T, step_mask.T)

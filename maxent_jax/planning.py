@@ -97,7 +97,8 @@ def soft_backup(mdp, r_sa: Array, v_next: Array, discount, method: str):
         cont = mdp.expected_next(v_next)
     else:
         cont = mdp.log_expected_next(v_next)
-    q = jnp.where(mdp.mask, r_sa + discount * cont, V.NEG)
+    q = r_sa + discount * cont
+    q = jnp.where(mdp.mask & (q > V.IMPOSSIBLE), q, V.NEG)
     v = jax.nn.logsumexp(q, axis=-1)
     v = jnp.where(mdp.terminal_mask, 0.0, v)
     return q, v
@@ -108,7 +109,11 @@ def log_policy_from(mdp, q: Array, v: Array) -> Array:
     pmask = _policy_mask(mdp)
     n_valid = pmask.sum(-1, keepdims=True).astype(q.dtype)
     uniform = -jnp.log(n_valid)
-    lp = jnp.where(mdp.terminal_mask[:, None], uniform, q - v[..., None])
+    del v  # log_softmax(q) is v-consistent and keeps its precision when |q| is large in float32
+    # Masked entries are -inf inside the softmax (every row keeps one valid entry, so no NaN) so
+    # that states from which every action is impossible get a uniform policy over valid actions.
+    lp = jax.nn.log_softmax(jnp.where(pmask, q, -jnp.inf), axis=-1)
+    lp = jnp.where(mdp.terminal_mask[:, None], uniform, lp)
     return jnp.where(pmask, lp, V.NEG)
 
 
@@ -231,7 +236,8 @@ def soft_value_iteration(
 
 
 def _hard_backup(mdp, r_sa, v_next, discount):
-    q = jnp.where(mdp.mask, r_sa + discount * mdp.expected_next(v_next), V.NEG)
+    q = r_sa + discount * mdp.expected_next(v_next)
+    q = jnp.where(mdp.mask & (q > V.IMPOSSIBLE), q, V.NEG)
     v = jnp.where(mdp.terminal_mask, 0.0, q.max(-1))
     return q, v
 

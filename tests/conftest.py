@@ -1,0 +1,82 @@
+"""Shared fixtures: float64 switch, random MDP factories, jit / no-jit parametrisation."""
+
+from __future__ import annotations
+
+import contextlib
+
+import jax
+import numpy as np
+import pytest
+
+import maxent_jax as mj
+
+
+@pytest.fixture
+def x64():
+    """Run the test body with jax_enable_x64 on (float64 everywhere)."""
+    with jax.enable_x64(True):
+        yield
+
+
+@pytest.fixture(params=["jit", "nojit"])
+def jit_mode(request):
+    """Yields a wrapper: ``wrap(f)`` is ``jax.jit(f)`` or ``f`` run with jit disabled."""
+    if request.param == "jit":
+        yield jax.jit
+    else:
+
+        def run_eagerly(f):
+            def g(*args, **kwargs):
+                with jax.disable_jit():
+                    return f(*args, **kwargs)
+
+            return g
+
+        yield run_eagerly
+
+
+def random_dense(rng, S, A, *, num_successors=None, num_features=3, state_action_features=False,
+                 masked=False, terminal=False, deterministic=False):
+    """A random TabularMDP as NumPy arrays (float64), with optional masks and terminal states."""
+    P = np.zeros((S, A, S))
+    for s in range(S):
+        for a in range(A):
+            if deterministic:
+                P[s, a, rng.integers(S)] = 1.0
+            else:
+                k = S if num_successors is None else min(num_successors, S)
+                nxt = rng.choice(S, size=k, replace=False)
+                P[s, a, nxt] = rng.dirichlet(np.ones(k))
+    mask = np.ones((S, A), bool)
+    if masked:
+        mask = rng.random((S, A)) < 0.7
+        mask[np.arange(S), rng.integers(A, size=S)] = True
+        P = np.where(mask[..., None], P, 0.0)
+    term = None
+    if terminal:
+        term = np.zeros(S, bool)
+        term[rng.choice(S, size=max(1, S // 4), replace=False)] = True
+    init = rng.dirichlet(np.ones(S))
+    fshape = (S, A, num_features) if state_action_features else (S, num_features)
+    feats = rng.normal(size=fshape)
+    return dict(transitions=P, initial=init, features=feats, terminal=term,
+                action_mask=mask if masked else None)
+
+
+def make_dense(arrays):
+    return mj.TabularMDP(**arrays)
+
+
+def make_sparse(arrays):
+    return mj.SparseMDP.from_dense(mj.TabularMDP(**arrays))
+
+
+@pytest.fixture(params=["dense", "sparse"])
+def mdp_kind(request):
+    return make_dense if request.param == "dense" else make_sparse
+
+
+@contextlib.contextmanager
+def no_nan_debug():
+    with jax.debug_nans(True):
+        yield

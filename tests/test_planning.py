@@ -1,0 +1,211 @@
+"""soft_value_iteration and value_iteration against brute force and a plain NumPy reference."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import maxent_jax as mj
+import reference as ref
+from conftest import make_dense, make_sparse, random_dense
+
+
+def _r_sa(arrays, reward):
+    S, A, _ = arrays["transitions"].shape
+    return reward if reward.ndim == 2 else np.repeat(reward[:, None], A, 1)
+
+
+@pytest.mark.parametrize("method", ["causal", "ziebart2008"])
+@pytest.mark.parametrize("boundary", ["fixed", "goal"])
+@pytest.mark.parametrize("reward_kind", ["state", "state_action"])
+@pytest.mark.parametrize("discount", [1.0, 0.9])
+def test_matches_numpy_reference_on_stochastic_mdps(x64, mdp_kind, method, boundary, reward_kind, discount):
+    rng = np.random.default_rng(hash((method, boundary, reward_kind, discount)) % 2**32)
+    arrays = random_dense(rng, 6, 3, num_successors=3, masked=True, terminal=True)
+    reward = rng.normal(size=(6,) if reward_kind == "state" else (6, 3))
+    mdp = mdp_kind(arrays)
+    T = 5
+    out = mj.soft_value_iteration(mdp, reward, horizon=T, method=method, boundary=boundary, discount=discount)
+    Q, V, pi = ref.soft_values(arrays["transitions"], _r_sa(arrays, reward), T, method=method,
+                               discount=discount, mask=arrays["action_mask"], terminal=arrays["terminal"],
+                               boundary=boundary)
+    finite = np.isfinite(V)
+    np.testing.assert_allclose(np.asarray(out.v)[finite], V[finite], rtol=0, atol=1e-8)
+    assert np.all(np.asarray(out.v)[~finite] < -1e29)  # unreachable goal: large finite negative
+    reach = np.isfinite(V[:-1])
+    np.testing.assert_allclose(np.asarray(out.policy)[reach], pi[reach], atol=1e-8)
+    qf = np.isfinite(Q)
+    np.testing.assert_allclose(np.asarray(out.q)[qf], Q[qf], atol=1e-8)
+    assert out.policy.shape == (T, 6, 3) and out.v.shape == (T + 1, 6)
+
+
+@pytest.mark.parametrize("boundary", ["fixed", "goal"])
+@pytest.mark.parametrize("masked", [False, True])
+def test_deterministic_ziebart2008_equals_path_enumeration(x64, mdp_kind, boundary, masked):
+    """P(ζ) ∝ exp(θ·f_ζ): visitation and path log-probabilities by exhaustive enumeration."""
+    rng = np.random.default_rng(3 + masked)
+    S, A, T = 5, 3, 4
+    arrays = random_dense(rng, S, A, deterministic=True, masked=masked, terminal=True)
+    mdp = mdp_kind(arrays)
+    theta = rng.normal(size=3)
+    reward = arrays["features"] @ theta
+    paths = ref.enumerate_paths(arrays["transitions"], _r_sa(arrays, reward), arrays["initial"], T,
+                                mask=arrays["action_mask"], terminal=arrays["terminal"], boundary=boundary)
+    D_brute = np.zeros((T + 1, S))
+    for states, actions, p, _ in paths:
+        for t in range(T + 1):
+            D_brute[t, states[min(t, len(states) - 1)]] += p
+    for method in ("ziebart2008", "causal"):  # identical for deterministic dynamics
+        sv = mj.soft_value_iteration(mdp, reward, horizon=T, method=method, boundary=boundary)
+        init = arrays["initial"]
+        if boundary == "goal":  # condition on starts from which a goal is reachable
+            ok = np.asarray(sv.v[0]) > -1e29
+            init = np.where(ok, init, 0.0) / np.where(ok, init, 0.0).sum()
+        D = mj.state_visitation(mdp, sv.policy, initial=init)
+        brute = D_brute / D_brute[0].sum() if boundary == "goal" else D_brute
+        np.testing.assert_allclose(np.asarray(D), brute, atol=1e-10)
+        # log-likelihood of each enumerated path = R(ζ) - log Z(s0)
+        chosen = paths[:: max(1, len(paths) // 25)]
+        demos = mj.Demonstrations([list(s) for s, _, _, _ in chosen], [list(a) for _, a, _, _ in chosen])
+        lp = mj.trajectory_log_probs(mdp, reward, demos, horizon=T, method=method, boundary=boundary)
+        np.testing.assert_allclose(np.asarray(lp), [l for *_, l in chosen], atol=1e-10)
+
+
+def test_dense_and_sparse_agree_float32(mdp_kind):
+    rng = np.random.default_rng(7)
+    arrays = random_dense(rng, 20, 4, num_successors=4, masked=True, terminal=True)
+    reward = rng.normal(size=(20, 4))
+    a = mj.soft_value_iteration(make_dense(arrays), reward, horizon=30)
+    b = mj.soft_value_iteration(make_sparse(arrays), reward, horizon=30)
+    assert a.policy.dtype == jnp.float32
+    np.testing.assert_allclose(a.policy, b.policy, atol=1e-5)
+    np.testing.assert_allclose(a.v, b.v, rtol=1e-5, atol=1e-4)
+
+
+def test_jit_and_no_jit_agree(jit_mode):
+    rng = np.random.default_rng(1)
+    arrays = random_dense(rng, 8, 3, num_successors=3, masked=True, terminal=True)
+    mdp = make_sparse(arrays)
+    reward = jnp.asarray(rng.normal(size=8), jnp.float32)
+
+    def f(r):
+        sv = mj.soft_value_iteration(mdp, r, horizon=6, method="ziebart2008")
+        return sv.v, mj.state_visitation(mdp, sv.policy)
+
+    v_ref, d_ref = jax.jit(f)(reward)
+    v, d = jit_mode(f)(reward)
+    np.testing.assert_allclose(v, v_ref, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(d, d_ref, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("method", ["causal", "ziebart2008"])
+def test_infinite_horizon_fixed_point_and_implicit_gradient(x64, mdp_kind, method):
+    rng = np.random.default_rng(11)
+    arrays = random_dense(rng, 7, 3, num_successors=3, masked=True)
+    mdp = mdp_kind(arrays)
+    reward = rng.normal(size=(7, 3))
+    gamma = 0.9
+    sv = mj.soft_value_iteration(mdp, reward, horizon=None, discount=gamma, method=method, tol=1e-13)
+    assert sv.policy.shape == (7, 3) and sv.v.shape == (7,)
+    if method == "causal":
+        V, pi = ref.stationary_soft_values(arrays["transitions"], reward, gamma, mask=arrays["action_mask"])
+        np.testing.assert_allclose(sv.v, V, atol=1e-9)
+        np.testing.assert_allclose(sv.policy, np.where(arrays["action_mask"], pi, 0), atol=1e-9)
+    # long finite horizon converges to the fixed point
+    long = mj.soft_value_iteration(mdp, reward, horizon=400, discount=gamma, method=method)
+    np.testing.assert_allclose(long.v[0], sv.v, atol=1e-8)
+    # implicit gradient (custom_root) against central finite differences
+    w = jnp.asarray(rng.normal(size=7))
+
+    def f(r):
+        return mj.soft_value_iteration(mdp, r, horizon=None, discount=gamma, method=method, tol=1e-13).v @ w
+
+    g = jax.grad(f)(jnp.asarray(reward))
+    eps = 1e-6
+    fd = np.zeros((7, 3))
+    for s in range(7):
+        for a in range(3):
+            e = np.zeros((7, 3))
+            e[s, a] = eps
+            fd[s, a] = (f(reward + e) - f(reward - e)) / (2 * eps)
+    np.testing.assert_allclose(g, fd, atol=1e-6)
+    # and the discount is differentiable too
+    gd = jax.grad(lambda d: mj.soft_value_iteration(mdp, reward, horizon=None, discount=d, tol=1e-13).v.sum())(gamma)
+    fdd = (mj.soft_value_iteration(mdp, reward, horizon=None, discount=gamma + eps, tol=1e-13).v.sum()
+           - mj.soft_value_iteration(mdp, reward, horizon=None, discount=gamma - eps, tol=1e-13).v.sum()) / (2 * eps)
+    np.testing.assert_allclose(gd, fdd, rtol=1e-6)
+
+
+@pytest.mark.slow
+def test_stability_float32_large_rewards_long_horizon_masks():
+    rng = np.random.default_rng(5)
+    S, A, T = 40, 4, 1000
+    arrays = random_dense(rng, S, A, num_successors=3, masked=True, terminal=True)
+    reward = jnp.asarray(rng.normal(size=(S, A)) * 1e3, jnp.float32)
+    for mdp in (make_dense(arrays), make_sparse(arrays)):
+        for method in ("causal", "ziebart2008"):
+            for boundary in ("fixed", "goal"):
+                sv = mj.soft_value_iteration(mdp, reward, horizon=T, method=method, boundary=boundary)
+                assert sv.v.dtype == jnp.float32
+                assert np.all(np.isfinite(sv.v)) and np.all(np.isfinite(sv.q)) and np.all(np.isfinite(sv.policy))
+                np.testing.assert_allclose(sv.policy.sum(-1), 1.0, atol=1e-5)
+                assert np.all(np.asarray(sv.policy)[:, ~np.asarray(mdp.mask)] == 0)
+                D = mj.state_visitation(mdp, sv.policy)
+                assert np.all(np.isfinite(D))
+                if boundary == "fixed":
+                    np.testing.assert_allclose(D.sum(-1), 1.0, atol=1e-4)
+    mdp = make_sparse(arrays)
+    demos = mj.sample_demonstrations(jax.random.PRNGKey(0), mdp,
+                                     mj.soft_value_iteration(mdp, reward, horizon=T).policy, num_trajectories=8)
+    loss, grad = jax.value_and_grad(lambda r: mj.log_likelihood(mdp, r, demos, horizon=T))(reward)
+    assert np.isfinite(loss) and np.all(np.isfinite(grad))
+
+
+def test_masked_actions_have_finite_gradients(mdp_kind):
+    """The gradient of where(mask, x, NEG) and of all-masked rows must stay finite."""
+    rng = np.random.default_rng(2)
+    arrays = random_dense(rng, 6, 3, num_successors=2, masked=True, terminal=True)
+    mdp = mdp_kind(arrays)
+    for method in ("causal", "ziebart2008"):
+        for boundary in ("fixed", "goal"):
+            def f(r):
+                sv = mj.soft_value_iteration(mdp, r, horizon=5, method=method, boundary=boundary)
+                return jnp.sum(sv.policy * jnp.arange(3.0)) + jnp.sum(jnp.where(sv.v > -1e29, sv.v, 0.0))
+
+            g = jax.grad(f)(jnp.asarray(rng.normal(size=(6, 3)), jnp.float32))
+            assert np.all(np.isfinite(g))
+            assert np.all(np.asarray(g)[~arrays["action_mask"]] == 0)
+
+
+def test_value_iteration_against_numpy(x64, mdp_kind):
+    rng = np.random.default_rng(4)
+    arrays = random_dense(rng, 6, 3, num_successors=3, masked=True, terminal=True)
+    mdp = mdp_kind(arrays)
+    reward = rng.normal(size=(6, 3))
+    T = 6
+    out = mj.value_iteration(mdp, reward, horizon=T)
+    P, mask, term = arrays["transitions"], arrays["action_mask"], arrays["terminal"]
+    V = np.zeros(6)
+    for t in reversed(range(T)):
+        Q = np.where(mask, reward + P @ V, -np.inf)
+        V = np.where(term, 0.0, Q.max(1))
+        np.testing.assert_allclose(out.v[t], V, atol=1e-10)
+        chosen = np.asarray(out.policy[t]).argmax(1)
+        ok = ~term
+        np.testing.assert_allclose(Q[ok, chosen[ok]], V[ok], atol=1e-10)
+
+
+def test_vmap_over_mdps_and_rewards_equals_loop():
+    rng = np.random.default_rng(9)
+    mdps = [make_sparse(random_dense(rng, 10, 3, num_successors=2)) for _ in range(4)]
+    batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *mdps)
+    rewards = jnp.asarray(rng.normal(size=(4, 10)), jnp.float32)
+    f = lambda m, r: mj.soft_value_iteration(m, r, horizon=7).v  # noqa: E731
+    batched = jax.vmap(f)(batch, rewards)
+    looped = jnp.stack([f(m, r) for m, r in zip(mdps, rewards)])
+    np.testing.assert_allclose(batched, looped, rtol=1e-6, atol=1e-6)
+    # vmap over discounts (a hyperparameter) of one MDP
+    ds = jnp.array([0.5, 0.9, 1.0])
+    batched = jax.vmap(lambda d: mj.soft_value_iteration(mdps[0], rewards[0], horizon=7, discount=d).v)(ds)
+    looped = jnp.stack([mj.soft_value_iteration(mdps[0], rewards[0], horizon=7, discount=d).v for d in ds])
+    np.testing.assert_allclose(batched, looped, rtol=1e-6, atol=1e-6)
