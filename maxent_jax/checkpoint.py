@@ -366,7 +366,7 @@ def fit_with_checkpoints(mdp, demos, *, path: PathLike, steps: int, chunk_steps:
         while done < steps or result is None:
             n = min(chunk_steps, steps - done)
             if n == 0:  # complete checkpoint: rebuild the result with a zero-cost evaluation
-                return _finished_result(mdp, demos, params, opt_state, history, fit, fit_kwargs)
+                return _finished_result(mdp, params, opt_state, history, fit_kwargs)
             result = fit(mdp, demos, steps=n, params=params, opt_state=opt_state, **fit_kwargs)
             params, opt_state = result.params, result.opt_state
             history = _concat_history(history, jax.device_get(result.history))
@@ -381,9 +381,14 @@ def fit_with_checkpoints(mdp, demos, *, path: PathLike, steps: int, chunk_steps:
     return result._replace(history=history) if hasattr(result, "_replace") else result
 
 
-def _finished_result(mdp, demos, params, opt_state, history, fit, fit_kwargs):
+def _finished_result(mdp, params, opt_state, history, fit_kwargs):
     """FitResult for a checkpoint that already holds every step (no further optimisation)."""
-    one = fit(mdp, demos, steps=1, params=params, opt_state=opt_state,
-              **{**fit_kwargs, "learning_rate": 0.0})
-    out = one._replace(params=params, opt_state=opt_state, history=history)
-    return out
+    import maxent_jax as mj
+
+    model = fit_kwargs.get("reward_model")
+    if model is None:
+        model = mj.linear_reward()
+    apply = model.apply if isinstance(model, mj.RewardModel) else model
+    params = jax.tree_util.tree_map(jax.numpy.asarray, params)
+    return mj.FitResult(params=params, reward=apply(params, mdp.features), history=history,
+                        opt_state=opt_state)

@@ -149,3 +149,81 @@ def test_save_rejects_missing_directory_and_traced_values(tmp_path):
 
     with pytest.raises(ValueError, match="traced"):
         inside(jnp.ones(2))
+
+
+# ----------------------------------------------------------------------------------------------
+# resumed fits (needs the core engine)
+
+import maxent_jax as mj  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def problem():
+    rng = np.random.default_rng(0)
+    S, A, K, T = 6, 3, 3, 5
+    P = rng.dirichlet(np.ones(S), size=(S, A))
+    feats = rng.normal(size=(S, K))
+    mdp = mj.TabularMDP(P, np.full(S, 1.0 / S), features=feats)
+    expert = mj.soft_value_iteration(mdp, feats @ np.array([1.0, -0.5, 0.3]), horizon=T)
+    demos = mj.sample_demonstrations(jax.random.PRNGKey(1), mdp, expert.policy,
+                                     num_trajectories=40)
+    return mdp, demos, T
+
+
+def _assert_results_close(a, b, rtol=1e-5, atol=1e-6):
+    for x, y in zip(jax.tree_util.tree_leaves((a.params, a.opt_state, a.history, a.reward)),
+                    jax.tree_util.tree_leaves((b.params, b.opt_state, b.history, b.reward))):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol)
+
+
+def test_resume_from_saved_state_equals_uninterrupted_fit(tmp_path, problem):
+    mdp, demos, T = problem
+    opts = dict(horizon=T, learning_rate=0.1, l2=0.01)
+    full = mj.fit(mdp, demos, steps=8, **opts)
+    first = mj.fit(mdp, demos, steps=4, **opts)
+    ck.save_checkpoint(tmp_path / "c.npz", params=first.params, opt_state=first.opt_state,
+                       history=first.history)
+    saved = ck.load_checkpoint(tmp_path / "c.npz", like=first)  # a fresh process would do this
+    assert saved.step == 4
+    rest = mj.fit(mdp, demos, steps=4, params=saved.params, opt_state=saved.opt_state, **opts)
+    np.testing.assert_allclose(rest.params, full.params, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.concatenate([saved.history.loss, rest.history.loss]),
+                               full.history.loss, rtol=1e-5, atol=1e-6)
+    # without the optimizer state, Adam restarts its moments: a different path
+    cold = mj.fit(mdp, demos, steps=4, params=saved.params, **opts)
+    assert not np.allclose(cold.params, full.params, rtol=1e-4, atol=1e-5)
+
+
+def test_fit_with_checkpoints_survives_a_crash(tmp_path, problem):
+    mdp, demos, T = problem
+    model = mj.mlp_reward((8,))
+    opt = optax.chain(optax.clip_by_global_norm(5.0), optax.adam(0.05))
+    opts = dict(horizon=T, reward_model=model, optimizer=opt, key=jax.random.PRNGKey(3))
+    full = mj.fit(mdp, demos, steps=8, **opts)
+
+    calls = []
+
+    def dying_fit(*args, **kwargs):
+        if len(calls) == 1:
+            raise KeyboardInterrupt("power cut")
+        calls.append(kwargs["steps"])
+        return mj.fit(*args, **kwargs)
+
+    path = tmp_path / "run.npz"
+    with pytest.raises(KeyboardInterrupt):
+        ck.fit_with_checkpoints(mdp, demos, path=path, steps=8, chunk_steps=4, fit=dying_fit,
+                                metadata={"run": "a"}, **opts)
+    assert ck.load_checkpoint(path).step == 4
+    resumed = ck.fit_with_checkpoints(mdp, demos, path=path, steps=8, chunk_steps=4,
+                                      metadata={"run": "a"}, **opts)
+    assert resumed.history.loss.shape == (8,)
+    _assert_results_close(resumed, full)
+    # a finished checkpoint returns the same result without optimising further
+    again = ck.fit_with_checkpoints(mdp, demos, path=path, steps=8, chunk_steps=4,
+                                    fit=lambda *a, **k: pytest.fail("should not fit"),
+                                    metadata={"run": "a"}, **opts)
+    _assert_results_close(again, full)
+    with pytest.raises(ValueError, match="metadata"):
+        ck.fit_with_checkpoints(mdp, demos, path=path, steps=8, metadata={"run": "b"}, **opts)
+    with pytest.raises(ValueError, match="already has 8 steps"):
+        ck.fit_with_checkpoints(mdp, demos, path=path, steps=4, metadata={"run": "a"}, **opts)
