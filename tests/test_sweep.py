@@ -1,0 +1,157 @@
+"""Tests for maxent_jax.sweep: every grid point equals its own separate ``fit``."""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import maxent_jax as mj
+from maxent_jax.sweep import GRID_COLUMNS, sweep
+
+T = 4
+STEPS = 6
+
+
+def _mdp(seed, slip=0.0):
+    rng = np.random.default_rng(seed)
+    S, A = 5, 2
+    P = rng.dirichlet(np.ones(S) * 0.5, size=(S, A))
+    return mj.TabularMDP(P, rng.dirichlet(np.ones(S)), features=rng.normal(size=(S, 3)))
+
+
+def _demos(mdp, seed, n=30):
+    theta = np.array([1.0, -1.0, 0.5])
+    expert = mj.soft_value_iteration(mdp, mdp.features @ theta, horizon=T)
+    return mj.sample_demonstrations(jax.random.PRNGKey(seed), mdp, expert.policy,
+                                    num_trajectories=n)
+
+
+@pytest.fixture(scope="module")
+def problem():
+    mdp = _mdp(0)
+    return mdp, _demos(mdp, 0), _demos(mdp, 1)
+
+
+def _scaled(model, temp):
+    return mj.RewardModel(model.init, lambda p, f: model.apply(p, f) / temp)
+
+
+def test_every_grid_point_equals_a_separate_fit(problem):
+    mdp, demos, held_out = problem
+    true_r = mdp.features @ np.array([1.0, -1.0, 0.5])
+    lrs, l2s, temps = [0.05, 0.2], [0.0, 0.5], [1.0, 2.0]
+    res = sweep(mdp, demos, horizon=T, learning_rate=lrs, l2=l2s, temperature=temps, seeds=[0],
+                steps=STEPS, true_reward=true_r, eval_demos=held_out)
+    assert len(res.rows) == 8
+    assert res.history.loss.shape == (8, STEPS)
+    assert res.params.shape == (8, 3)
+    # grid order: MDP outermost, then learning rate, l2, temperature, seed
+    expected = list(itertools.product([0], lrs, l2s, temps, [0]))
+    assert [tuple(r[c] for c in GRID_COLUMNS) for r in res.rows] == expected
+    base = mj.linear_reward()
+    for temp in temps:
+        model = _scaled(base, temp)  # one model per temperature: fit compiles once for each
+        for i, (_, lr, l2, tau, _) in enumerate(expected):
+            if tau != temp:
+                continue
+            ref = mj.fit(mdp, demos, horizon=T, reward_model=model, learning_rate=lr, l2=l2,
+                         steps=STEPS)
+            np.testing.assert_allclose(res.params[i], ref.params, rtol=2e-5, atol=1e-6)
+            np.testing.assert_allclose(res.history.loss[i], ref.history.loss, rtol=2e-5)
+            np.testing.assert_allclose(res.reward[i], ref.reward, rtol=2e-5, atol=1e-6)
+            row = res.rows[i]
+            assert row["final_loss"] == pytest.approx(float(ref.history.loss[-1]), rel=2e-5)
+            assert row["final_grad_norm"] == pytest.approx(float(ref.history.grad_norm[-1]),
+                                                           rel=1e-4, abs=1e-6)
+            ll = mj.log_likelihood(mdp, ref.reward, held_out, horizon=T)
+            assert row["eval_log_likelihood"] == pytest.approx(float(ll), rel=1e-5)
+            evd = mj.expected_value_difference(mdp, true_r, ref.reward, horizon=T)
+            assert row["evd"] == pytest.approx(float(evd), rel=1e-4, abs=1e-6)
+    # the temperature really scales the reward the model plans with
+    np.testing.assert_allclose(res.reward, np.einsum("bk,sk->bs", res.params, mdp.features)
+                               / res.grid["temperature"][:, None], rtol=1e-5, atol=1e-6)
+    best = res.best("eval_log_likelihood", mode="max")
+    assert best["eval_log_likelihood"] == max(r["eval_log_likelihood"] for r in res.rows)
+    ax = res.plot(x="learning_rate", y="final_loss", hue="temperature")
+    assert len(ax.lines) == 2
+    table = res.table
+    assert len(table) == 8 and "final_loss" in list(table.columns)
+
+
+def test_mdp_axis_and_chunked_progress(problem):
+    mdp0, demos0, _ = problem
+    mdp1 = _mdp(1)
+    demos1 = _demos(mdp1, 2)
+    res = sweep([mdp0, mdp1], [demos0, demos1], horizon=T, learning_rate=[0.1], seeds=[0, 1],
+                steps=STEPS, chunk_steps=2, progress=True)
+    assert [r["mdp"] for r in res.rows] == [0, 0, 1, 1]
+    assert [r["seed"] for r in res.rows] == [0, 1, 0, 1]
+    model = _scaled(mj.linear_reward(), 1.0)  # one model object: fit compiles once
+    for i, (m, d) in enumerate([(mdp0, demos0), (mdp1, demos1)]):
+        ref = mj.fit(m, d, horizon=T, learning_rate=0.1, steps=STEPS, reward_model=model)
+        i = 2 * i
+        np.testing.assert_allclose(res.params[i], ref.params, rtol=2e-5, atol=1e-6)
+        np.testing.assert_allclose(res.history.loss[i], ref.history.loss, rtol=2e-5)
+    # a linear reward starts at zero whatever the seed: seeds 0 and 1 agree
+    np.testing.assert_allclose(res.params[0], res.params[1])
+
+
+def test_seeds_initialise_mlp_rewards_differently(problem):
+    mdp, demos, _ = problem
+    model = mj.mlp_reward((4,))
+    res = sweep(mdp, demos, horizon=T, learning_rate=0.05, seeds=[0, 7], steps=2,
+                reward_model=model)
+    w0 = jax.tree_util.tree_leaves(res.params)[0]
+    assert not np.allclose(w0[0], w0[1])
+    init7 = model.init(jax.random.PRNGKey(7), mdp.features)
+    ref = mj.fit(mdp, demos, horizon=T, learning_rate=0.05, steps=2, params=init7,
+                 reward_model=_scaled(model, 1.0))
+    np.testing.assert_allclose(res.history.loss[1], ref.history.loss, rtol=2e-5)
+    # (the output bias is left out: a constant reward offset leaves the policy unchanged, so its
+    # gradient is round-off noise that Adam normalises to full-size steps)
+    leaves = jax.tree_util.tree_leaves(res.params)[:-1]
+    for a, b in zip(leaves, jax.tree_util.tree_leaves(ref.params)[:-1]):
+        np.testing.assert_allclose(a[1], b, rtol=2e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(learning_rate=[]), "learning_rate"),
+        (dict(learning_rate=[0.1, -0.1]), "learning_rate must be > 0"),
+        (dict(l2=[-1.0]), "l2 must be >= 0"),
+        (dict(temperature=[0.0]), "temperature must be > 0"),
+        (dict(temperature=[np.nan]), "NaN"),
+        (dict(seeds=[0.5]), "seeds"),
+        (dict(seeds=[-1]), "seeds"),
+        (dict(steps=0), "steps"),
+        (dict(steps=6, chunk_steps=4), "divide"),
+        (dict(method="nope"), "method"),
+        (dict(gradient="nope"), "gradient"),
+        (dict(horizon=0), "horizon"),
+        (dict(eval_demos=[None]), "list but mdp is a single MDP"),
+    ],
+)
+def test_bad_input_raises_value_error(problem, kwargs, match):
+    mdp, demos, _ = problem
+    args = dict(horizon=T, steps=2)
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        sweep(mdp, demos, **args)
+
+
+def test_mdps_that_do_not_stack_are_rejected(problem):
+    mdp, demos, _ = problem
+    rng = np.random.default_rng(3)
+    other = mj.TabularMDP(rng.dirichlet(np.ones(4), size=(4, 2)), np.full(4, 0.25),
+                          features=rng.normal(size=(4, 3)))
+    other_demos = mj.Demonstrations(np.zeros((30, T + 1), int), np.zeros((30, T), int))
+    with pytest.raises(ValueError, match="one shape"):
+        sweep([mdp, other], [demos, other_demos], horizon=T, steps=2)
+    with pytest.raises(ValueError, match="list of 2"):
+        sweep([mdp, mdp], [demos], horizon=T, steps=2)
+    no_features = mj.TabularMDP(np.asarray(mdp.transitions), np.asarray(mdp.initial))
+    with pytest.raises(ValueError, match="features"):
+        sweep(no_features, demos, horizon=T, steps=2)
