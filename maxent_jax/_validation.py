@@ -117,3 +117,16 @@ def check_distribution(p, name: str, atol: float = 1e-5) -> None:
     total = arr.sum()
     if abs(total - 1.0) > atol:
         raise ValueError(f"{name} must sum to 1, sums to {total:.8g}")
+
+
+def np_mask(mdp) -> np.ndarray:
+    """The action mask as NumPy (built in NumPy when absent, so it works inside a jit trace)."""
+    if mdp.action_mask is None:
+        return np.ones((mdp.num_states, mdp.num_actions), bool)
+    return np.asarray(mdp.action_mask)
+
+
+def np_terminal(mdp) -> np.ndarray:
+    if mdp.terminal is None:
+        return np.zeros(mdp.num_states, bool)
+    return np.asarray(mdp.terminal)

@@ -67,6 +67,8 @@ class Demonstrations:
             if self.lengths is None:
                 set_("lengths", jnp.full(self.states.shape[0], self.actions.shape[1], jnp.int32))
             return
+        if isinstance(self.states, (list, tuple)) and len(self.states) == 0:
+            raise ValueError("the demonstration set is empty")
         if _is_ragged(self.states) or _is_ragged(self.actions):
             if self.lengths is not None:
                 raise ValueError("lengths must not be given with ragged lists (they are implied)")
@@ -175,8 +177,8 @@ class Demonstrations:
             raise ValueError(f"trajectory {i}, step {t}: action {a[i, t]} is out of range [0, {A})")
         sc = np.where(valid_s, s, 0)
         ac = np.where(valid_a, a, 0)
-        mask = np.asarray(mdp.mask)
-        term = np.asarray(mdp.terminal_mask)
+        mask = V.np_mask(mdp)
+        term = V.np_terminal(mdp)
         bad = valid_a & term[sc[:, :T]]
         if bad.any():
             i, t = V.first_bad(bad)

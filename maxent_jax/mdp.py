@@ -25,6 +25,41 @@ from maxent_jax._pytree import pytree_dataclass
 Array = jax.Array
 
 _ROW_ATOL = 1e-4  # float32 rows of thousands of entries sum to 1 within ~1e-6; be lenient
+_UNROLL = 16  # short trailing axes (successors, actions) up to this size are unrolled
+
+
+def _max_and_sum_exp(terms):
+    """For equally shaped arrays x_0..x_{n-1}: (m, Σ_i exp(x_i - m)) with m = max_i x_i (0 where
+    the max is not finite, as in ``jax.nn.logsumexp``), held out of the gradient."""
+    m = terms[0]
+    for x in terms[1:]:
+        m = jnp.maximum(m, x)
+    m = jax.lax.stop_gradient(jnp.where(jnp.isfinite(m), m, 0.0))
+    total = jnp.exp(terms[0] - m)
+    for x in terms[1:]:
+        total = total + jnp.exp(x - m)
+    return m, total
+
+
+def logsumexp_list(terms):
+    """log Σ_i exp(x_i) over a short list of equally shaped arrays, elementwise."""
+    m, total = _max_and_sum_exp(terms)
+    return m + jnp.log(total)
+
+
+def logsumexp_last(x: Array) -> Array:
+    """``jax.nn.logsumexp(x, axis=-1)``, unrolled over a short last axis."""
+    if x.shape[-1] > _UNROLL:
+        return jax.nn.logsumexp(x, axis=-1)
+    return logsumexp_list([x[..., i] for i in range(x.shape[-1])])
+
+
+def log_softmax_last(x: Array) -> Array:
+    """``jax.nn.log_softmax(x, axis=-1)``, unrolled over a short last axis."""
+    if x.shape[-1] > _UNROLL:
+        return jax.nn.log_softmax(x, axis=-1)
+    m, total = _max_and_sum_exp([x[..., i] for i in range(x.shape[-1])])
+    return (x - m[..., None]) - jnp.log(total)[..., None]
 
 
 class _MDPBase:
@@ -87,8 +122,8 @@ class _MDPBase:
             V.check_shape(self.terminal.shape, "terminal", (S,), "[S]")
         if self.action_mask is not None:
             V.check_shape(self.action_mask.shape, "action_mask", (S, A), "[S, A]")
-        mask = np.asarray(self.mask)
-        term = np.asarray(self.terminal_mask)
+        mask = V.np_mask(self)
+        term = V.np_terminal(self)
         stuck = ~mask.any(axis=1) & ~term
         if stuck.any():
             s = int(np.argmax(stuck))
@@ -97,7 +132,7 @@ class _MDPBase:
             )
 
     def _check_rows(self, row_sums: np.ndarray) -> None:
-        mask = np.asarray(self.mask)
+        mask = V.np_mask(self)
         bad = mask & (np.abs(row_sums - 1.0) > _ROW_ATOL)
         if bad.any():
             s, a = V.first_bad(bad)
@@ -254,9 +289,19 @@ class SparseMDP(_MDPBase):
         return self
 
     # -- the three linear maps -------------------------------------------------------------
+    # The successor axis B is small (1-8): one gather / scatter per successor slot, combined with
+    # elementwise ops on [S, A] planes. XLA:CPU runs a reduction over a short minor axis (and the
+    # layout copy feeding a flattened scatter) several times slower than these (see
+    # benchmarks/README.md); larger B falls back to the reduction.
     def expected_next(self, v: Array) -> Array:
         """``[S] -> [S, A]``: Σ_b P_b v(successor_b), a gather."""
-        return jnp.sum(self.probabilities * v[self.successors], axis=-1)
+        succ, prob = self.successors, self.probabilities
+        if succ.shape[-1] > _UNROLL:
+            return jnp.sum(prob * v[succ], axis=-1)
+        out = prob[..., 0] * v[succ[..., 0]]
+        for b in range(1, succ.shape[-1]):
+            out = out + prob[..., b] * v[succ[..., b]]
+        return out
 
     def log_expected_next(self, log_z: Array) -> Array:
         """``[S] -> [S, A]``: log Σ_b P_b exp(log_z(successor_b)), in log space."""
@@ -264,12 +309,21 @@ class SparseMDP(_MDPBase):
         log_p = jnp.where(p > 0, jnp.log(jnp.where(p > 0, p, 1.0)), V.NEG)
         if self.num_successors == 1:
             return (log_p + log_z[self.successors])[..., 0]
-        return jax.nn.logsumexp(log_p + log_z[self.successors], axis=-1)
+        if self.num_successors > _UNROLL:
+            return jax.nn.logsumexp(log_p + log_z[self.successors], axis=-1)
+        terms = [log_p[..., b] + log_z[self.successors[..., b]] for b in range(self.num_successors)]
+        return logsumexp_list(terms)
 
     def push_forward(self, d_sa: Array) -> Array:
         """``[S, A] -> [S]``: Σ_{s,a} d(s,a) P(s'|s,a), a scatter-add."""
-        mass = (d_sa[..., None] * self.probabilities).reshape(-1)
-        return jnp.zeros(self.num_states, d_sa.dtype).at[self.successors.reshape(-1)].add(mass)
+        succ, prob = self.successors, self.probabilities
+        if succ.shape[-1] > _UNROLL:
+            mass = (d_sa[..., None] * prob).reshape(-1)
+            return jnp.zeros(self.num_states, d_sa.dtype).at[succ.reshape(-1)].add(mass)
+        out = jnp.zeros(self.num_states, d_sa.dtype)
+        for b in range(succ.shape[-1]):
+            out = out.at[succ[..., b].reshape(-1)].add((d_sa * prob[..., b]).reshape(-1))
+        return out
 
     # -- conversions ---------------------------------------------------------------------
     @classmethod

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from maxent_jax import _validation as V
+from maxent_jax.mdp import log_softmax_last, logsumexp_last
 
 Array = jax.Array
 
@@ -99,7 +100,7 @@ def soft_backup(mdp, r_sa: Array, v_next: Array, discount, method: str):
         cont = mdp.log_expected_next(v_next)
     q = r_sa + discount * cont
     q = jnp.where(mdp.mask & (q > V.IMPOSSIBLE), q, V.NEG)
-    v = jax.nn.logsumexp(q, axis=-1)
+    v = logsumexp_last(q)  # unrolled over the few actions: XLA:CPU reduces short minor axes slowly
     v = jnp.where(mdp.terminal_mask, 0.0, v)
     return q, v
 
@@ -112,7 +113,7 @@ def log_policy_from(mdp, q: Array, v: Array) -> Array:
     del v  # log_softmax(q) is v-consistent and keeps its precision when |q| is large in float32
     # Masked entries are -inf inside the softmax (every row keeps one valid entry, so no NaN) so
     # that states from which every action is impossible get a uniform policy over valid actions.
-    lp = jax.nn.log_softmax(jnp.where(pmask, q, -jnp.inf), axis=-1)
+    lp = log_softmax_last(jnp.where(pmask, q, -jnp.inf))
     lp = jnp.where(mdp.terminal_mask[:, None], uniform, lp)
     return jnp.where(pmask, lp, V.NEG)
 

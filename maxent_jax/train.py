@@ -114,7 +114,7 @@ def _run(params, opt_state, mdp, demos, learning_rate, l2, discount, *, apply_fn
             gap = jnp.sum(jnp.abs(emp_sa - exp_sa))
         updates, s = opt.update(grads, s, p)
         p_new = optax.apply_updates(p, updates)
-        return (p_new, s), (loss_data + penalty(p), optax.global_norm(grads), gap)
+        return (p_new, s), (loss_data + penalty(p), optax.tree.norm(grads), gap)
 
     (params, opt_state), hist = jax.lax.scan(step, (params, opt_state), None, length=num_steps)
     return params, opt_state, History(*hist)

@@ -1,0 +1,134 @@
+"""fit: recovery of a known reward, optimizers and reward models, compile-once, vmap, resume."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+import maxent_jax as mj
+from maxent_jax.demo import default_features
+from maxent_jax.envs.gridworld import gridworld
+from conftest import random_dense
+
+
+@pytest.fixture(scope="module")
+def grid_problem():
+    mdp = gridworld(6, slip=0.1, features=default_features(6))
+    theta = jnp.asarray([2.0, -1.5, 0.5, 0.3])
+    r = mdp.features @ theta
+    T = 15
+    pol = mj.soft_value_iteration(mdp, r, horizon=T).policy
+    demos = mj.sample_demonstrations(jax.random.PRNGKey(0), mdp, pol, num_trajectories=300)
+    return mdp, theta, r, T, demos
+
+
+@pytest.mark.slow
+def test_recovers_true_reward_log_likelihood_and_value(grid_problem):
+    mdp, theta, r, T, demos = grid_problem
+    res = mj.fit(mdp, demos, horizon=T, steps=300, learning_rate=0.1)
+    ll_true = mj.log_likelihood(mdp, r, demos, horizon=T)
+    ll_fit = mj.log_likelihood(mdp, res.reward, demos, horizon=T)
+    assert abs(float(ll_fit - ll_true)) <= 0.01 * abs(float(ll_true))
+    assert float(ll_fit) >= float(ll_true) - 1e-3  # the MLE is at least as likely as the truth
+    evd = mj.expected_value_difference(mdp, r, res.reward, horizon=T)
+    v_star = mj.policy_evaluation(mdp, mj.value_iteration(mdp, r, horizon=T).policy, r)
+    assert 0 <= float(evd) <= 0.01 * abs(float(v_star))
+    assert float(res.history.loss[-1]) < float(res.history.loss[0])
+    assert float(res.history.feature_gap[-1]) < 0.2 * float(res.history.feature_gap[0])
+    assert res.history.loss.shape == (300,)
+
+
+def test_feature_matching_gradient_equals_likelihood_gradient_on_deterministic_mdp(x64):
+    rng = np.random.default_rng(0)
+    mdp = mj.TabularMDP(**random_dense(rng, 8, 3, deterministic=True))
+    T = 5
+    pol = mj.soft_value_iteration(mdp, mdp.features @ rng.normal(size=3), horizon=T).policy
+    demos = mj.sample_demonstrations(jax.random.PRNGKey(1), mdp, pol, num_trajectories=50)
+    a = mj.fit(mdp, demos, horizon=T, steps=20, optimizer=optax.sgd(0.1))
+    b = mj.fit(mdp, demos, horizon=T, steps=20, optimizer=optax.sgd(0.1), gradient="feature_matching")
+    np.testing.assert_allclose(a.params, b.params, atol=1e-10)
+    np.testing.assert_allclose(a.history.grad_norm, b.history.grad_norm, atol=1e-10)
+
+
+def test_compiled_once_not_retraced_per_step(grid_problem):
+    mdp, _, _, T, demos = grid_problem
+    traces = []
+
+    def reward_fn(params, features):
+        traces.append(1)  # Python side effect: runs only when traced
+        return features @ params
+
+    p0 = jnp.zeros(4)
+    mj.fit(mdp, demos, horizon=T, reward_model=reward_fn, params=p0, steps=5)
+    n_short = len(traces)
+    mj.fit(mdp, demos, horizon=T, reward_model=reward_fn, params=p0, steps=40)
+    n_long = len(traces) - n_short
+    assert n_short == n_long <= 4  # independent of the number of steps
+    traces.clear()
+    res = mj.fit(mdp, demos, horizon=T, reward_model=reward_fn, params=p0, steps=40, progress=True)
+    assert len(traces) <= 4 and res.history.loss.shape == (40,)  # chunks share one compilation
+
+
+def test_l2_and_mlp_reward_and_optimizer(grid_problem):
+    mdp, _, r, T, demos = grid_problem
+    free = mj.fit(mdp, demos, horizon=T, steps=50, learning_rate=0.1)
+    reg = mj.fit(mdp, demos, horizon=T, steps=50, learning_rate=0.1, l2=5.0)
+    assert float(jnp.linalg.norm(reg.params)) < float(jnp.linalg.norm(free.params))
+    mlp = mj.fit(mdp, demos, horizon=T, steps=60, reward_model=mj.mlp_reward((16,)),
+                 optimizer=optax.adam(0.02), key=jax.random.PRNGKey(3))
+    assert mlp.reward.shape == (mdp.num_states,)
+    assert float(mlp.history.loss[-1]) < float(mlp.history.loss[0])
+    assert np.all(np.isfinite(mlp.history.grad_norm))
+
+
+def test_vmap_over_learning_rates_and_seeds_equals_loop(grid_problem):
+    mdp, _, _, T, demos = grid_problem
+    lrs = jnp.array([0.01, 0.05, 0.2])
+    batched = jax.vmap(lambda lr: mj.fit(mdp, demos, horizon=T, steps=10, learning_rate=lr).params)(lrs)
+    looped = jnp.stack([mj.fit(mdp, demos, horizon=T, steps=10, learning_rate=lr).params for lr in lrs])
+    np.testing.assert_allclose(batched, looped, rtol=1e-5, atol=1e-6)
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    model = mj.mlp_reward((8,))
+    # The likelihood ignores constant reward shifts, so the output bias's gradient is float32
+    # noise that Adam normalises into full steps: compare rewards up to a constant.
+    centred = lambda r: r - r.mean(-1, keepdims=True)  # noqa: E731
+    batched = jax.vmap(lambda k: mj.fit(mdp, demos, horizon=T, steps=5, reward_model=model, key=k).reward)(keys)
+    looped = jnp.stack([mj.fit(mdp, demos, horizon=T, steps=5, reward_model=model, key=k).reward for k in keys])
+    np.testing.assert_allclose(centred(batched), centred(looped), rtol=1e-4, atol=1e-5)
+    assert not np.allclose(centred(looped[0]), centred(looped[1]), atol=1e-3)  # the seeds matter
+
+
+def test_vmap_fit_over_a_batch_of_mdps(grid_problem):
+    rng = np.random.default_rng(5)
+    mdps = [mj.TabularMDP(**random_dense(rng, 6, 2, num_successors=2)) for _ in range(3)]
+    T = 4
+    demos = [mj.sample_demonstrations(jax.random.PRNGKey(i), m,
+                                      mj.soft_value_iteration(m, m.features @ jnp.ones(3), horizon=T).policy,
+                                      num_trajectories=20) for i, m in enumerate(mdps)]
+    stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
+    run = lambda m, d: mj.fit(m, d, horizon=T, steps=10).params  # noqa: E731
+    batched = jax.vmap(run)(stack(mdps), stack(demos))
+    looped = jnp.stack([run(m, d) for m, d in zip(mdps, demos)])
+    np.testing.assert_allclose(batched, looped, rtol=1e-5, atol=1e-6)
+
+
+def test_resume_equals_uninterrupted(grid_problem):
+    mdp, _, _, T, demos = grid_problem
+    full = mj.fit(mdp, demos, horizon=T, steps=30, learning_rate=0.1)
+    half = mj.fit(mdp, demos, horizon=T, steps=15, learning_rate=0.1)
+    rest = mj.fit(mdp, demos, horizon=T, steps=15, learning_rate=0.1, params=half.params, opt_state=half.opt_state)
+    np.testing.assert_allclose(rest.params, full.params, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(rest.history.loss, full.history.loss[15:], rtol=1e-6)
+
+
+def test_fit_rejects_bad_options(grid_problem):
+    mdp, _, _, T, demos = grid_problem
+    with pytest.raises(ValueError, match="gradient must be one of"):
+        mj.fit(mdp, demos, horizon=T, gradient="newton")
+    with pytest.raises(ValueError, match="needs initial params"):
+        mj.fit(mdp, demos, horizon=T, reward_model=lambda p, f: f @ p)
+    with pytest.raises(ValueError, match="more than the horizon"):
+        mj.fit(mdp, demos, horizon=T - 5)
+    with pytest.raises(ValueError, match="l2 must be"):
+        mj.fit(mdp, demos, horizon=T, l2=-1.0)
