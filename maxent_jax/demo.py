@@ -60,7 +60,7 @@ def main(argv=None) -> dict:
     ll_fit = float(mj.log_likelihood(mdp, result.reward, demos, **opts))
     evd = float(mj.expected_value_difference(mdp, r_true, result.reward, horizon=args.horizon))
     print(f"gridworld {args.size}x{args.size}, slip {args.slip}, {args.demos} demonstrations, "
-          f"T = {args.horizon}, method {args.method}; fit: {args.steps} Adam steps in {seconds:.2f} s")
+          f"T = {args.horizon}, method {args.method}; fit: {args.steps} Adam steps in {seconds:.2f} s (compilation included)")
     print(f"{'feature':>12} {'true':>8} {'learned':>8}")
     for name, t, l in zip(FEATURE_NAMES, np.asarray(theta_true), np.asarray(result.params)):
         print(f"{name:>12} {t:8.3f} {l:8.3f}")
