@@ -27,6 +27,7 @@ between chunks.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from typing import Any, NamedTuple, Optional, Sequence
@@ -264,41 +265,6 @@ def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, tem
                None if true_l is None else true_l[0])
         idx = jnp.zeros((B,), jnp.int32)
 
-    def select(env, i):
-        if not many:
-            return env
-        return jax.tree_util.tree_map(lambda x: x[i], env)
-
-    fit_opts = dict(horizon=horizon, method=method, boundary=boundary, gradient=gradient)
-
-    def scaled(temp):
-        base = reward_model
-        return mj.RewardModel(base.init, lambda p, f: base.apply(p, f) / temp)
-
-    def init_point(lr, key, i, env):
-        m = select(env, i)[0]
-        params = reward_model.init(key, m.features)
-        return params, optax.adam(lr).init(params)
-
-    def chunk_point(params, opt_state, lr, l2_, temp, i, env):
-        m, d, _, _ = select(env, i)
-        res = mj.fit(m, d, reward_model=scaled(temp), params=params, opt_state=opt_state,
-                     learning_rate=lr, l2=l2_, steps=chunk, discount=discount, **fit_opts)
-        return res.params, res.opt_state, res.history
-
-    def eval_point(params, temp, i, env):
-        m, d, ed, tr = select(env, i)
-        reward = reward_model.apply(params, m.features) / temp
-        opts = dict(horizon=horizon, method=method, boundary=boundary, discount=discount)
-        out = {"reward": reward,
-               "train_log_likelihood": mj.log_likelihood(m, reward, d, **opts)}
-        if ed is not None:
-            out["eval_log_likelihood"] = mj.log_likelihood(m, reward, ed, **opts)
-        if tr is not None:
-            out["evd"] = mj.expected_value_difference(m, tr, reward, horizon=horizon,
-                                                      discount=discount)
-        return out
-
     # fit's own option checks, eagerly, before the (expensive) batched compile.
     mj.planning.check_options(method, boundary, horizon, discount)
     if gradient not in mj.train.GRADIENTS:
@@ -307,19 +273,13 @@ def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, tem
         if m.features is None:
             raise ValueError(f"sweep: MDP {i} has no features (the reward model needs them)")
 
-    if mesh is None:
-        def vm(fn, in_axes):
-            return jax.jit(jax.vmap(fn, in_axes=in_axes))
-    else:
-        from maxent_jax.sharding import sharded_vmap
-
-        def vm(fn, in_axes):
-            return sharded_vmap(fn, in_axes=in_axes, mesh=mesh)
-
-    init_fn = vm(init_point, (0, 0, 0, None))
-    chunk_fn = vm(chunk_point, (0, 0, 0, 0, 0, 0, None))
-    eval_fn = vm(eval_point, (0, 0, 0, None))
-
+    d = np.asarray(discount, dtype=np.float64)
+    if d.shape != ():
+        raise ValueError(f"sweep: discount must be a scalar, got shape {d.shape}")
+    # The discount is compiled in as a constant (a traced discount makes XLA's programs ~2x
+    # slower on CPU, measured with benchmarks/sweep.py).
+    init_fn, chunk_fn, eval_fn = _compiled(reward_model, many, horizon, method, boundary,
+                                           gradient, chunk, mesh, float(d))
     params, opt_state = init_fn(hyper[0], keys, idx, env)
     histories = []
     bar = None
@@ -357,3 +317,59 @@ def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, tem
         rows.append(row)
     return SweepResult(rows=rows, params=params, reward=ev["reward"], history=history,
                        opt_state=opt_state, grid=grid)
+
+
+@functools.lru_cache(maxsize=64)
+def _compiled(reward_model, many: bool, horizon, method: str, boundary: str, gradient: str,
+              chunk: int, mesh, discount: float):
+    """The three batched programs of a sweep configuration (cached: repeated sweeps of one
+    configuration and shape do not recompile)."""
+    import maxent_jax as mj
+
+    fit_opts = dict(horizon=horizon, method=method, boundary=boundary, gradient=gradient)
+
+    def select(env, i):
+        if not many:
+            return env
+        return jax.tree_util.tree_map(lambda x: x[i], env)
+
+    def scaled(temp):
+        base = reward_model
+        return mj.RewardModel(base.init, lambda p, f: base.apply(p, f) / temp)
+
+    def init_point(lr, key, i, env):
+        m = select(env, i)[0]
+        params = reward_model.init(key, m.features)
+        return params, optax.adam(lr).init(params)
+
+    def chunk_point(params, opt_state, lr, l2_, temp, i, env):
+        m, d, _, _ = select(env, i)
+        res = mj.fit(m, d, reward_model=scaled(temp), params=params, opt_state=opt_state,
+                     learning_rate=lr, l2=l2_, steps=chunk, discount=discount, **fit_opts)
+        return res.params, res.opt_state, res.history
+
+    def eval_point(params, temp, i, env):
+        m, d, ed, tr = select(env, i)
+        reward = reward_model.apply(params, m.features) / temp
+        opts = dict(horizon=horizon, method=method, boundary=boundary, discount=discount)
+        out = {"reward": reward,
+               "train_log_likelihood": mj.log_likelihood(m, reward, d, **opts)}
+        if ed is not None:
+            out["eval_log_likelihood"] = mj.log_likelihood(m, reward, ed, **opts)
+        if tr is not None:
+            out["evd"] = mj.expected_value_difference(m, tr, reward, horizon=horizon,
+                                                      discount=discount)
+        return out
+
+    if mesh is None:
+        def vm(fn, in_axes):
+            return jax.jit(jax.vmap(fn, in_axes=in_axes))
+    else:
+        from maxent_jax.sharding import sharded_vmap
+
+        def vm(fn, in_axes):
+            return sharded_vmap(fn, in_axes=in_axes, mesh=mesh)
+
+    return (vm(init_point, (0, 0, 0, None)),
+            vm(chunk_point, (0, 0, 0, 0, 0, 0, None)),
+            vm(eval_point, (0, 0, 0, None)))
