@@ -1,0 +1,72 @@
+"""Figures of the route experiment: a map with a demonstrated and a predicted route, and
+destination-prediction accuracy against the fraction of the route observed."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .network import RoadNetwork
+
+
+def _lines(net: RoadNetwork, segments):
+    if net.shapes is not None:
+        return [net.shapes[s] for s in segments]
+    return [np.stack([net.start_xy[s], net.end_xy[s]]) for s in segments]
+
+
+def plot_routes(net: RoadNetwork, routes: dict, path: str, *, title: str = "") -> None:
+    """Draw the network in grey and each ``{label: segment array}`` route on top; save PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+
+    fig, ax = plt.subplots(figsize=(7, 7))
+    ax.add_collection(LineCollection(_lines(net, range(net.num_segments)), colors="0.8",
+                                     linewidths=0.6))
+    styles = [dict(color="tab:blue", lw=5, alpha=0.6), dict(color="tab:red", lw=2, ls="--"),
+              dict(color="tab:green", lw=1.5, ls=":")]
+    for (label, route), style in zip(routes.items(), styles):
+        lines = _lines(net, route)
+        xy = np.concatenate(lines)
+        ax.plot([], [], label=label, **style)
+        for ln in lines:
+            ax.plot(ln[:, 0], ln[:, 1], **style)
+    first = next(iter(routes.values()))
+    o, g = _lines(net, [first[0]])[0], _lines(net, [first[-1]])[0]
+    ax.plot(*o.mean(0), "o", color="k", ms=9, label="origin")
+    ax.plot(*g.mean(0), "*", color="k", ms=14, label="destination")
+    ax.set_aspect("equal")
+    ax.autoscale()
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.legend(loc="best", fontsize=9)
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_destination_accuracy(result: dict, path: str, *, title: str = "") -> None:
+    """Plot :func:`destination_accuracy` output (accuracy vs fraction observed); save PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    x = 100 * np.asarray(result["fractions"])
+    ax.plot(x, 100 * np.asarray(result["maxent"]), "o-", label="MaxEnt posterior (top-1)")
+    ax.plot(x, 100 * np.asarray(result["mean_true_probability"]), "s--",
+            label="MaxEnt P(true destination)")
+    ax.plot(x, 100 * np.asarray(result["prior"]), "k:", label="prior only (top-1)")
+    ax.set_xlabel("% of route observed")
+    ax.set_ylabel("%")
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=9)
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,109 @@
+"""Trips: validation errors, file round trip, simulated drivers against references."""
+
+import itertools
+
+import networkx as nx
+import numpy as np
+import pytest
+
+from maxent_jax.routing import city, drivers as D, features as F, network as N
+
+
+@pytest.fixture(scope="module")
+def small():
+    net = city.make_city(5, 6, seed=4)
+    return net, F.route_features(net)
+
+
+def test_disconnected_trip_names_trip_and_segments(small):
+    net, f = small
+    s = 0
+    far = next(x for x in range(net.num_segments) if x not in f.successors[s][f.mask[s]])
+    good = D.shortest_routes(net, np.ones(net.num_transitions), [0], [7])[0]
+    trips = D.make_trips([good, [s, far]])
+    with pytest.raises(ValueError, match=rf"trip 1: segments {net.segment_ids[s]} -> "
+                                         rf"{net.segment_ids[far]} \(step 0\) are not connected"):
+        D.validate_trips(trips, net, f)
+    with pytest.raises(ValueError, match="trip 0: step 1 names segment index 9999"):
+        D.validate_trips(D.make_trips([[0, 9999]]), net, f)
+
+
+def test_unreachable_destination_names_trip_and_segment():
+    segs = [dict(id=k, length=50.0, speed=10.0, start=(k, 0), end=(k + 1, 0)) for k in range(3)]
+    net = N.from_records(segs, [{"from": 0, "to": 1}, {"from": 1, "to": 2}])
+    with pytest.raises(ValueError, match="trip 1: destination segment 0 is unreachable from "
+                                         "origin segment 2"):
+        D.check_reachable(net, [0, 2], [2, 0])
+
+
+def test_noise_free_driver_takes_the_cheapest_route(small):
+    net, f = small
+    dr = D.simulate_drivers(f, num_drivers=1, weight_noise=0.0, sigma=(0.0, 0.0))
+    trips = D.simulate_trips(net, f, dr, num_trips=15, model="perturbed", seed=3)
+    cost = f.edge_features().astype(float) @ dr.weights[0]
+    g = nx.DiGraph()
+    for e, (a, b) in enumerate(zip(net.src, net.dst)):
+        g.add_edge(int(a), int(b), w=cost[e])
+    for r in trips.routes:
+        d = nx.shortest_path_length(g, int(r[0]), int(r[-1]), weight="w")
+        here = sum(cost[np.flatnonzero((net.src == a) & (net.dst == b))[0]]
+                   for a, b in zip(r[:-1], r[1:]))
+        assert here == pytest.approx(d, rel=1e-9)
+    D.validate_trips(trips, net, f)
+
+
+def test_boltzmann_driver_matches_path_enumeration():
+    net = city.make_city(3, 3, seed=0)
+    f = F.route_features(net)
+    rng = np.random.default_rng(0)
+    reward = -rng.uniform(0.2, 1.0, f.successors.shape)
+    o, g, T = 0, 11, 5
+    probs = {}
+    for acts in itertools.product(range(f.successors.shape[1]), repeat=T):
+        s, path, r = o, [o], 0.0
+        for a in acts:
+            if s == g:
+                break
+            if not f.mask[s, a]:
+                path = None
+                break
+            r += reward[s, a]
+            s = int(f.successors[s, a])
+            path.append(s)
+        if path is not None and s == g:
+            probs[tuple(path)] = np.exp(r)  # each prefix reaching g counted once below
+    z = sum(probs.values())
+    n = 4000
+    paths, _ = D._sample_boltzmann_routes(f, [reward] * n, [o] * n, [g] * n, T, seed=1)
+    seen = {}
+    for p in paths:
+        k = tuple(p[: np.flatnonzero(p == g)[0] + 1])
+        seen[k] = seen.get(k, 0) + 1
+    assert set(seen) <= set(probs)
+    for k, p in probs.items():
+        assert seen.get(k, 0) / n == pytest.approx(p / z, abs=4 * np.sqrt(p / z / n) + 1e-3)
+
+
+def test_trip_file_roundtrip(tmp_path, small):
+    net, f = small
+    dr = D.simulate_drivers(f, num_drivers=2)
+    trips = D.simulate_trips(net, f, dr, num_trips=5, seed=0)
+    path = tmp_path / "trips.txt"
+    D.save_trips(str(path), trips, net)
+    back = D.load_trips(str(path), net, f)
+    assert all(np.array_equal(a, b) for a, b in zip(trips.routes, back.routes))
+    assert np.array_equal(trips.driver, back.driver)
+    path.write_text(" ".join(net.segment_ids[[0]]) + " nosuchsegment\n")
+    with pytest.raises(ValueError, match="trip 0: .*unknown segment id 'nosuchsegment'"):
+        D.load_trips(str(path), net, f)
+
+
+def test_simulation_bad_input(small):
+    net, f = small
+    dr = D.simulate_drivers(f, num_drivers=2)
+    with pytest.raises(ValueError, match="model must be"):
+        D.simulate_trips(net, f, dr, num_trips=2, model="psychic")
+    with pytest.raises(ValueError, match="destination 0 is segment index"):
+        D.simulate_trips(net, f, dr, num_trips=2, destinations=[10 ** 6])
+    with pytest.raises(ValueError, match="num_drivers"):
+        D.simulate_drivers(f, num_drivers=0)
