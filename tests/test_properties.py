@@ -1,0 +1,339 @@
+"""Property tests (hypothesis) over random MDPs, and a fuzz of the input validation.
+
+* visitation is a probability distribution at every t; policy rows sum to 1 over valid actions;
+  the log-likelihood of any valid demonstrations is <= 0; its gradient is finite;
+* random malformed inputs always raise ValueError (never another exception, a crash or a NaN);
+* float32 agrees with float64.
+
+Shapes are drawn from a small set so that jit compiles a bounded number of programs.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+
+import maxent_jax as mj
+from conftest import random_dense
+
+SETTINGS = settings(max_examples=10, deadline=None, derandomize=True,
+                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+T = 3
+
+
+@st.composite
+def mdp_cases(draw, *, allow_terminal=True, allow_sparse=True):
+    """(mdp, reward [S, A], arrays): S = 4, A = 3, with masks and terminal states always given as
+    arrays (all valid / none terminal when not drawn), so every case shares a few pytree shapes."""
+    S, A = 4, 3
+    seed = draw(st.integers(0, 2**31 - 1))
+    masked = draw(st.booleans())
+    terminal = allow_terminal and draw(st.booleans())
+    sparse = allow_sparse and draw(st.booleans())
+    rng = np.random.default_rng(seed)
+    k = 2 if sparse else draw(st.sampled_from([None, 2]))
+    arrays = random_dense(rng, S, A, num_successors=k, masked=masked, terminal=terminal)
+    if arrays["action_mask"] is None:
+        arrays["action_mask"] = np.ones((S, A), bool)
+    if arrays["terminal"] is None:
+        arrays["terminal"] = np.zeros(S, bool)
+    scale = draw(st.sampled_from([0.1, 1.0, 30.0]))  # large rewards: stability
+    reward = rng.normal(size=(S, A)) * scale
+    mdp = mj.TabularMDP(**arrays)
+    if sparse:
+        mdp = mj.SparseMDP.from_dense(mdp)
+    return mdp, reward, arrays
+
+
+def _walk(rng, arrays, n=6):
+    """Valid demonstrations drawn in NumPy: uniform valid actions, stop at terminal states."""
+    P, mask, term, init = (np.asarray(arrays[k]) for k in ("transitions", "action_mask",
+                                                             "terminal", "initial"))
+    S = P.shape[0]
+    states = np.zeros((n, T + 1), int)
+    actions = np.zeros((n, T), int)
+    lengths = np.full(n, T)
+    for i in range(n):
+        s = rng.choice(S, p=init / init.sum())
+        states[i] = s
+        for t in range(T):
+            if term[s]:
+                lengths[i] = t
+                break
+            a = rng.choice(np.flatnonzero(mask[s]))
+            s = rng.choice(S, p=P[s, a] / P[s, a].sum())
+            actions[i, t] = a
+            states[i, t + 1:] = s
+    return states, actions, lengths
+
+
+def _valid(mdp):
+    mask = np.asarray(mdp.mask)
+    term = np.asarray(mdp.terminal_mask)
+    return mask, term
+
+
+@SETTINGS
+@given(case=mdp_cases(), method=st.sampled_from(["causal", "ziebart2008"]),
+       boundary=st.sampled_from(["fixed", "goal"]))
+def test_policy_and_visitation_are_distributions(case, method, boundary):
+    mdp, reward, _ = case
+    sv = mj.soft_value_iteration(mdp, reward, horizon=T, method=method, boundary=boundary)
+    pi = np.asarray(sv.policy, dtype=np.float64)
+    assert pi.shape == (T, mdp.num_states, mdp.num_actions)
+    assert np.all(np.isfinite(pi)) and np.all(pi >= 0)
+    assert np.all(np.isfinite(np.asarray(sv.v))) and np.all(np.isfinite(np.asarray(sv.q)))
+    mask, term = _valid(mdp)
+    live = ~term
+    np.testing.assert_allclose(pi[:, live].sum(-1), 1.0, atol=1e-5)
+    assert np.all(pi[:, ~mask & live[:, None]] < 1e-6)  # masked actions are never taken
+    d = np.asarray(mj.state_visitation(mdp, sv.policy), dtype=np.float64)
+    assert d.shape == (T + 1, mdp.num_states)
+    assert np.all(d >= -1e-7)
+    np.testing.assert_allclose(d.sum(1), 1.0, atol=1e-5)  # a distribution at every t
+    np.testing.assert_allclose(d[0], np.asarray(mdp.initial), atol=1e-6)
+    dsa = np.asarray(mj.state_action_visitation(mdp, sv.policy), dtype=np.float64)
+    # decisions are taken exactly where the mass is not terminal
+    np.testing.assert_allclose(dsa.sum(-1), d[:T] * live, atol=1e-5)
+
+
+@SETTINGS
+@given(case=mdp_cases(allow_terminal=False), discount=st.sampled_from([0.5, 0.9]))
+def test_infinite_horizon_policy_rows_sum_to_one(case, discount):
+    mdp, reward, _ = case
+    sv = mj.soft_value_iteration(mdp, reward / 30.0, horizon=None, discount=discount)
+    pi = np.asarray(sv.policy, dtype=np.float64)
+    assert pi.shape == (mdp.num_states, mdp.num_actions)
+    np.testing.assert_allclose(pi.sum(-1), 1.0, atol=1e-5)
+    occ = np.asarray(mj.discounted_occupancy(mdp, sv.policy, discount=discount))
+    assert np.all(occ >= -1e-6)
+    np.testing.assert_allclose(occ.sum(), 1.0 / (1.0 - discount), rtol=1e-4)
+
+
+@SETTINGS
+@given(case=mdp_cases(), seed=st.integers(0, 1000), method=st.sampled_from(["causal",
+                                                                           "ziebart2008"]))
+def test_log_likelihood_is_nonpositive_and_its_gradient_finite(case, seed, method):
+    mdp, reward, arrays = case
+    demos = mj.Demonstrations(*_walk(np.random.default_rng(seed), arrays))
+    ll, grad = jax.value_and_grad(
+        lambda r: mj.log_likelihood(mdp, r, demos, horizon=T, method=method))(
+        jnp.asarray(reward, jnp.float32))
+    assert np.isfinite(float(ll)) and float(ll) <= 1e-6
+    assert np.all(np.isfinite(np.asarray(grad)))
+    per = np.asarray(mj.trajectory_log_probs(mdp, reward, demos, horizon=T, method=method))
+    assert np.all(per <= 1e-6)
+
+
+# ----------------------------------------------------------------------------------------------
+# float32 against float64
+
+
+@settings(max_examples=6, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(case=mdp_cases(allow_sparse=False), method=st.sampled_from(["causal", "ziebart2008"]))
+def test_float32_agrees_with_float64(case, method):
+    _, reward, arrays = case
+    reward = reward / 30.0  # moderate rewards: float32 rounding stays ~1e-6 relative
+
+    demo_arrays = _walk(np.random.default_rng(0), arrays, n=5)
+
+    def compute():
+        mdp = mj.TabularMDP(**arrays)
+        sv = mj.soft_value_iteration(mdp, reward, horizon=T, method=method)
+        d = mj.state_visitation(mdp, sv.policy)
+        ll = mj.log_likelihood(mdp, reward, mj.Demonstrations(*demo_arrays), horizon=T,
+                               method=method)
+        return sv.policy, sv.v, d, ll
+
+    p32, v32, d32, ll32 = compute()
+    assert p32.dtype == jnp.float32
+    with jax.enable_x64(True):
+        p64, v64, d64, ll64 = compute()
+        assert p64.dtype == jnp.float64
+        np.testing.assert_allclose(np.asarray(p32), np.asarray(p64), rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(d32), np.asarray(d64), rtol=1e-4, atol=1e-5)
+        finite = np.asarray(v64) > -1e20  # unreachable-goal values are a large finite negative
+        np.testing.assert_allclose(np.asarray(v32)[finite], np.asarray(v64)[finite], rtol=1e-4,
+                                   atol=1e-4)
+        np.testing.assert_allclose(float(ll32), float(ll64), rtol=1e-4, atol=1e-4)
+
+
+# ----------------------------------------------------------------------------------------------
+# fuzz of the input validation
+
+MDP_CORRUPTIONS = [
+    "nan_transition", "negative_transition", "row_sum", "inf_transition", "initial_shape",
+    "initial_sum", "initial_negative", "features_nan", "features_rows", "features_rank",
+    "terminal_shape", "mask_shape", "stuck_state", "transitions_rank", "transitions_square",
+    "ragged",
+]
+
+
+def _corrupt_mdp(arrays, kind, rng):
+    a = {k: (None if v is None else np.array(v)) for k, v in arrays.items()}
+    P = a["transitions"]
+    S, A, _ = P.shape
+    s, act = rng.integers(S), rng.integers(A)
+    if a["action_mask"] is not None:
+        # corrupt a valid action's row (masked rows may legitimately be anything)
+        valid = np.argwhere(a["action_mask"])
+        s, act = valid[rng.integers(len(valid))]
+    if kind == "nan_transition":
+        P[s, act, rng.integers(S)] = np.nan
+    elif kind == "inf_transition":
+        P[s, act, rng.integers(S)] = np.inf
+    elif kind == "negative_transition":
+        j, k = rng.choice(S, size=2, replace=False)
+        P[s, act] = 0.0
+        P[s, act, j], P[s, act, k] = 1.5, -0.5  # sums to 1, one entry < 0
+    elif kind == "row_sum":
+        P[s, act] *= rng.choice([0.5, 1.5, 0.0, 3.0])
+    elif kind == "initial_shape":
+        a["initial"] = np.full(S + 1, 1.0 / (S + 1))
+    elif kind == "initial_sum":
+        a["initial"] = a["initial"] * rng.choice([0.5, 2.0])
+    elif kind == "initial_negative":
+        init = np.zeros(S)
+        init[0], init[1] = 1.5, -0.5
+        a["initial"] = init
+    elif kind == "features_nan":
+        a["features"][rng.integers(S), 0] = np.nan
+    elif kind == "features_rows":
+        a["features"] = np.zeros((S + 2, 3))
+    elif kind == "features_rank":
+        a["features"] = np.zeros((S, A, 2, 2))
+    elif kind == "terminal_shape":
+        a["terminal"] = np.zeros(S + 1, bool)
+    elif kind == "mask_shape":
+        a["action_mask"] = np.ones((S, A + 1), bool)
+    elif kind == "stuck_state":
+        mask = np.ones((S, A), bool) if a["action_mask"] is None else a["action_mask"]
+        mask[s] = False
+        a["action_mask"] = mask
+        if a["terminal"] is not None:
+            a["terminal"][s] = False
+    elif kind == "transitions_rank":
+        a["transitions"] = P[:, :, 0]
+    elif kind == "transitions_square":
+        a["transitions"] = P[:, :, :-1]
+    elif kind == "ragged":
+        a["transitions"] = [[list(row) for row in P[0]], [list(P[1, 0])]]
+    return a
+
+
+@settings(max_examples=40, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@given(case=mdp_cases(), kind=st.sampled_from(MDP_CORRUPTIONS), seed=st.integers(0, 10**6),
+       sparse=st.booleans())
+def test_malformed_mdps_raise_value_error(case, kind, seed, sparse):
+    _, _, arrays = case
+    bad = _corrupt_mdp(arrays, kind, np.random.default_rng(seed))
+    with pytest.raises(ValueError):
+        mdp = mj.TabularMDP(**bad)
+        if sparse:
+            mj.SparseMDP.from_dense(mdp)
+
+
+DEMO_CORRUPTIONS = ["state_range", "negative_state", "action_range", "length_negative",
+                    "length_beyond_T", "impossible_step", "masked_action", "shape_mismatch",
+                    "after_terminal", "float_states", "empty"]
+
+
+@settings(max_examples=30, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@given(case=mdp_cases(), kind=st.sampled_from(DEMO_CORRUPTIONS), seed=st.integers(0, 10**6))
+def test_malformed_demonstrations_raise_value_error(case, kind, seed):
+    mdp, reward, arrays = case
+    rng = np.random.default_rng(seed)
+    S, A = mdp.num_states, mdp.num_actions
+    states, actions, lengths = _walk(rng, arrays, n=4)
+    mj.Demonstrations(states, actions, lengths).validate(mdp, horizon=T)  # valid before
+    i = rng.integers(4)
+    live = np.flatnonzero(lengths > 0)
+    P = np.asarray(mdp.to_dense().transitions if hasattr(mdp, "to_dense") else mdp.transitions)
+    mask, term = _valid(mdp)
+    if kind in ("state_range", "negative_state", "action_range", "impossible_step",
+                "masked_action"):
+        assume(live.size > 0)
+        i = live[rng.integers(live.size)]
+    if kind == "state_range":
+        states[i, rng.integers(lengths[i] + 1)] = S + rng.integers(3)
+    elif kind == "negative_state":
+        states[i, 0] = -1
+    elif kind == "action_range":
+        actions[i, rng.integers(lengths[i])] = A + rng.integers(3)
+    elif kind == "length_negative":
+        lengths[i] = -1
+    elif kind == "length_beyond_T":
+        lengths[i] = T + 1
+    elif kind == "impossible_step":
+        t = rng.integers(lengths[i])
+        impossible = np.flatnonzero(P[states[i, t], actions[i, t]] <= 0)
+        assume(impossible.size > 0)
+        states[i, t + 1] = impossible[0]
+    elif kind == "masked_action":
+        t = rng.integers(lengths[i])
+        banned = np.flatnonzero(~mask[states[i, t]])
+        assume(banned.size > 0)
+        actions[i, t] = banned[0]
+    elif kind == "shape_mismatch":
+        actions = actions[:, :-1]
+    elif kind == "after_terminal":
+        assume(term.any())
+        states[i, 0] = np.flatnonzero(term)[0]
+        lengths[i] = max(lengths[i], 1)
+    elif kind == "float_states":
+        states = states + 0.5
+    elif kind == "empty":
+        states, actions, lengths = states[:0], actions[:0], lengths[:0]
+    with pytest.raises(ValueError):
+        d = mj.Demonstrations(states, actions, lengths)
+        d.validate(mdp, horizon=T)  # what log_likelihood and fit run before compiling
+    with pytest.raises(ValueError):
+        mj.log_likelihood(mdp, reward, mj.Demonstrations(states, actions, lengths), horizon=T)
+
+
+@settings(max_examples=25, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(case=mdp_cases(), which=st.sampled_from(["reward_shape", "reward_nan", "horizon_zero",
+                                                "horizon_bool", "horizon_float", "discount_big",
+                                                "discount_nan", "method", "boundary",
+                                                "infinite_undiscounted", "goal_infinite",
+                                                "policy_shape"]))
+def test_malformed_call_arguments_raise_value_error(case, which):
+    mdp, reward, _ = case
+    S, A = mdp.num_states, mdp.num_actions
+    kw = dict(horizon=T)
+    r = reward
+    if which == "reward_shape":
+        r = np.zeros((S + 1,))
+    elif which == "reward_nan":
+        r = reward.copy()
+        r[0, 0] = np.nan
+    elif which == "horizon_zero":
+        kw["horizon"] = 0
+    elif which == "horizon_bool":
+        kw["horizon"] = True
+    elif which == "horizon_float":
+        kw["horizon"] = 2.5
+    elif which == "discount_big":
+        kw["discount"] = 1.5
+    elif which == "discount_nan":
+        kw["discount"] = float("nan")
+    elif which == "method":
+        kw["method"] = "bogus"
+    elif which == "boundary":
+        kw["boundary"] = "bogus"
+    elif which == "infinite_undiscounted":
+        kw["horizon"] = None
+    elif which == "goal_infinite":
+        kw.update(horizon=None, discount=0.9, boundary="goal")
+    if which == "policy_shape":
+        with pytest.raises(ValueError):
+            mj.state_visitation(mdp, np.full((T, S, A + 1), 1.0 / (A + 1)))
+        return
+    with pytest.raises(ValueError):
+        mj.soft_value_iteration(mdp, r, **kw)
