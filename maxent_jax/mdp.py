@@ -206,7 +206,10 @@ class TabularMDP(_MDPBase):
 
     def push_forward(self, d_sa: Array) -> Array:
         """``[S, A] -> [S]``: Σ_{s,a} d(s,a) P(s'|s,a)."""
-        return jnp.einsum("sa,sat->t", d_sa, self.transitions)
+        # A vector-matrix product over the contiguous [S·A, S] view: the einsum form made XLA:CPU
+        # copy P into an [A, S, S] layout on every step (see benchmarks/README.md).
+        S = self.transitions.shape[-1]
+        return jnp.dot(d_sa.reshape(-1), self.transitions.reshape(-1, S))
 
     # -- conversions ---------------------------------------------------------------------
     @classmethod
