@@ -1,0 +1,147 @@
+"""The speed suite sized for a GPU: sparse MDPs up to S = 10^6, dense up to S = 8192, and vmap
+over batches of thousands of MDPs. One command, prints the device name and one table.
+
+    python3 benchmarks/gpu.py            # on a GPU (budget: under 5 minutes)
+    python3 benchmarks/gpu.py --smoke    # tiny sizes, runs on CPU in well under a minute
+
+Work per case as in benchmarks/peers.py: pass = soft_value_iteration + state_visitation,
+grad = jax.grad of log_likelihood (32 demonstrations) w.r.t. the state reward; compile time apart,
+median of --reps calls after a warm-up. Cases up to S = 10^5 (and the first MDP of each batch) are
+checked against the NumPy reference of the recurrences before they are timed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+sys.path.insert(0, os.path.dirname(HERE))
+
+import numpy as np  # noqa: E402
+
+import _peer_common as pc  # noqa: E402
+
+
+def cases(smoke: bool):
+    if smoke:
+        return [
+            dict(kind="sparse", size=1000, horizon=20),
+            dict(kind="dense", size=128, horizon=20),
+            dict(kind="grid", size=16, horizon=20),
+            dict(kind="sparse", size=64, horizon=20, batch=8),
+        ]
+    return [
+        dict(kind="sparse", size=10_000, horizon=100),
+        dict(kind="sparse", size=100_000, horizon=100),
+        dict(kind="sparse", size=1_000_000, horizon=100),
+        dict(kind="grid", size=256, horizon=200),
+        dict(kind="dense", size=1024, horizon=100),
+        dict(kind="dense", size=4096, horizon=100),
+        dict(kind="dense", size=8192, horizon=50),
+        dict(kind="sparse", size=256, horizon=50, batch=1024),
+        dict(kind="sparse", size=256, horizon=50, batch=4096),
+        dict(kind="dense", size=256, horizon=50, batch=1024),
+    ]
+
+
+def run_case(c, *, dtype_name, reps):
+    import jax
+    import jax.numpy as jnp
+    import maxent_jax as mx
+
+    dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
+    T, n = c["horizon"], c.get("batch", 0)
+    ms = [pc.make_mdp(c["kind"], c["size"], seed=i) for i in range(max(n, 1))]
+    mdps = [pc.jax_mdp(m, dtype) for m in ms]
+    rewards = [jnp.asarray(m.reward, dtype) for m in ms]
+    demos = []
+    for i, m in enumerate(ms):
+        s, a = pc.sample_demos(m, T, 32, seed=100 + i)
+        demos.append(mx.Demonstrations(jnp.asarray(s), jnp.asarray(a)))
+    pass_fn, grad_fn = pc.jax_functions(T)
+    if n:
+        stack = lambda xs: jax.tree_util.tree_map(lambda *l: jnp.stack(l), *xs)  # noqa: E731
+        args_p = (stack(mdps), stack(rewards))
+        args_g = args_p + (stack(demos),)
+        pass_fn, grad_fn = jax.vmap(pass_fn), jax.vmap(grad_fn)
+    else:
+        args_p = (mdps[0], rewards[0])
+        args_g = args_p + (demos[0],)
+    del mdps
+    pass_c, pass_compile = pc.compile_fn(pass_fn, args_p)
+    vis = np.asarray(pass_c(*args_p))
+    first = vis[0] if n else vis
+    m0 = ms[0]
+    if m0.num_states <= 100_000:
+        ref = pc.numpy_mce_sparse(m0, T)[1] if m0.sparse else _dense_ref(m0, T)
+        err = float(np.abs(first.astype(np.float64) - ref).max())
+        tol = 1e-3 if dtype_name == "float32" else 1e-8
+        if err > tol:
+            raise SystemExit(f"{c}: visitation differs from the NumPy reference by {err:.3g} > {tol:g}")
+        check = f"numpy {err:.1e}"
+    else:
+        err = float(np.abs(first.sum(-1) - 1).max())
+        check = f"rows sum to 1 +- {err:.1e}"
+    pass_s, _, _ = pc.time_calls(pass_c, args_p, reps=reps)
+    del pass_c
+    grad_c, grad_compile = pc.compile_fn(grad_fn, args_g)
+    grad_s, _, g = pc.time_calls(grad_c, args_g, reps=reps)
+    if not np.all(np.isfinite(np.asarray(g))):
+        raise SystemExit(f"{c}: gradient is not finite")
+    S = m0.num_states
+    return dict(case=c["kind"], S=f"{S:,}", A=m0.num_actions, T=T, N=n or 1, dtype=dtype_name,
+                pc=f"{pass_compile:.2f} s", p=pc.fmt_time(pass_s), gc=f"{grad_compile:.2f} s",
+                g=pc.fmt_time(grad_s), per=pc.fmt_time(pass_s / max(n, 1)), check=check)
+
+
+def _dense_ref(m, T):
+    """NumPy finite-horizon MCE visitation for a dense NumpyMDP (V_T = 0, as imitation)."""
+    P, r = m.transitions, m.reward
+    v = np.zeros(P.shape[0])
+    pol = []
+    for _ in range(T):
+        q = r[:, None] + P @ v
+        mx_ = q.max(1, keepdims=True)
+        v = (mx_ + np.log(np.exp(q - mx_).sum(1, keepdims=True)))[:, 0]
+        pol.append(np.exp(q - v[:, None]))
+    pol = pol[::-1]
+    d = [m.initial]
+    for t in range(T):
+        d.append(np.einsum("sa,sat->t", d[-1][:, None] * pol[t], P))
+    return np.stack(d)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes (CPU check that the suite runs)")
+    ap.add_argument("--dtype", choices=("float32", "float64"), default="float32")
+    ap.add_argument("--reps", type=int, default=5)
+    args = ap.parse_args(argv)
+    if args.reps < 1:
+        raise ValueError(f"--reps must be >= 1, got {args.reps}")
+    import jax
+
+    if args.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    dev = jax.devices()[0]
+    print(f"# maxent_jax GPU suite: device {dev.device_kind} ({dev.platform}, {jax.device_count()} device(s)), "
+          f"jax {jax.__version__}, {args.dtype}{', smoke sizes' if args.smoke else ''}", flush=True)
+    t0 = time.perf_counter()
+    rows = []
+    for c in cases(args.smoke):
+        rows.append(run_case(c, dtype_name=args.dtype, reps=args.reps))
+        print("  ", rows[-1], flush=True)
+    print()
+    pc.print_table(rows, [("case", "case"), ("S", "S"), ("A", "A"), ("T", "T"), ("N", "N (vmap)"),
+                          ("dtype", "dtype"), ("pc", "pass compile"), ("p", "pass"), ("per", "pass per MDP"),
+                          ("gc", "grad compile"), ("g", "grad"), ("check", "check")])
+    print(f"device: {dev.device_kind}; total {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
