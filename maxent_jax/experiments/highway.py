@@ -166,8 +166,11 @@ def run(*, env_id: str = "highway-fast-v0", train_episodes: int = 10, eval_episo
         duration: Optional[int] = None, discount: float = 0.8, method: str = "causal",
         steps: int = 300, learning_rate: float = 0.05, l2: float = 0.0, seed: int = 0,
         policies: Sequence[str] = ("expert", "learned", "random", "idle"),
-        progress: bool = False) -> dict:
-    """The whole experiment; returns a JSON-able dict (weights, timings, per-policy metrics)."""
+        progress: bool = False, time_compile: bool = False) -> dict:
+    """The whole experiment; returns a JSON-able dict (weights, timings, per-policy metrics).
+
+    ``time_compile=True`` fits twice and reports the second (compiled) run apart as ``fit_run``.
+    """
     if train_episodes < 1 or eval_episodes < 1:
         raise ValueError("train_episodes and eval_episodes must be >= 1")
     unknown = set(policies) - {"expert", "learned", "random", "idle"}
@@ -190,6 +193,13 @@ def run(*, env_id: str = "highway-fast-v0", train_episodes: int = 10, eval_episo
                                 steps=steps, learning_rate=learning_rate, l2=l2)
     theta = np.asarray(jax.block_until_ready(theta), dtype=np.float64)
     t_fit = time.perf_counter() - t0
+    t_fit_run = None
+    if time_compile:
+        t0 = time.perf_counter()
+        again, _ = fit_weights(mdps, demos, horizon=horizon, discount=discount, method=method,
+                               steps=steps, learning_rate=learning_rate, l2=l2)
+        jax.block_until_ready(again)
+        t_fit_run = time.perf_counter() - t0
     ll_true = float(batch_log_likelihood(jnp.asarray(true_w, mdps.features.dtype), mdps, demos,
                                          horizon=horizon, discount=discount, method=method))
 
@@ -215,7 +225,7 @@ def run(*, env_id: str = "highway-fast-v0", train_episodes: int = 10, eval_episo
         "loss_first_last": [float(losses[0]), float(losses[-1])],
         "log_likelihood_learned": -float(losses[-1]) if l2 == 0 else None,
         "log_likelihood_true_weights": ll_true,
-        "seconds": {"record": t_record, "fit": t_fit, **{f"eval_{k}": v for k, v in t_eval.items()}},
+        "seconds": {"record": t_record, "fit": t_fit, "fit_run": t_fit_run, **{f"eval_{k}": v for k, v in t_eval.items()}},
         "results": results,
         "config": {"train_episodes": train_episodes, "eval_episodes": eval_episodes,
                    "duration": duration, "discount": discount, "method": method, "steps": steps,
