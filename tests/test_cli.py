@@ -89,3 +89,23 @@ def test_module_entry_point_runs_in_a_fresh_process():
     assert proc.returncode == 0, proc.stderr
     for name in ALL:
         assert name in proc.stdout
+
+
+def test_sweep_subcommand_runs_end_to_end(tmp_path, capsys):
+    import csv
+
+    out, table, ckpt = tmp_path / "s.png", tmp_path / "t.csv", tmp_path / "f.npz"
+    rc = cli.main(["sweep", "--size", "3", "--horizon", "4", "--demos", "10", "--steps", "3",
+                   "--learning-rates", "0.05", "0.1", "--l2", "0", "--no-progress",
+                   "--out", str(out), "--csv", str(table), "--checkpoint", str(ckpt)])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "sweep: 2 fits of 3 steps" in text and "best by held-out log-likelihood" in text
+    assert out.read_bytes()[:4] == b"\x89PNG"
+    rows = list(csv.DictReader(open(table)))
+    assert [float(r["learning_rate"]) for r in rows] == [0.05, 0.1]
+    from maxent_jax.checkpoint import load_checkpoint
+
+    saved = load_checkpoint(ckpt)
+    assert saved.step == 3 and saved.history.loss.shape == (2, 3)
+    assert saved.metadata["learning_rate"] == [0.05, 0.1]
