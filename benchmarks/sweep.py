@@ -91,25 +91,32 @@ def main(argv=None):
 
     times = {}
     for name, fn in (("sweep", run_sweep), ("separate", run_separate)):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         second = fn()
-        t2 = time.perf_counter()
-        times[name] = (t1 - t0, t2 - t1, second)
+        t2, c2 = time.perf_counter(), time.process_time()
+        times[name] = (t1 - t0, t2 - t1, second, c1 - c0, c2 - c1)
 
     sweep_params = np.asarray(times["sweep"][2].params)
     separate_params = np.stack([np.asarray(x) for x in times["separate"][2]])
     err = float(np.max(np.abs(sweep_params - separate_params)))
 
     print()
-    print(f"{'':>28} {'first call (s)':>15} {'steady state (s)':>17} {'per fit (ms)':>13}")
+    print("wall = elapsed seconds; cpu = CPU seconds of this process, all threads (robust to other")
+    print("load on a shared machine)")
+    print(f"{'':>28} {'first call':>21} {'steady state':>21} {'per fit, steady':>16}")
+    print(f"{'':>28} {'wall (s)':>10} {'cpu (s)':>10} {'wall (s)':>10} {'cpu (s)':>10} "
+          f"{'cpu (ms)':>16}")
     for name, label in (("sweep", "sweep: one compiled vmap"),
                         ("separate", "64 separate fit calls")):
-        a, b, _ = times[name]
-        print(f"{label:>28} {a:15.2f} {b:17.2f} {1000 * b / len(grid):13.1f}")
-    print(f"steady-state speed-up of the sweep: {times['separate'][1] / times['sweep'][1]:.1f}x; "
-          f"first-call speed-up: {times['separate'][0] / times['sweep'][0]:.1f}x")
+        a, b, _, ca, cb = times[name]
+        print(f"{label:>28} {a:10.2f} {ca:10.2f} {b:10.2f} {cb:10.2f} "
+              f"{1000 * cb / len(grid):16.1f}")
+    sw, se = times["sweep"], times["separate"]
+    print(f"sweep vs separate, first call: {se[0] / sw[0]:.1f}x less wall time, "
+          f"{se[3] / sw[3]:.1f}x less CPU time; steady state: {se[1] / sw[1]:.1f}x less wall, "
+          f"{se[4] / sw[4]:.1f}x less CPU")
     print(f"max |params(sweep) - params(separate)| = {err:.2e}")
     return times
 

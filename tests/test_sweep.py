@@ -77,7 +77,13 @@ def test_every_grid_point_equals_a_separate_fit(problem):
     ax = res.plot(x="learning_rate", y="final_loss", hue="temperature")
     assert len(ax.lines) == 2
     table = res.table
-    assert len(table) == 8 and "final_loss" in list(table.columns)
+    try:
+        import pandas as pd
+    except ImportError:  # pandas is optional: the table is then the list of rows
+        assert table is res.rows
+    else:
+        assert isinstance(table, pd.DataFrame) and len(table) == 8
+        assert table["final_loss"].tolist() == [r["final_loss"] for r in res.rows]
 
 
 def test_mdp_axis_and_chunked_progress(problem):
