@@ -41,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="route choice of simulated drivers (see maxent_jax.routing.drivers)")
     p.add_argument("--weight-noise", type=float, default=0.3,
                    help="per-driver log-normal noise on the true costs")
-    p.add_argument("--temperature", type=float, nargs=2, default=(2.0, 6.0),
+    p.add_argument("--temperature", type=float, nargs=2, default=(5.0, 15.0),
                    metavar=("LO", "HI"),
                    help="range of the drivers' Boltzmann temperatures in seconds")
     p.add_argument("--sigma", type=float, nargs=2, default=(0.2, 0.6), metavar=("LO", "HI"),

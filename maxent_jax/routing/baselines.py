@@ -78,7 +78,8 @@ def _mmp_subgradient(theta, successors, mask, features, length_km, batch, loss_p
 
 @dataclasses.dataclass(frozen=True)
 class LinearCostModel:
-    """Learned costs ``theta`` `[K]` and the per-step training objective."""
+    """Learned costs ``theta`` `[K]` and the training history (MMP: regularised hinge loss
+    per step; action model: mean log-probability per evaluation)."""
 
     theta: np.ndarray
     history: np.ndarray
@@ -160,14 +161,15 @@ def fit_action(net: RoadNetwork, feats: RouteFeatures, trips: Trips, *, steps: i
                      jnp.asarray(feats.features))
     theta = initial_costs(feats) if theta0 is None else np.asarray(theta0, np.float32)
 
-    @jax.jit
+    vg = jax.jit(jax.value_and_grad(  # arrays as arguments: no constant folding
+        lambda x, sc, mk, ff, b: jnp.mean(action_log_probs(x, sc, mk, ff, b, horizon=T))))
+
     def value_and_grad(th):
-        return jax.value_and_grad(
-            lambda x: jnp.mean(action_log_probs(x, succ, mask, f, batch, horizon=T)))(th)
+        return vg(th, succ, mask, f, batch)
 
     theta, vals, _ = _minimize(value_and_grad, theta, optimizer=optimizer, steps=steps,
                                learning_rate=learning_rate, l2=l2)
-    return LinearCostModel(theta, -vals)
+    return LinearCostModel(theta, vals)  # mean train log-probability per evaluation
 
 
 @functools.partial(jax.jit, static_argnames=("horizon",))

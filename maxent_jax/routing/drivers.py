@@ -230,7 +230,8 @@ def simulate_trips(net: RoadNetwork, feats: RouteFeatures, drivers: Drivers, *,
     Origins are uniform over segments; destinations are uniform over segments, or drawn from
     ``destinations`` (segment indices, e.g. :func:`popular_destinations`) with probabilities
     ``destination_prior``. A trip is resampled while its route has fewer than ``min_steps`` or
-    more than ``max_steps`` moves (judged on the driver's cheapest route). With
+    more than ``max_steps`` moves (judged on the driver's cheapest route), or while its
+    destination is unreachable from its origin. With
     ``model="boltzmann"`` routes are sampled among those of at most ``horizon_factor`` times the
     longest cheapest route's moves (plus 10).
     """
@@ -267,7 +268,10 @@ def simulate_trips(net: RoadNetwork, feats: RouteFeatures, drivers: Drivers, *,
             if model == "perturbed":
                 sig = drivers.sigma[d]
                 cost = cost * np.exp(sig * rng.standard_normal(f_edge.shape[0]) - 0.5 * sig ** 2)
-            route = shortest_routes(net, cost, [o], [g])[0]
+            try:
+                route = shortest_routes(net, cost, [o], [g])[0]
+            except ValueError:  # destination unreachable from this origin: draw again
+                continue
             n = route.size - 1
             if n >= min_steps and (max_steps is None or n <= max_steps):
                 break

@@ -1,0 +1,71 @@
+"""The routes experiment end to end on a small map, its CLI options, and the notebook."""
+
+import json
+import math
+import pathlib
+
+import pytest
+
+from maxent_jax.experiments import routes
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def test_every_option_has_help():
+    parser = routes.build_parser()
+    for action in parser._actions:
+        if action.dest != "help":
+            assert action.help and action.help.strip(), action.dest
+
+
+def test_pipeline_on_small_city(tmp_path):
+    out = tmp_path / "res.json"
+    res = routes.main(["--map", "city", "--city-size", "8", "--trips", "50",
+                       "--destinations", "5", "--steps", "12", "--mmp-steps", "8",
+                       "--fractions", "0", "0.5", "--quiet", "--img-dir", str(tmp_path),
+                       "--json", str(out)])
+    table = res["table"]
+    assert list(table) == list(routes.ROWS)
+    for name, row in table.items():
+        assert 0.0 <= row["match"] <= 100.0 and 0.0 <= row["above90"] <= row["match"] + 1e-9 \
+            or row["above90"] <= 100.0
+        has_lp = name in ("Action", "MaxEnt")
+        assert (row["log_prob"] is not None) == has_lp
+        if has_lp:
+            assert math.isfinite(row["log_prob"]) and row["log_prob"] < 0
+    assert (tmp_path / "routing_map.png").stat().st_size > 1000
+    assert (tmp_path / "routing_destination.png").stat().st_size > 1000
+    saved = json.loads(out.read_text())
+    assert saved["table"]["MaxEnt"]["match"] == pytest.approx(table["MaxEnt"]["match"])
+    assert set(saved["maxent_costs_seconds"]) == set(saved["feature_names"]) - {"time"}
+    assert all(0.0 <= a <= 1.0 for a in saved["destination"]["maxent"])
+
+
+def test_pipeline_reads_a_trips_file(tmp_path):
+    from maxent_jax.routing import city, drivers, features
+
+    net = city.make_city(6, 6, seed=0)  # the experiment's --map city --city-size 6 --seed 0
+    f = features.route_features(net)
+    dr = drivers.simulate_drivers(f, num_drivers=2)
+    cands, prior = drivers.popular_destinations(net, 3, seed=0)
+    trips = drivers.simulate_trips(net, f, dr, num_trips=20, destinations=cands,
+                                   destination_prior=prior, seed=1)
+    path = tmp_path / "trips.txt"
+    drivers.save_trips(str(path), trips, net)
+    res = routes.main(["--map", "city", "--city-size", "6", "--trips-file", str(path),
+                       "--steps", "5", "--mmp-steps", "3", "--fractions", "0.5", "--quiet"])
+    assert res["train_trips"] + res["test_trips"] == 20
+    bad = tmp_path / "bad.txt"
+    ids = net.segment_ids
+    bad.write_text(f"{ids[0]} {ids[0]}\n")
+    with pytest.raises(ValueError, match="trip 0: segments .* are not connected"):
+        routes.main(["--map", "city", "--city-size", "6", "--trips-file", str(bad), "--quiet"])
+
+
+def test_notebook_executes():
+    nbformat = pytest.importorskip("nbformat")
+    from nbclient import NotebookClient
+
+    nb = nbformat.read(ROOT / "notebooks" / "routes.ipynb", as_version=4)
+    NotebookClient(nb, timeout=240, kernel_name="python3",
+                   resources={"metadata": {"path": str(ROOT / "notebooks")}}).execute()
