@@ -163,6 +163,9 @@ def test_batch_gradient_matches_finite_differences(x64):
     eps = 1e-6
     fd = [(float(f(t.at[k].add(eps))) - float(f(t.at[k].add(-eps)))) / (2 * eps) for k in range(4)]
     np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-8)
+    # deterministic MDPs: Ziebart 2008's backup gives the causal likelihood
+    z = exp.batch_log_likelihood(t, mdps, demos, horizon=9, discount=0.8, method="ziebart2008")
+    np.testing.assert_allclose(float(z), float(f(t)), rtol=1e-10)
 
 
 def test_fit_weights_recovers_planted_weights():
@@ -211,6 +214,9 @@ def test_drive_records_consistent_episode():
     m = hw.episode_metrics(rec, num_lanes=3)
     np.testing.assert_allclose(m["return"], rec.rewards.sum())
     assert 0 <= m["right_lane_share"] <= 1 and m["steps"] == n
+    again = hw.drive(env, hw.reward_policy(W_TRUE, discount=0.8), seed=7, discount=0.8)
+    np.testing.assert_array_equal(again.actions, rec.actions)  # env.reset(seed) makes it repeatable
+    np.testing.assert_array_equal(again.rewards, rec.rewards)
     idle = hw.drive(env, hw.idle_policy, seed=7, max_steps=2)
     assert idle.actions.tolist() == [hw.IDLE] * len(idle.actions)
     s, a = hw.step_demonstration(rec.steps[0], rec.actions[0])

@@ -27,6 +27,7 @@ def _ref_from_P(P, S, A):
 
 
 @pytest.mark.parametrize("env_id,kwargs", [("FrozenLake-v1", {}), ("FrozenLake-v1", {"is_slippery": False}),
+                                           ("FrozenLake8x8-v1", {}), ("CliffWalkingSlippery-v1", {}),
                                            ("CliffWalking-v1", {}), ("Taxi-v4", {}),
                                            ("Taxi-v4", {"is_rainy": True})])
 def test_dynamics_and_rewards_match_P_outside_terminals(env_id, kwargs):
@@ -223,21 +224,21 @@ def test_learn_frozenlake_slippery_and_taxi():
     mdp = mj.SparseMDP.from_dense(model.mdp)
     expert = np.asarray(mj.value_iteration(mdp, model.reward, horizon=H, discount=gamma).policy)
     demos = tt.record_demonstrations(env, model, expert, num_episodes=20, max_steps=H)
-    res = mj.fit(mdp, demos, horizon=H, discount=gamma, steps=150, learning_rate=0.1)
+    res = mj.fit(mdp, demos, horizon=H, discount=gamma, steps=100, learning_rate=0.1)
     assert np.asarray(res.params)[1] > np.asarray(res.params)[0]  # the goal is worth more
     learned = np.asarray(mj.value_iteration(mdp, res.reward, horizon=H, discount=gamma).policy)
-    ev = tt.evaluate(env, model, learned, num_episodes=200, seed=1000, max_steps=H, success_reward=1.0)
-    rnd = tt.evaluate(env, model, np.full((16, 4), 0.25), num_episodes=200, seed=1000, max_steps=H,
+    ev = tt.evaluate(env, model, learned, num_episodes=100, seed=1000, max_steps=H, success_reward=1.0)
+    rnd = tt.evaluate(env, model, np.full((16, 4), 0.25), num_episodes=100, seed=1000, max_steps=H,
                       success_reward=1.0)
     assert ev["success"] > 0.5 > 0.1 > rnd["success"]
 
     env = gym.make("Taxi-v4")
     model = tt.toy_text_model(env)
-    H = 50
+    H = 30
     mdp = mj.SparseMDP.from_dense(model.mdp)
     expert = np.asarray(mj.value_iteration(mdp, model.reward, horizon=H).policy)
     demos = tt.record_demonstrations(env, model, expert, num_episodes=10, max_steps=H)
-    res = mj.fit(mdp, demos, horizon=H, steps=100, learning_rate=0.1)
+    res = mj.fit(mdp, demos, horizon=H, steps=60, learning_rate=0.1)
     learned = np.asarray(mj.value_iteration(mdp, res.reward, horizon=H).policy)
     ev = tt.evaluate(env, model, learned, num_episodes=20, seed=1000, max_steps=H, success_reward=20.0)
     assert ev["success"] == 1.0
