@@ -190,10 +190,11 @@ def suite(profile):
     sizes = {
         "sparse": [256, 1024, 4096] if quick else [256, 1024, 4096, 16384],
         "grid": [16, 32, 64] if quick else [16, 32, 64, 128],
-        "dense": [256, 1024] if quick else [256, 1024, 4096],
+        "dense": [256, 1024, 4096],
     }
     horizons = [50] if quick else [50, 200]
-    dtypes = ["float32"] if quick else ["float32", "float64"]
+    # float64 (the peers' precision) at T = 50; float32 at every horizon
+    dtypes_at = lambda h: ["float32"] if quick or h != 50 else ["float32", "float64"]  # noqa: E731
     cases = []
     for kind, ss in sizes.items():
         for size in ss:
@@ -207,7 +208,7 @@ def suite(profile):
                         size=size,
                         num_states=s,
                         horizon=horizon,
-                        dtypes=dtypes,
+                        dtypes=dtypes_at(horizon),
                         reps=3 if (kind == "dense" and s >= 4096) else 5,
                         peers=peer_ok,
                         peer_reps=2 if big and not full else 3,
@@ -216,7 +217,7 @@ def suite(profile):
                 )
     nb = 64 if quick else 256
     cases.append(
-        dict(kind="sparse", size=256, num_states=256, horizon=50, dtypes=dtypes, reps=5, batch=nb,
+        dict(kind="sparse", size=256, num_states=256, horizon=50, dtypes=dtypes_at(50), reps=5, batch=nb,
              peers=True, peer_reps=2, peer_warmup=1, peer_grad=False)
     )
     if not quick:
@@ -231,13 +232,14 @@ def suite(profile):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     g = ap.add_mutually_exclusive_group()
-    g.add_argument("--quick", action="store_true", help="smaller suite (T = 50, float32, S <= 4096)")
+    g.add_argument("--quick", action="store_true", help="smaller suite (T = 50, float32, S <= 4096, batch of 64)")
     g.add_argument("--full", action="store_true", help="peers on every case, more repetitions")
     ap.add_argument("--no-peers", action="store_true", help="maxent_jax only")
     ap.add_argument("--venv", default=os.path.join(ROOT, ".venv-peers"), help="peers' venv")
     ap.add_argument("--json", default=os.path.join(HERE, "out", "peers.json"))
     ap.add_argument("--plot", default=os.path.join(HERE, "plots", "peers_time_vs_S.png"))
     ap.add_argument("--only", default=None, help="comma-separated kinds to run (sparse,grid,dense,batch,memory)")
+    ap.add_argument("--replot", default=None, metavar="JSON", help="only redraw --plot from a saved --json")
     ap.add_argument("--_case", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
 
@@ -245,13 +247,17 @@ def main(argv=None):
         pc.dump_json(run_jax_case(json.loads(args._case)))
         return 0
 
+    if args.replot:
+        with open(args.replot) as f:
+            plot(json.load(f)["records"], args.plot)
+        return 0
     profile = "quick" if args.quick else "full" if args.full else "default"
     py = None if args.no_peers else peers_python(args.venv)
     if not args.no_peers and py is None:
         print(f"peers venv not found at {args.venv}: run `bash benchmarks/setup_peers.sh` "
               "(or pass --no-peers)", file=sys.stderr)
         return 2
-    bw = pc.memcpy_bandwidth()
+    bw = bw_start = pc.memcpy_bandwidth()
     print(f"# maxent_jax vs peers, profile={profile}, {pc.load_note()}, "
           f"memcpy bandwidth {bw / 1e9:.1f} GB/s (read+write)", flush=True)
     cases = suite(profile)
@@ -275,6 +281,8 @@ def main(argv=None):
                 spec.update(dtype=dt, ref=ref, batch=c.get("batch", 0), num_actions=c.get("num_actions", 4),
                             warmup=c.get("warmup", 1))
                 jax_res[dt] = spawn_jax_case(spec)
+            # the machine is shared: keep the best copy bandwidth seen so far as its limit
+            bw = max(bw, pc.memcpy_bandwidth())
             fastest = min((r["pass_s"] for r in peer_res.values() if "pass_s" in r), default=None)
             nbytes = pc.pass_bytes(m0, c["horizon"], 8) * (c.get("batch") or 1)
             base = dict(case=label, S=c["num_states"], A=m0.num_actions, T=c["horizon"], N=c.get("batch") or 1)
@@ -306,9 +314,9 @@ def main(argv=None):
             last = rows[-(len(peer_res) + len(jax_res)):]
             for rr in last:
                 print("  ", {k: v for k, v in rr.items()}, flush=True)
-    bw_end = pc.memcpy_bandwidth()
-    print(f"\n# total wall time {time.perf_counter() - t_start:.0f} s; memcpy bandwidth {bw / 1e9:.1f} GB/s "
-          f"at start, {bw_end / 1e9:.1f} GB/s at end (fractions use the start); {pc.load_note()}")
+    print(f"\n# total wall time {time.perf_counter() - t_start:.0f} s; memcpy bandwidth {bw_start / 1e9:.1f} GB/s "
+          f"at start, best {bw / 1e9:.1f} GB/s over the run (BW frac of a case uses the best measured up to "
+          f"it); {pc.load_note()}")
     cols = [("case", "case"), ("S", "S"), ("A", "A"), ("T", "T"), ("N", "N"), ("impl", "impl"), ("dtype", "dtype"),
             ("compile", "compile pass/grad"), ("pass_", "pass"), ("grad", "grad"), ("speedup", "pass speed-up vs fastest peer"),
             ("bw", "BW frac"), ("rss", "peak RSS"), ("check", "check (max abs err)"), ("note", "note")]
@@ -328,6 +336,7 @@ def plot(records, path):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker  # noqa: F401
 
     kinds = [("sparse", "(a) random sparse, 4 successors"), ("grid", "(b) gridworld (slip 0.1)"),
              ("dense", "(c) fully dense")]
@@ -348,6 +357,7 @@ def plot(records, path):
         for name, pts in sorted(series.items()):
             pts.sort()
             ax.loglog([p[0] for p in pts], [p[1] for p in pts], "o-", label=name)
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_title(title + ", T = 50")
         ax.set_xlabel("number of states S")
         ax.set_ylabel("backward + forward pass [s]")
