@@ -244,13 +244,5 @@ def test_cli_help_and_tiny_run(capsys, tmp_path):
         exp.main(["--light-1", "500"])
 
 
-@pytest.mark.slow
-def test_notebook_runs():
-    import nbclient
-    import nbformat
-
-    nb = nbformat.read(os.path.join(ROOT, "notebooks", "intersection.ipynb"), as_version=4)
-    nbclient.NotebookClient(nb, timeout=300, kernel_name="python3",
-                            resources={"metadata": {"path": os.path.join(ROOT, "notebooks")}}).execute()
-    text = "\n".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
-    assert "drives to the last position before the light and waits" in text
+# notebooks/intersection.ipynb runs in tests/test_notebooks.py (every notebook); its cells assert
+# the thesis' finding and zero red-light violations on scenario 2.

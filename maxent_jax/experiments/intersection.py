@@ -138,17 +138,19 @@ def agents(env: ix.Intersection, weights, *, method: str, horizon: int) -> dict:
 
 
 def behaviour(env: ix.Intersection, policy) -> str:
-    """One phrase for where a deterministic policy brakes at red."""
-    prof = ix.brake_profile(env, policy)
-    cells = prof["red_brake_cells"]
+    """One phrase for where a deterministic stationary policy brakes while the light is red."""
+    cells = ix.brake_profile(env, policy)["red_brake_cells"]
+    all_cells = list(range(env.view_cell, env.stop_cell + 1))
     if not cells:
         return "never brakes at red (crosses on red)"
-    gap_first = env.stop_cell - cells[0]
     if cells == [env.stop_cell]:
         return "drives to the last position before the light and waits"
-    if cells[0] == env.view_cell and len(cells) == env.stop_cell - env.view_cell + 1:
+    if cells == all_cells:
         return "brakes as soon as red is seen"
-    return f"brakes at red from {gap_first} cells before the light"
+    if cells == all_cells[:-1]:
+        return "brakes as soon as red is seen, but drives on red from the last cell"
+    return (f"brakes at red at {len(cells)} of {len(all_cells)} cells, the first "
+            f"{env.stop_cell - cells[0]} cells before the light")
 
 
 # --------------------------------------------------------------------------------------------
