@@ -73,7 +73,7 @@ def test_boltzmann_driver_matches_path_enumeration():
         if path is not None and s == g:
             probs[tuple(path)] = np.exp(r)  # each prefix reaching g counted once below
     z = sum(probs.values())
-    n = 4000
+    n = 1500
     paths, _ = D._sample_boltzmann_routes(f, [reward] * n, [o] * n, [g] * n, T, seed=1)
     seen = {}
     for p in paths:

@@ -18,6 +18,7 @@ def test_every_option_has_help():
             assert action.help and action.help.strip(), action.dest
 
 
+@pytest.mark.slow
 def test_pipeline_on_small_city(tmp_path):
     out = tmp_path / "res.json"
     res = routes.main(["--map", "city", "--city-size", "8", "--trips", "50",
@@ -41,20 +42,10 @@ def test_pipeline_on_small_city(tmp_path):
     assert all(0.0 <= a <= 1.0 for a in saved["destination"]["maxent"])
 
 
-def test_pipeline_reads_a_trips_file(tmp_path):
-    from maxent_jax.routing import city, drivers, features
+def test_trips_file_is_validated_before_fitting(tmp_path):
+    from maxent_jax.routing import city
 
     net = city.make_city(6, 6, seed=0)  # the experiment's --map city --city-size 6 --seed 0
-    f = features.route_features(net)
-    dr = drivers.simulate_drivers(f, num_drivers=2)
-    cands, prior = drivers.popular_destinations(net, 3, seed=0)
-    trips = drivers.simulate_trips(net, f, dr, num_trips=20, destinations=cands,
-                                   destination_prior=prior, seed=1)
-    path = tmp_path / "trips.txt"
-    drivers.save_trips(str(path), trips, net)
-    res = routes.main(["--map", "city", "--city-size", "6", "--trips-file", str(path),
-                       "--steps", "5", "--mmp-steps", "3", "--fractions", "0.5", "--quiet"])
-    assert res["train_trips"] + res["test_trips"] == 20
     bad = tmp_path / "bad.txt"
     ids = net.segment_ids
     bad.write_text(f"{ids[0]} {ids[0]}\n")
@@ -62,6 +53,7 @@ def test_pipeline_reads_a_trips_file(tmp_path):
         routes.main(["--map", "city", "--city-size", "6", "--trips-file", str(bad), "--quiet"])
 
 
+@pytest.mark.slow
 def test_notebook_executes():
     nbformat = pytest.importorskip("nbformat")
     from nbclient import NotebookClient

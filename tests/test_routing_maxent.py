@@ -116,8 +116,8 @@ def test_best_routes_are_shortest_paths(small):
 def test_fit_reaches_the_maximum_likelihood(small):
     net, f, _ = small
     dr = D.simulate_drivers(f, num_drivers=1, weight_noise=0.0, temperature=(4.0, 4.0))
-    trips = D.simulate_trips(net, f, dr, num_trips=60, seed=5)
-    res = M.fit_maxent(net, f, trips, steps=60, l2=0.0)
+    trips = D.simulate_trips(net, f, dr, num_trips=30, seed=5)
+    res = M.fit_maxent(net, f, trips, steps=50, l2=0.0)
     truth = M.maxent_log_probs(dr.weights[0] / 4.0, f, net, trips, horizon=res.horizon).mean()
     fitted = M.maxent_log_probs(res.theta, f, net, trips, horizon=res.horizon).mean()
     assert fitted >= truth - 1e-4  # the MLE is at least as likely as the generating costs

@@ -26,7 +26,7 @@ import numpy as np
 
 from .drivers import Trips
 from .features import RouteFeatures
-from .maxent import BIG, _trim, cost_to_go, initial_costs, make_batch
+from .maxent import BIG, _trim, cost_to_go, decode, initial_costs, make_batch
 from .network import RoadNetwork
 
 
@@ -183,7 +183,6 @@ def _action_best_paths(theta, successors, mask, features, origins, goals, *, hor
         nll = jnp.where(mask, -jax.nn.log_softmax(logits, axis=-1), 0.0)
         nll = jnp.minimum(nll, BIG)
         w = cost_to_go(successors, mask, nll, g, horizon=horizon)
-        from .maxent import decode
         return decode(successors, mask, nll, w, o, g)
 
     return jax.lax.map(lambda x: one(*x), (origins, goals))

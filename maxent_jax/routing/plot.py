@@ -29,7 +29,6 @@ def plot_routes(net: RoadNetwork, routes: dict, path: str, *, title: str = "") -
               dict(color="tab:green", lw=1.5, ls=":")]
     for (label, route), style in zip(routes.items(), styles):
         lines = _lines(net, route)
-        xy = np.concatenate(lines)
         ax.plot([], [], label=label, **style)
         for ln in lines:
             ax.plot(ln[:, 0], ln[:, 1], **style)
