@@ -1,5 +1,5 @@
 """Objectworld and binaryworld: expected value difference vs number of demonstrations,
-linear vs deep (MLP) reward, as in Levine et al. 2011 (Fig. 3) and Wulfmeier et al. 2016 (Fig. 4).
+linear vs deep (MLP) reward, as in Levine et al. 2011 and Wulfmeier et al. 2016.
 
     python3 benchmarks/irl_benchmarks.py                     # full: 32 x 32, 5 worlds, N = 8..128
     python3 benchmarks/irl_benchmarks.py --size 16 --worlds 2 --demos 8,32,128   # quicker
