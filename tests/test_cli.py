@@ -109,3 +109,14 @@ def test_sweep_subcommand_runs_end_to_end(tmp_path, capsys):
     saved = load_checkpoint(ckpt)
     assert saved.step == 3 and saved.history.loss.shape == (2, 3)
     assert saved.metadata["learning_rate"] == [0.05, 0.1]
+
+
+@pytest.mark.parametrize("name", ["gridworld", "routes", "intersection", "highway"])
+def test_every_experiment_subcommand_explains_its_options(name, capsys):
+    """The real modules are wired in: ``maxent-jax NAME --help`` reaches their own parser."""
+    with pytest.raises(SystemExit) as e:
+        cli.main([name, "--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: maxent-jax {name}")
+    assert "--" in out  # it lists options
