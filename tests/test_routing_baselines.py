@@ -1,13 +1,12 @@
-"""Baselines: loss-augmented planning, action-based model, against brute force and networkx."""
+"""Baselines: loss-augmented planning, action-based model, against brute force and Bellman-Ford."""
 
 import jax
 import jax.numpy as jnp
-import networkx as nx
 import numpy as np
 import pytest
 
 from maxent_jax.routing import baselines as B, city, drivers as D, features as F, maxent as M
-from test_routing_maxent import enumerate_paths
+from test_routing_maxent import cost_to_goal, enumerate_paths
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +47,7 @@ def test_loss_augmented_planning_is_brute_force_argmin(tiny):
                                rtol=1e-4, atol=1e-5)
 
 
-def test_action_model_matches_networkx_values_and_finite_differences(tiny):
+def test_action_model_matches_bellman_ford_values_and_finite_differences(tiny):
     net, f, theta = tiny
     dr = D.simulate_drivers(f, num_drivers=2, seed=0)
     trips = D.simulate_trips(net, f, dr, num_trips=6, seed=1, min_steps=2)
@@ -56,11 +55,9 @@ def test_action_model_matches_networkx_values_and_finite_differences(tiny):
     args = (jnp.asarray(f.successors), jnp.asarray(f.mask), jnp.asarray(f.features), batch)
     lp = np.asarray(B.action_log_probs(jnp.asarray(theta), *args, horizon=T))
     cost = np.einsum("sak,k->sa", f.features, theta)
-    g = nx.DiGraph()
-    for s, a in zip(*np.nonzero(f.mask)):
-        g.add_edge(int(s), int(f.successors[s, a]), w=float(cost[s, a]))
     for i, r in enumerate(trips.routes):
-        v = nx.single_source_dijkstra_path_length(g.reverse(), int(r[-1]), weight="w")
+        vv = cost_to_goal(f, cost, int(r[-1]))
+        v = {k: vv[k] for k in np.flatnonzero(np.isfinite(vv))}
         ref = 0.0
         for s, nxt in zip(r[:-1], r[1:]):
             # moves into segments that cannot reach the destination are excluded

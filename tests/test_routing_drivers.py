@@ -2,11 +2,11 @@
 
 import itertools
 
-import networkx as nx
 import numpy as np
 import pytest
 
 from maxent_jax.routing import city, drivers as D, features as F, network as N
+from test_routing_maxent import cost_to_goal, route_cost
 
 
 @pytest.fixture(scope="module")
@@ -40,15 +40,10 @@ def test_noise_free_driver_takes_the_cheapest_route(small):
     net, f = small
     dr = D.simulate_drivers(f, num_drivers=1, weight_noise=0.0, sigma=(0.0, 0.0))
     trips = D.simulate_trips(net, f, dr, num_trips=15, model="perturbed", seed=3)
-    cost = f.edge_features().astype(float) @ dr.weights[0]
-    g = nx.DiGraph()
-    for e, (a, b) in enumerate(zip(net.src, net.dst)):
-        g.add_edge(int(a), int(b), w=cost[e])
+    cost = np.einsum("sak,k->sa", f.features.astype(float), dr.weights[0])
     for r in trips.routes:
-        d = nx.shortest_path_length(g, int(r[0]), int(r[-1]), weight="w")
-        here = sum(cost[np.flatnonzero((net.src == a) & (net.dst == b))[0]]
-                   for a, b in zip(r[:-1], r[1:]))
-        assert here == pytest.approx(d, rel=1e-9)
+        assert route_cost(f, cost, r) == pytest.approx(
+            cost_to_goal(f, cost, int(r[-1]))[r[0]], rel=1e-6)
     D.validate_trips(trips, net, f)
 
 

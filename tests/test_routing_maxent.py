@@ -4,7 +4,6 @@ import itertools
 
 import jax
 import jax.numpy as jnp
-import networkx as nx
 import numpy as np
 import pytest
 
@@ -30,6 +29,33 @@ def enumerate_paths(f, origin, goal, horizon):
         if path is not None and s == goal:
             out[tuple(path)] = tuple(used)
     return list(out.items())
+
+
+def cost_to_goal(f, cost, goal):
+    """`[S]` shortest cost-to-go to ``goal`` by plain Bellman-Ford relaxations (inf: none)."""
+    s_idx, a_idx = np.nonzero(f.mask)
+    nxt = f.successors[s_idx, a_idx]
+    c = np.asarray(cost, np.float64)[s_idx, a_idx]
+    v = np.full(f.mask.shape[0], np.inf)
+    v[goal] = 0.0
+    for _ in range(f.mask.shape[0]):
+        cand = np.full_like(v, np.inf)
+        np.minimum.at(cand, s_idx, c + v[nxt])
+        new = np.minimum(v, cand)
+        new[goal] = 0.0
+        if np.array_equal(new, v):
+            break
+        v = new
+    return v
+
+
+def route_cost(f, cost, route):
+    """Sum of move costs along a segment route."""
+    total = 0.0
+    for s, nxt in zip(route[:-1], route[1:]):
+        a = np.flatnonzero(f.mask[s] & (f.successors[s] == nxt))[0]
+        total += float(cost[s, a])
+    return total
 
 
 @pytest.fixture(scope="module")
@@ -103,14 +129,10 @@ def test_best_routes_are_shortest_paths(small):
     cost = rng.uniform(0.5, 2.0, f.successors.shape)
     T = 40
     routes = M.best_routes(f, cost, trips.origins, trips.destinations, horizon=T)
-    g = nx.DiGraph()
-    for s, a in zip(*np.nonzero(f.mask)):
-        g.add_edge(int(s), int(f.successors[s, a]), w=cost[s, a])
     for r, o, d in zip(routes, trips.origins, trips.destinations):
         assert r[0] == o and r[-1] == d
-        here = sum(g[a][b]["w"] for a, b in zip(r[:-1], r[1:]))
-        assert here == pytest.approx(nx.shortest_path_length(g, int(o), int(d), weight="w"),
-                                     rel=1e-5)
+        assert route_cost(f, cost, r) == pytest.approx(cost_to_goal(f, cost, int(d))[o],
+                                                       rel=1e-5)
 
 
 def test_fit_reaches_the_maximum_likelihood(small):
