@@ -247,6 +247,11 @@ def main(argv=None):
         pc.dump_json(run_jax_case(json.loads(args._case)))
         return 0
 
+    if args.only:
+        unknown = set(args.only.split(",")) - {"sparse", "grid", "dense", "batch", "memory"}
+        if unknown:
+            raise ValueError(f"--only: unknown case kinds {sorted(unknown)} "
+                             "(expected a comma-separated subset of sparse,grid,dense,batch,memory)")
     if args.replot:
         with open(args.replot) as f:
             plot(json.load(f)["records"], args.plot)
