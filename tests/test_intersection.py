@@ -213,6 +213,8 @@ def test_red_gap_feature_and_varied_demos_make_the_agent_brake_at_once():
 def test_bad_input_raises():
     with pytest.raises(ValueError, match="light_m"):
         ix.intersection(ix.IntersectionConfig(route_length_m=50, light_m=60))
+    with pytest.raises(ValueError, match="never seen"):
+        ix.intersection(ix.IntersectionConfig(light_m=60.5, view_distance_m=0.2))
     with pytest.raises(ValueError, match="p_stay"):
         ix.intersection(ix.IntersectionConfig(p_stay=1.5))
     with pytest.raises(ValueError, match="unknown feature"):

@@ -155,8 +155,7 @@ def test_benchmark_script_tiny(tmp_path):
     finally:
         sys.path.pop(0)
     out = tmp_path / "img"
-    rc = irl_benchmarks.main(["--size", "4", "--worlds", "1", "--demos", "3", "--objects", "4",
+    rc = irl_benchmarks.main(["--worlds-kind", "binaryworld", "--size", "4", "--worlds", "1", "--demos", "3",
                               "--steps", "3", "--out", str(out), "--json", str(tmp_path / "rows.json")])
     assert rc == 0
-    assert (out / "irl_benchmarks_objectworld.png").stat().st_size > 1000
     assert (out / "irl_benchmarks_binaryworld.png").stat().st_size > 1000

@@ -100,10 +100,11 @@ class IntersectionConfig:
             raise ValueError(
                 f"IntersectionConfig.light_m ({self.light_m}) must be at least one step before the "
                 f"destination (route_length_m={self.route_length_m}, step {self.step_m:.3f} m)")
-        if self.view_distance_m < self.step_m and self.light_m - stop * self.step_m > self.view_distance_m:
+        if _view_cell(self) > stop:
             raise ValueError(
                 f"IntersectionConfig.view_distance_m ({self.view_distance_m}) is shorter than the gap "
-                "between the last cell before the light and the stop line: the light is never seen")
+                f"between the last position before the light ({stop * self.step_m:g} m) and the stop "
+                f"line ({self.light_m:g} m): the light is never seen")
         return self
 
 
@@ -120,6 +121,11 @@ SCENARIO_2 = IntersectionConfig(route_length_m=90.0, light_m=62.0, view_distance
 def _num_cells(config: IntersectionConfig) -> int:
     # Cells 0..n; cell n is the destination.
     return int(math.ceil(config.route_length_m / config.step_m - 1e-9))
+
+
+def _view_cell(config: IntersectionConfig) -> int:
+    # First cell from which the light is seen: light_m - x <= view_distance_m.
+    return max(0, int(math.ceil((config.light_m - config.view_distance_m) / config.step_m - 1e-9)))
 
 
 def _stop_cell(config: IntersectionConfig) -> int:
@@ -218,9 +224,7 @@ def intersection(config: IntersectionConfig = SCENARIO_1, *,
     step = config.step_m
     n = _num_cells(config)
     stop = _stop_cell(config)
-    # First cell from which the light is seen: light_m - x <= view_distance_m.
-    view = max(0, int(math.ceil((config.light_m - config.view_distance_m) / step - 1e-9)))
-    view = min(view, stop)
+    view = _view_cell(config)
 
     cells, phases = [], []
     for i in range(n + 1):
