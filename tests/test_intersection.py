@@ -9,11 +9,9 @@ from __future__ import annotations
 
 import os
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import maxent_jax as mj
 from maxent_jax.envs import intersection as ix
 from maxent_jax.experiments import intersection as exp
 

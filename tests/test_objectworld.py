@@ -15,7 +15,7 @@ import pytest
 
 import maxent_jax as mj
 from maxent_jax.envs.binaryworld import binaryworld, binaryworld_from_grid
-from maxent_jax.envs.objectworld import MOVES, grid_successors, objectworld, objectworld_from_objects
+from maxent_jax.envs.objectworld import MOVES, objectworld, objectworld_from_objects
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -25,7 +25,6 @@ demonstrations that brake from several distances, and the extra feature ``red_ga
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
