@@ -205,12 +205,28 @@ def save_checkpoint(path: PathLike, *, params: Any, opt_state: Any = None, histo
     arrays = {f"leaf_{i}": arr for i, arr in enumerate(leaves)}
     arrays[_HEADER_KEY] = np.frombuffer(json.dumps(header).encode("utf-8"), dtype=np.uint8)
 
+    def write(f):
+        np.savez(f, **arrays)
+
+    atomic_write(path, write)
+    return path
+
+
+def atomic_write(path: pathlib.Path, write, *, durable: bool = True) -> None:
+    """Write ``path`` atomically: ``write(file)`` fills a temp file beside it, then ``os.replace``.
+
+    A crash mid-write leaves the old file (or none) in place, never a partial one. With
+    ``durable`` the data and the rename are fsynced.
+    """
+    path = pathlib.Path(path)
+    directory = path.parent if str(path.parent) else pathlib.Path(".")
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
     try:
         with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
+            write(f)
+            if durable:
+                f.flush()
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -218,15 +234,15 @@ def save_checkpoint(path: PathLike, *, params: Any, opt_state: Any = None, histo
         except FileNotFoundError:
             pass
         raise
-    try:  # make the rename itself durable
-        dir_fd = os.open(directory, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
-    except OSError:
-        pass
-    return path
+    if durable:
+        try:  # make the rename itself durable
+            dir_fd = os.open(directory, os.O_RDONLY)
+            try:
+                os.fsync(dir_fd)
+            finally:
+                os.close(dir_fd)
+        except OSError:
+            pass
 
 
 def load_checkpoint(path: PathLike, *, like: Any = None) -> Checkpoint:

@@ -18,9 +18,7 @@ at the top), matching ``numpy.reshape(values, (height, width))``.
 
 from __future__ import annotations
 
-import os
 import pathlib
-import tempfile
 from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
@@ -381,15 +379,7 @@ def save_figure(fig_or_ax: Any, path, *, dpi: int = 120) -> pathlib.Path:
     fmt = path.suffix.lstrip(".") or "png"
     directory = path.parent if str(path.parent) else pathlib.Path(".")
     directory.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            fig.savefig(f, format=fmt, dpi=dpi)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    from maxent_jax.checkpoint import atomic_write
+
+    atomic_write(path, lambda f: fig.savefig(f, format=fmt, dpi=dpi), durable=False)
     return path

@@ -7,7 +7,6 @@ makes no further decisions (state-action visitation is 0 there).
 from __future__ import annotations
 
 import functools
-from typing import Optional
 
 import jax
 import jax.numpy as jnp
