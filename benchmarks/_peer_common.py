@@ -169,6 +169,30 @@ def numpy_mce_sparse(m: NumpyMDP, horizon: int):
     return policy, d
 
 
+def numpy_mce_dense(m: NumpyMDP, horizon: int):
+    """(policy `[T, S, A]`, visitation `[T + 1, S]`) in float64 for a dense NumpyMDP (same
+    recurrences as `numpy_mce_sparse`)."""
+    P, r = m.transitions, m.reward
+    v_next = np.zeros(P.shape[0])
+    policy = np.empty((horizon,) + P.shape[:2])
+    for t in reversed(range(horizon)):
+        q = r[:, None] + P @ v_next
+        qmax = q.max(axis=1, keepdims=True)
+        v = (qmax + np.log(np.exp(q - qmax).sum(axis=1, keepdims=True)))[:, 0]
+        policy[t] = np.exp(q - v[:, None])
+        v_next = v
+    d = np.empty((horizon + 1, P.shape[0]))
+    d[0] = m.initial
+    for t in range(horizon):
+        d[t + 1] = (d[t][:, None] * policy[t]).reshape(-1) @ P.reshape(-1, P.shape[0])
+    return policy, d
+
+
+def numpy_mce(m: NumpyMDP, horizon: int):
+    """`numpy_mce_sparse` or `numpy_mce_dense`, by the MDP's form."""
+    return numpy_mce_sparse(m, horizon) if m.sparse else numpy_mce_dense(m, horizon)
+
+
 # --------------------------------------------------------------------------------------------
 # Machine limits and timing
 # --------------------------------------------------------------------------------------------

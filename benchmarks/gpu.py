@@ -77,7 +77,7 @@ def run_case(c, *, dtype_name, reps):
     first = vis[0] if n else vis
     m0 = ms[0]
     if m0.num_states <= 100_000:
-        ref = pc.numpy_mce_sparse(m0, T)[1] if m0.sparse else _dense_ref(m0, T)
+        ref = pc.numpy_mce(m0, T)[1]
         err = float(np.abs(first.astype(np.float64) - ref).max())
         tol = 1e-3 if dtype_name == "float32" else 1e-8
         if err > tol:
@@ -96,23 +96,6 @@ def run_case(c, *, dtype_name, reps):
     return dict(case=c["kind"], S=f"{S:,}", A=m0.num_actions, T=T, N=n or 1, dtype=dtype_name,
                 pc=f"{pass_compile:.2f} s", p=pc.fmt_time(pass_s), gc=f"{grad_compile:.2f} s",
                 g=pc.fmt_time(grad_s), per=pc.fmt_time(pass_s / max(n, 1)), check=check)
-
-
-def _dense_ref(m, T):
-    """NumPy finite-horizon MCE visitation for a dense NumpyMDP (V_T = 0, as imitation)."""
-    P, r = m.transitions, m.reward
-    v = np.zeros(P.shape[0])
-    pol = []
-    for _ in range(T):
-        q = r[:, None] + P @ v
-        mx_ = q.max(1, keepdims=True)
-        v = (mx_ + np.log(np.exp(q - mx_).sum(1, keepdims=True)))[:, 0]
-        pol.append(np.exp(q - v[:, None]))
-    pol = pol[::-1]
-    d = [m.initial]
-    for t in range(T):
-        d.append(np.einsum("sa,sat->t", d[-1][:, None] * pol[t], P))
-    return np.stack(d)
 
 
 def main(argv=None):

@@ -94,7 +94,7 @@ def run_jax_case(spec) -> dict:
         ref = np.load(spec["ref"])["visitation"]
         res["ref"] = "imitation"
     else:
-        ref = np.stack([pc.numpy_mce_sparse(m, horizon)[1] for m in ms])
+        ref = np.stack([pc.numpy_mce(m, horizon)[1] for m in ms])
         res["ref"] = "numpy"
     err = float(np.max(np.abs(vis.astype(np.float64) - ref)))
     res["max_abs_err"] = err
@@ -313,7 +313,8 @@ def main(argv=None):
                                rss=pc.fmt_bytes(r["maxrss_bytes"]), bw=f"{nb / r['pass_s'] / bw:.0%}",
                                check=f"{r['ref']} {r['max_abs_err']:.1e}")
                     if fastest:
-                        row["speedup"] = f"{fastest / r['pass_s']:.0f}x"
+                        x = fastest / r["pass_s"]
+                        row["speedup"] = f"{x:.0f}x" if x >= 10 else f"{x:.1f}x"
                 rows.append(row)
             records.append(dict(case=c, peers=peer_res, jax=jax_res))
             last = rows[-(len(peer_res) + len(jax_res)):]

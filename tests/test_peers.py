@@ -100,6 +100,15 @@ def test_numpy_sparse_reference_matches_dense_reference():
     np.testing.assert_allclose(D, imitation_style_occupancy(pc.to_dense(m), pi, m.initial), atol=1e-12)
 
 
+def test_numpy_dense_reference_matches_imitation_style():
+    m = pc.dense_random(7, 3, seed=2)
+    T = 6
+    pol, D = pc.numpy_mce(m, T)
+    _, _, pi = imitation_style_partition(m.transitions, m.reward, T)
+    np.testing.assert_allclose(pol, pi, atol=1e-12)
+    np.testing.assert_allclose(D, imitation_style_occupancy(m.transitions, pi, m.initial), atol=1e-12)
+
+
 def test_likelihood_gradient_is_finite_and_matches_finite_differences(x64):
     m = pc.random_sparse(12, 3, 2, seed=2)
     T = 5
