@@ -37,6 +37,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from maxent_jax.train import _chunking
+
 __all__ = ["sweep", "SweepResult", "GRID_COLUMNS", "METRIC_COLUMNS"]
 
 GRID_COLUMNS = ("mdp", "learning_rate", "l2", "temperature", "seed")
@@ -144,12 +146,7 @@ def _chunk_size(steps: int, chunk_steps: Optional[int], progress: bool) -> int:
         if steps % chunk_steps:
             raise ValueError(f"sweep: chunk_steps={chunk_steps} must divide steps={steps}")
         return chunk_steps
-    if not progress:
-        return steps
-    for size in range(max(1, steps // 20), steps + 1):
-        if steps % size == 0:
-            return size
-    return steps
+    return _chunking(steps, progress)
 
 
 def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, temperature=1.0,
