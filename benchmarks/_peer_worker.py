@@ -23,12 +23,14 @@ Output (.npz): pass_times [reps] (seconds for the whole batch), grad_times [reps
 from __future__ import annotations
 
 import importlib.metadata as md
-import resource
 import sys
 import time
 import types
 
 import numpy as np
+
+# stdlib + numpy only, so it imports under the peers' venv too (this script's folder is on sys.path)
+from _peer_common import maxrss_bytes
 
 
 def _dense(successors: np.ndarray, probabilities: np.ndarray) -> np.ndarray:
@@ -39,18 +41,6 @@ def _dense(successors: np.ndarray, probabilities: np.ndarray) -> np.ndarray:
     ai = np.broadcast_to(np.arange(a)[None, :, None], (s, a, b))
     np.add.at(out, (si, ai, successors), probabilities.astype(np.float64))
     return out
-
-
-def _peak_rss() -> int:
-    """VmHWM of this process (ru_maxrss would include the parent's peak across fork + exec)."""
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
 class StopAfter:
@@ -207,7 +197,7 @@ def main(argv):
         out["version"] = np.array(f"irl-maxent=={md.version('irl-maxent')}")
     else:
         raise ValueError(f"unknown peer {peer!r}")
-    out["maxrss_bytes"] = np.array(_peak_rss())
+    out["maxrss_bytes"] = np.array(maxrss_bytes())
     out["numpy_version"] = np.array(np.__version__)
     np.savez(outp, **out)
 

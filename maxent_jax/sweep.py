@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from maxent_jax.likelihood import _prepare
 from maxent_jax.train import _chunking
 
 __all__ = ["sweep", "SweepResult", "GRID_COLUMNS", "METRIC_COLUMNS"]
@@ -224,12 +225,7 @@ def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, tem
             m.validate()
         if not isinstance(d, mj.Demonstrations):
             raise ValueError(f"sweep: {what} {i} must be a maxent_jax.Demonstrations")
-        d.validate(m, horizon=horizon)
-        if horizon is not None and d.horizon < horizon:
-            d = d.pad_to(horizon)
-        elif horizon is not None and d.horizon > horizon:
-            d = d.replace(states=d.states[:, : horizon + 1], actions=d.actions[:, :horizon])
-        return d
+        return _prepare(m, d, horizon)
 
     demos_l = [prepared(m, d, "demos", i) for i, (m, d) in enumerate(zip(mdps, demos_l))]
     if eval_l is not None:
