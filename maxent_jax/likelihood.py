@@ -20,7 +20,6 @@ from maxent_jax.planning import (
     _soft_infinite,
     boundary_values,
     check_options,
-    log_policy_from,
     reward_to_sa,
     soft_backup,
 )
@@ -35,13 +34,14 @@ def _finite_log_probs(mdp, r_sa, discount, states, actions, step_mask, *, horizo
     Gathering per step keeps memory at O(S·A + N) per step instead of materialising the
     ``[T, S, A]`` policy.
     """
+    ops = mdp.planes()
+    r_as = r_sa.T
     v_T = boundary_values(mdp, boundary, r_sa.dtype)
 
     def step(v_next, x):
         s_t, a_t, m_t = x
-        q, v = soft_backup(mdp, r_sa, v_next, discount, method)
-        lp = jnp.where(m_t, log_policy_from(mdp, q, v)[s_t, a_t], 0.0)
-        return v, lp
+        b = soft_backup(ops, r_as, v_next, discount, method)
+        return b.v, jnp.where(m_t, b.log_policy[a_t, s_t], 0.0)
 
     xs = (states[:, :horizon].T, actions.T, step_mask.T)
     _, lp = jax.lax.scan(step, v_T, xs, reverse=True)

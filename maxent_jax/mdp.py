@@ -8,6 +8,12 @@ through three linear maps, which each class implements in its own storage format
 * ``log_expected_next(lz)`` ``[S] -> [S, A]``   log Σ_s' P(s'|s,a) exp(lz(s')) (Ziebart 2008 backup)
 * ``push_forward(d)``       ``[S, A] -> [S]``   Σ_{s,a} d(s,a) P(s'|s,a)       (visitation step)
 
+Inside their ``lax.scan`` loops the planners use the same maps on *action planes*: ``[A, S]``
+arrays, one contiguous ``[S]`` vector per action (``mdp.planes()``). XLA:CPU runs elementwise work
+and gathers on contiguous ``[S]`` vectors several times faster than on an ``[S, A]`` array with a
+short minor axis (see benchmarks/README.md); the public ``[S, A]`` shapes are transposes taken
+once, outside the loops.
+
 The dense form costs O(S²·A) per call, the sparse form O(S·A·B).
 """
 
@@ -47,19 +53,94 @@ def logsumexp_list(terms):
     return m + jnp.log(total)
 
 
-def logsumexp_last(x: Array) -> Array:
-    """``jax.nn.logsumexp(x, axis=-1)``, unrolled over a short last axis."""
-    if x.shape[-1] > _UNROLL:
-        return jax.nn.logsumexp(x, axis=-1)
-    return logsumexp_list([x[..., i] for i in range(x.shape[-1])])
+def logsumexp_planes(x: Array) -> Array:
+    """``jax.nn.logsumexp(x, axis=0)`` for action planes ``[A, ...]``."""
+    m = jnp.max(x, axis=0)
+    m = jax.lax.stop_gradient(jnp.where(jnp.isfinite(m), m, 0.0))
+    return m + jnp.log(jnp.sum(jnp.exp(x - m), axis=0))
 
 
-def log_softmax_last(x: Array) -> Array:
-    """``jax.nn.log_softmax(x, axis=-1)``, unrolled over a short last axis."""
-    if x.shape[-1] > _UNROLL:
-        return jax.nn.log_softmax(x, axis=-1)
-    m, total = _max_and_sum_exp([x[..., i] for i in range(x.shape[-1])])
-    return (x - m[..., None]) - jnp.log(total)[..., None]
+class Planes:
+    """An MDP's linear maps on action planes ``[A, S]`` (built by ``mdp.planes()``).
+
+    Built once outside a ``lax.scan`` so that the re-layout of the MDP's arrays is not repeated
+    per step. Attributes: ``mask`` / ``policy_mask`` bool ``[A, S]`` (valid actions; the actions a
+    policy may use: all of them at action-less states), ``terminal`` bool ``[S]``.
+    """
+
+    def __init__(self, mdp):
+        self.num_states = mdp.num_states
+        self.num_actions = mdp.num_actions
+        self.mask = mdp.mask.T
+        self.policy_mask = jnp.where(self.mask.any(0, keepdims=True), self.mask, True)
+        self.terminal = mdp.terminal_mask
+
+    def expected_next(self, v: Array) -> Array:  # [S] -> [A, S]
+        raise NotImplementedError
+
+    def log_expected_next(self, log_z: Array) -> Array:  # [S] -> [A, S]
+        raise NotImplementedError
+
+    def push_forward(self, d_as: Array) -> Array:  # [A, S] -> [S]
+        raise NotImplementedError
+
+
+class _DensePlanes(Planes):
+    def __init__(self, mdp):
+        super().__init__(mdp)
+        self.transitions = mdp.transitions
+
+    def expected_next(self, v):
+        return (self.transitions @ v).T
+
+    def log_expected_next(self, log_z):
+        P = self.transitions
+        log_p = jnp.where(P > 0, jnp.log(jnp.where(P > 0, P, 1.0)), V.NEG)
+        return jax.nn.logsumexp(log_p + log_z, axis=-1).T
+
+    def push_forward(self, d_as):
+        # A vector-matrix product over the contiguous [S·A, S] view: the einsum form made XLA:CPU
+        # copy P into an [A, S, S] layout on every step (see benchmarks/README.md).
+        S = self.num_states
+        return jnp.dot(d_as.T.reshape(-1), self.transitions.reshape(-1, S))
+
+
+class _SparsePlanes(Planes):
+    # The successor axis B is small (1-8): one gather / scatter per (successor slot, action) on a
+    # contiguous [S] vector, combined with elementwise ops; larger B falls back to reductions.
+    def __init__(self, mdp):
+        super().__init__(mdp)
+        self.successors = jnp.transpose(mdp.successors, (2, 1, 0))  # [B, A, S]
+        self.probabilities = jnp.transpose(mdp.probabilities, (2, 1, 0))
+
+    def expected_next(self, v):
+        succ, prob = self.successors, self.probabilities
+        if succ.shape[0] > _UNROLL:
+            return jnp.sum(prob * v[succ], axis=0)
+        planes = []
+        for a in range(succ.shape[1]):
+            out = prob[0, a] * v[succ[0, a]]
+            for b in range(1, succ.shape[0]):
+                out = out + prob[b, a] * v[succ[b, a]]
+            planes.append(out)
+        return jnp.stack(planes)
+
+    def log_expected_next(self, log_z):
+        succ, p = self.successors, self.probabilities
+        log_p = jnp.where(p > 0, jnp.log(jnp.where(p > 0, p, 1.0)), V.NEG)
+        if succ.shape[0] > _UNROLL:
+            return logsumexp_planes(log_p + log_z[succ])
+        terms = [log_p[b] + log_z[succ[b]] for b in range(succ.shape[0])]
+        return terms[0] if len(terms) == 1 else logsumexp_list(terms)
+
+    def push_forward(self, d_as):
+        succ, prob = self.successors, self.probabilities
+        out = jnp.zeros(self.num_states, d_as.dtype)
+        if succ.shape[0] > _UNROLL:
+            return out.at[succ.reshape(-1)].add((prob * d_as).reshape(-1))
+        for b in range(succ.shape[0]):
+            out = out.at[succ[b].reshape(-1)].add((prob[b] * d_as).reshape(-1))
+        return out
 
 
 class _MDPBase:
@@ -194,22 +275,21 @@ class TabularMDP(_MDPBase):
         return self
 
     # -- the three linear maps -------------------------------------------------------------
+    def planes(self) -> Planes:
+        """The linear maps on action planes ``[A, S]`` (what the planners' loops use)."""
+        return _DensePlanes(self)
+
     def expected_next(self, v: Array) -> Array:
         """``[S] -> [S, A]``: Σ_s' P(s'|s,a) v(s')."""
         return self.transitions @ v
 
     def log_expected_next(self, log_z: Array) -> Array:
         """``[S] -> [S, A]``: log Σ_s' P(s'|s,a) exp(log_z(s')), computed in log space."""
-        P = self.transitions
-        log_p = jnp.where(P > 0, jnp.log(jnp.where(P > 0, P, 1.0)), V.NEG)
-        return jax.nn.logsumexp(log_p + log_z, axis=-1)
+        return self.planes().log_expected_next(log_z).T
 
     def push_forward(self, d_sa: Array) -> Array:
         """``[S, A] -> [S]``: Σ_{s,a} d(s,a) P(s'|s,a)."""
-        # A vector-matrix product over the contiguous [S·A, S] view: the einsum form made XLA:CPU
-        # copy P into an [A, S, S] layout on every step (see benchmarks/README.md).
-        S = self.transitions.shape[-1]
-        return jnp.dot(d_sa.reshape(-1), self.transitions.reshape(-1, S))
+        return self.planes().push_forward(d_sa.T)
 
     # -- conversions ---------------------------------------------------------------------
     @classmethod
@@ -292,41 +372,21 @@ class SparseMDP(_MDPBase):
         return self
 
     # -- the three linear maps -------------------------------------------------------------
-    # The successor axis B is small (1-8): one gather / scatter per successor slot, combined with
-    # elementwise ops on [S, A] planes. XLA:CPU runs a reduction over a short minor axis (and the
-    # layout copy feeding a flattened scatter) several times slower than these (see
-    # benchmarks/README.md); larger B falls back to the reduction.
+    def planes(self) -> Planes:
+        """The linear maps on action planes ``[A, S]`` (what the planners' loops use)."""
+        return _SparsePlanes(self)
+
     def expected_next(self, v: Array) -> Array:
         """``[S] -> [S, A]``: Σ_b P_b v(successor_b), a gather."""
-        succ, prob = self.successors, self.probabilities
-        if succ.shape[-1] > _UNROLL:
-            return jnp.sum(prob * v[succ], axis=-1)
-        out = prob[..., 0] * v[succ[..., 0]]
-        for b in range(1, succ.shape[-1]):
-            out = out + prob[..., b] * v[succ[..., b]]
-        return out
+        return self.planes().expected_next(v).T
 
     def log_expected_next(self, log_z: Array) -> Array:
         """``[S] -> [S, A]``: log Σ_b P_b exp(log_z(successor_b)), in log space."""
-        p = self.probabilities
-        log_p = jnp.where(p > 0, jnp.log(jnp.where(p > 0, p, 1.0)), V.NEG)
-        if self.num_successors == 1:
-            return (log_p + log_z[self.successors])[..., 0]
-        if self.num_successors > _UNROLL:
-            return jax.nn.logsumexp(log_p + log_z[self.successors], axis=-1)
-        terms = [log_p[..., b] + log_z[self.successors[..., b]] for b in range(self.num_successors)]
-        return logsumexp_list(terms)
+        return self.planes().log_expected_next(log_z).T
 
     def push_forward(self, d_sa: Array) -> Array:
         """``[S, A] -> [S]``: Σ_{s,a} d(s,a) P(s'|s,a), a scatter-add."""
-        succ, prob = self.successors, self.probabilities
-        if succ.shape[-1] > _UNROLL:
-            mass = (d_sa[..., None] * prob).reshape(-1)
-            return jnp.zeros(self.num_states, d_sa.dtype).at[succ.reshape(-1)].add(mass)
-        out = jnp.zeros(self.num_states, d_sa.dtype)
-        for b in range(succ.shape[-1]):
-            out = out.at[succ[..., b].reshape(-1)].add((d_sa * prob[..., b]).reshape(-1))
-        return out
+        return self.planes().push_forward(d_sa.T)
 
     # -- conversions ---------------------------------------------------------------------
     @classmethod

@@ -15,7 +15,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from maxent_jax import _validation as V
-from maxent_jax.mdp import log_softmax_last, logsumexp_last
 
 Array = jax.Array
 
@@ -92,30 +91,50 @@ def _policy_mask(mdp) -> Array:
     return jnp.where(mask.any(-1, keepdims=True), mask, True)
 
 
-def soft_backup(mdp, r_sa: Array, v_next: Array, discount, method: str):
-    """Q ``[S, A]`` and V ``[S]`` from V_{t+1} ``[S]``: one step of the soft Bellman recursion."""
+class Backup(NamedTuple):
+    """One soft Bellman backup on action planes: ``q``, ``policy``, ``log_policy`` ``[A, S]``,
+    ``v`` ``[S]``."""
+
+    q: Array
+    v: Array
+    policy: Array
+    log_policy: Array
+
+
+def soft_backup(ops, r_as: Array, v_next: Array, discount, method: str) -> Backup:
+    """One step of the soft Bellman recursion from V_{t+1} ``[S]``, on action planes
+    (``ops = mdp.planes()``, ``r_as`` = the reward ``[A, S]``).
+
+    V = logsumexp of Q over the valid actions; π = softmax of Q over them, uniform at terminal
+    states, 0 (log: NEG) on masked actions. V and π share one exp per (s, a); under jit whatever
+    the caller does not use is never computed.
+    """
     if method == "causal":
-        cont = mdp.expected_next(v_next)
+        cont = ops.expected_next(v_next)
     else:
-        cont = mdp.log_expected_next(v_next)
-    q = r_sa + discount * cont
-    q = jnp.where(mdp.mask & (q > V.IMPOSSIBLE), q, V.NEG)
-    v = logsumexp_last(q)  # unrolled over the few actions: XLA:CPU reduces short minor axes slowly
-    v = jnp.where(mdp.terminal_mask, 0.0, v)
-    return q, v
+        cont = ops.log_expected_next(v_next)
+    q = r_as + discount * cont
+    q = jnp.where(ops.mask & (q > V.IMPOSSIBLE), q, V.NEG)
+    pmask = ops.policy_mask
+    # Masked entries are -inf inside the softmax: every state keeps one policy action, so m is
+    # finite (NEG at worst) and no NaN appears; states from which every action is impossible get
+    # a uniform policy over their valid actions.
+    x = jnp.where(pmask, q, -jnp.inf)
+    m = jax.lax.stop_gradient(jnp.max(x, axis=0))
+    e = jnp.exp(x - m)
+    total = jnp.sum(e, axis=0)  # a reduce over the major (action) axis: computed once, not per consumer
+    log_total = jnp.log(total)
+    v = jnp.where(ops.terminal, 0.0, m + log_total)
+    n_valid = pmask.sum(0).astype(q.dtype)
+    pi = jnp.where(ops.terminal, jnp.where(pmask, 1.0 / n_valid, 0.0), e / total)
+    # (x - m) - log Σ: the log_softmax form keeps its precision when |q| is large in float32.
+    log_pi = jnp.where(ops.terminal, -jnp.log(n_valid), (x - m) - log_total)
+    return Backup(q, v, pi, jnp.where(pmask, log_pi, V.NEG))
 
 
-def log_policy_from(mdp, q: Array, v: Array) -> Array:
-    """log π(a|s) = Q - V on valid actions, uniform at terminal states, NEG on masked actions."""
-    pmask = _policy_mask(mdp)
-    n_valid = pmask.sum(-1, keepdims=True).astype(q.dtype)
-    uniform = -jnp.log(n_valid)
-    del v  # log_softmax(q) is v-consistent and keeps its precision when |q| is large in float32
-    # Masked entries are -inf inside the softmax (every row keeps one valid entry, so no NaN) so
-    # that states from which every action is impossible get a uniform policy over valid actions.
-    lp = log_softmax_last(jnp.where(pmask, q, -jnp.inf))
-    lp = jnp.where(mdp.terminal_mask[:, None], uniform, lp)
-    return jnp.where(pmask, lp, V.NEG)
+def _swap(x: Array) -> Array:
+    """``[..., A, S]`` planes <-> ``[..., S, A]`` (the public layout)."""
+    return jnp.swapaxes(x, -1, -2)
 
 
 def boundary_values(mdp, boundary: str, dtype) -> Array:
@@ -130,16 +149,17 @@ def boundary_values(mdp, boundary: str, dtype) -> Array:
 
 @functools.partial(jax.jit, static_argnames=("horizon", "method", "boundary"))
 def _soft_finite(mdp, r_sa, discount, *, horizon, method, boundary) -> SoftValues:
+    ops = mdp.planes()
+    r_as = r_sa.T
     v_T = boundary_values(mdp, boundary, r_sa.dtype)
 
     def step(v_next, _):
-        q, v = soft_backup(mdp, r_sa, v_next, discount, method)
-        return v, (q, v)
+        b = soft_backup(ops, r_as, v_next, discount, method)
+        return b.v, b
 
-    _, (q, v) = jax.lax.scan(step, v_T, None, length=horizon, reverse=True)
-    log_pi = jax.vmap(lambda qt, vt: log_policy_from(mdp, qt, vt))(q, v)
-    v = jnp.concatenate([v, v_T[None]], axis=0)
-    return SoftValues(jnp.exp(log_pi), log_pi, q, v)
+    _, b = jax.lax.scan(step, v_T, None, length=horizon, reverse=True)
+    v = jnp.concatenate([b.v, v_T[None]], axis=0)
+    return SoftValues(_swap(b.policy), _swap(b.log_policy), _swap(b.q), v)
 
 
 def _fixed_point_iterate(step, x0, tol, max_iterations):
@@ -179,8 +199,11 @@ def linear_fixed_point_solver(tol, max_iterations):
 
 @functools.partial(jax.jit, static_argnames=("method", "tol", "max_iterations"))
 def _soft_infinite(mdp, r_sa, discount, *, method, tol, max_iterations) -> SoftValues:
+    ops = mdp.planes()
+    r_as = r_sa.T
+
     def bellman(v):
-        return soft_backup(mdp, r_sa, v, discount, method)[1]
+        return soft_backup(ops, r_as, v, discount, method).v
 
     def residual(v):
         return bellman(v) - v
@@ -191,9 +214,8 @@ def _soft_infinite(mdp, r_sa, discount, *, method, tol, max_iterations) -> SoftV
     v0 = jnp.zeros(mdp.num_states, r_sa.dtype)
     v = jax.lax.custom_root(residual, v0, solve, linear_fixed_point_solver(tol, max_iterations))
     # One more backup so that v = logsumexp(q) exactly and the policy rows sum to 1.
-    q, v = soft_backup(mdp, r_sa, v, discount, method)
-    log_pi = log_policy_from(mdp, q, v)
-    return SoftValues(jnp.exp(log_pi), log_pi, q, v)
+    b = soft_backup(ops, r_as, v, discount, method)
+    return SoftValues(_swap(b.policy), _swap(b.log_policy), _swap(b.q), b.v)
 
 
 def soft_value_iteration(

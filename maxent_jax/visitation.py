@@ -36,24 +36,29 @@ def _check_policy(mdp, policy, ndim: int) -> None:
         V.check_finite(policy, "policy", ("time", "state", "action")[-ndim:])
 
 
-def _decisions(mdp, d: Array, pi: Array) -> Array:
-    """State-action mass ``[S, A]`` of the decisions taken from state mass ``d`` ``[S]``."""
-    return jnp.where(mdp.terminal_mask[:, None], 0.0, d[:, None] * pi)
+def _decisions(ops, d: Array, pi_as: Array) -> Array:
+    """State-action mass ``[A, S]`` of the decisions taken from state mass ``d`` ``[S]``
+    (action planes, ``ops = mdp.planes()``)."""
+    return jnp.where(ops.terminal, 0.0, d * pi_as)
 
 
-def _step(mdp, d: Array, pi: Array):
-    d_sa = _decisions(mdp, d, pi)
-    return mdp.push_forward(d_sa) + jnp.where(mdp.terminal_mask, d, 0.0), d_sa
+def _step(ops, d: Array, pi_as: Array):
+    d_as = _decisions(ops, d, pi_as)
+    return ops.push_forward(d_as) + jnp.where(ops.terminal, d, 0.0), d_as
 
 
 @jax.jit
 def _forward(mdp, policy, d0):
-    def step(d, pi_t):
-        d_next, d_sa = _step(mdp, d, pi_t)
-        return d_next, (d, d_sa)
+    ops = mdp.planes()
 
-    d_T, (d, d_sa) = jax.lax.scan(step, d0.astype(policy.dtype), policy)
-    return jnp.concatenate([d, d_T[None]], axis=0), d_sa
+    def step(d, pi_t):
+        d_next, d_as = _step(ops, d, pi_t)
+        return d_next, (d, d_as)
+
+    # The loop runs on action planes [A, S]; under one jit the two transposes cancel against those
+    # of soft_value_iteration.
+    d_T, (d, d_as) = jax.lax.scan(step, d0.astype(policy.dtype), jnp.swapaxes(policy, -1, -2))
+    return jnp.concatenate([d, d_T[None]], axis=0), jnp.swapaxes(d_as, -1, -2)
 
 
 def state_visitation(mdp, policy, *, initial=None) -> Array:
@@ -79,15 +84,18 @@ def state_action_visitation(mdp, policy, *, initial=None) -> Array:
 
 @functools.partial(jax.jit, static_argnames=("tol", "max_iterations"))
 def _discounted(mdp, policy, d0, discount, *, tol, max_iterations):
+    ops = mdp.planes()
+    pi_as = policy.T
+
     def residual(d):
-        return d0 + discount * _step(mdp, d, policy)[0] - d
+        return d0 + discount * _step(ops, d, pi_as)[0] - d
 
     def solve(f, x0):
         return _fixed_point_iterate(lambda d: f(d) + d, x0, tol, max_iterations)
 
     d = jax.lax.custom_root(residual, d0.astype(policy.dtype), solve,
                             linear_fixed_point_solver(tol, max_iterations))
-    return d, _decisions(mdp, d, policy)
+    return d, _decisions(ops, d, pi_as).T
 
 
 def discounted_occupancy(mdp, policy, *, discount, initial=None, tol=1e-7, max_iterations=100_000) -> Array:
