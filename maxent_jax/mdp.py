@@ -86,9 +86,14 @@ class Planes:
 
 
 class _DensePlanes(Planes):
-    def __init__(self, mdp):
+    def __init__(self, mdp, forward_copy: bool = False):
         super().__init__(mdp)
         self.transitions = mdp.transitions
+        # push_forward is a vector-matrix product on P, which XLA:CPU runs at ~60 % of the
+        # matrix-vector speed of expected_next; with forward_copy it becomes a matrix-vector
+        # product on a transposed copy [S', A·S] made once (twice the memory while it lives).
+        S = mdp.num_states
+        self.transposed = jnp.transpose(mdp.transitions, (2, 1, 0)).reshape(S, -1) if forward_copy else None
 
     def expected_next(self, v):
         return (self.transitions @ v).T
@@ -99,6 +104,8 @@ class _DensePlanes(Planes):
         return jax.nn.logsumexp(log_p + log_z, axis=-1).T
 
     def push_forward(self, d_as):
+        if self.transposed is not None:
+            return self.transposed @ d_as.reshape(-1)
         # A vector-matrix product over the contiguous [S·A, S] view: the einsum form made XLA:CPU
         # copy P into an [A, S, S] layout on every step (see benchmarks/README.md).
         S = self.num_states
@@ -275,9 +282,13 @@ class TabularMDP(_MDPBase):
         return self
 
     # -- the three linear maps -------------------------------------------------------------
-    def planes(self) -> Planes:
-        """The linear maps on action planes ``[A, S]`` (what the planners' loops use)."""
-        return _DensePlanes(self)
+    def planes(self, *, forward_copy: bool = False) -> Planes:
+        """The linear maps on action planes ``[A, S]`` (what the planners' loops use).
+
+        ``forward_copy``: keep a transposed copy of P so that ``push_forward`` runs as a
+        matrix-vector product (faster on CPU, twice the memory while the planes live).
+        """
+        return _DensePlanes(self, forward_copy)
 
     def expected_next(self, v: Array) -> Array:
         """``[S] -> [S, A]``: Σ_s' P(s'|s,a) v(s')."""
@@ -372,8 +383,12 @@ class SparseMDP(_MDPBase):
         return self
 
     # -- the three linear maps -------------------------------------------------------------
-    def planes(self) -> Planes:
-        """The linear maps on action planes ``[A, S]`` (what the planners' loops use)."""
+    def planes(self, *, forward_copy: bool = False) -> Planes:
+        """The linear maps on action planes ``[A, S]`` (what the planners' loops use).
+
+        ``forward_copy`` is accepted for symmetry with ``TabularMDP.planes`` and ignored.
+        """
+        del forward_copy
         return _SparsePlanes(self)
 
     def expected_next(self, v: Array) -> Array:

@@ -47,9 +47,18 @@ def _step(ops, d: Array, pi_as: Array):
     return ops.push_forward(d_as) + jnp.where(ops.terminal, d, 0.0), d_as
 
 
+# Dense MDPs up to this size get a transposed copy of P for the forward pass (see
+# TabularMDP.planes): it pays from a few steps on and doubles the memory while the pass runs.
+_FORWARD_COPY_MAX_BYTES = 2**30
+_FORWARD_COPY_MIN_STEPS = 4
+
+
 @jax.jit
 def _forward(mdp, policy, d0):
-    ops = mdp.planes()
+    P = getattr(mdp, "transitions", None)
+    copy = (P is not None and policy.shape[0] >= _FORWARD_COPY_MIN_STEPS
+            and P.size * P.dtype.itemsize <= _FORWARD_COPY_MAX_BYTES)
+    ops = mdp.planes(forward_copy=copy)
 
     def step(d, pi_t):
         d_next, d_as = _step(ops, d, pi_t)

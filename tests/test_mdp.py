@@ -29,6 +29,26 @@ def test_dense_and_sparse_maps_agree(x64):
     np.testing.assert_allclose(sparse.to_dense().transitions, P, atol=1e-15)
 
 
+def test_action_planes_match_the_public_maps(x64, jit_mode):
+    """The [A, S] planes the planners' loops use are the public [S, A] maps transposed; the dense
+    forward copy (a transposed P) gives the same push-forward."""
+    rng = np.random.default_rng(3)
+    arrays = random_dense(rng, 7, 3, num_successors=3, masked=True)
+    dense = mj.TabularMDP(**arrays)
+    sparse = mj.SparseMDP.from_dense(dense)
+    P = arrays["transitions"]
+    v = jnp.asarray(rng.normal(size=7))
+    d = jnp.asarray(rng.random((7, 3)))
+    for mdp in (dense, sparse):
+        for copy in (False, True):
+            ops = jit_mode(lambda m: m.planes(forward_copy=copy).expected_next(v))(mdp)
+            np.testing.assert_allclose(ops, (P @ np.asarray(v)).T, atol=1e-12)
+            push = jit_mode(lambda m, x: m.planes(forward_copy=copy).push_forward(x.T))(mdp, d)
+            np.testing.assert_allclose(push, np.einsum("sa,san->n", d, P), atol=1e-12)
+        planes = mdp.planes()
+        np.testing.assert_array_equal(planes.mask, np.asarray(mdp.mask).T)
+
+
 def test_sparse_duplicates_add_up(x64):
     succ = np.array([[[1, 1]], [[0, 1]]])
     prob = np.array([[[0.4, 0.6]], [[0.5, 0.5]]])
