@@ -20,6 +20,7 @@ from maxent_jax.planning import (
     _soft_infinite,
     boundary_values,
     check_options,
+    log_policy_at,
     reward_to_sa,
     soft_backup,
 )
@@ -41,7 +42,7 @@ def _finite_log_probs(mdp, r_sa, discount, states, actions, step_mask, *, horizo
     def step(v_next, x):
         s_t, a_t, m_t = x
         b = soft_backup(ops, r_as, v_next, discount, method)
-        return b.v, jnp.where(m_t, b.log_policy[a_t, s_t], 0.0)
+        return b.v, jnp.where(m_t, log_policy_at(ops, b, s_t, a_t), 0.0)
 
     xs = (states[:, :horizon].T, actions.T, step_mask.T)
     _, lp = jax.lax.scan(step, v_T, xs, reverse=True)

@@ -91,14 +91,29 @@ def _policy_mask(mdp) -> Array:
     return jnp.where(mask.any(-1, keepdims=True), mask, True)
 
 
+def _reduce_planes(x: Array, op) -> Array:
+    """``op``-reduce action planes ``[A, S]`` over the leading axis as A - 1 elementwise ops.
+
+    Not ``jnp.max(x, 0)`` / ``jnp.sum(x, 0)``: XLA:CPU hands those reduces to a library kernel that
+    took 6 ms per call at S = 100,000 (16 ns per element; see benchmarks/README.md).
+    """
+    out = x[0]
+    for a in range(1, x.shape[0]):
+        out = op(out, x[a])
+    return out
+
+
 class Backup(NamedTuple):
-    """One soft Bellman backup on action planes: ``q``, ``policy``, ``log_policy`` ``[A, S]``,
-    ``v`` ``[S]``."""
+    """One soft Bellman backup on action planes: ``q``, ``policy``, ``log_policy`` ``[A, S]``;
+    ``v``, ``q_max`` (max of q over the policy's actions) and ``log_total`` (log Σ_a exp(q - q_max))
+    ``[S]``, so that log π = (q - q_max) - log_total at non-terminal states."""
 
     q: Array
     v: Array
     policy: Array
     log_policy: Array
+    q_max: Array
+    log_total: Array
 
 
 def soft_backup(ops, r_as: Array, v_next: Array, discount, method: str) -> Backup:
@@ -120,16 +135,29 @@ def soft_backup(ops, r_as: Array, v_next: Array, discount, method: str) -> Backu
     # finite (NEG at worst) and no NaN appears; states from which every action is impossible get
     # a uniform policy over their valid actions.
     x = jnp.where(pmask, q, -jnp.inf)
-    m = jax.lax.stop_gradient(jnp.max(x, axis=0))
+    m = jax.lax.stop_gradient(_reduce_planes(x, jnp.maximum))
     e = jnp.exp(x - m)
-    total = jnp.sum(e, axis=0)  # a reduce over the major (action) axis: computed once, not per consumer
+    total = _reduce_planes(e, jnp.add)
     log_total = jnp.log(total)
     v = jnp.where(ops.terminal, 0.0, m + log_total)
     n_valid = pmask.sum(0).astype(q.dtype)
     pi = jnp.where(ops.terminal, jnp.where(pmask, 1.0 / n_valid, 0.0), e / total)
     # (x - m) - log Σ: the log_softmax form keeps its precision when |q| is large in float32.
     log_pi = jnp.where(ops.terminal, -jnp.log(n_valid), (x - m) - log_total)
-    return Backup(q, v, pi, jnp.where(pmask, log_pi, V.NEG))
+    return Backup(q, v, pi, jnp.where(pmask, log_pi, V.NEG), m, log_total)
+
+
+def log_policy_at(ops, b: Backup, s: Array, a: Array) -> Array:
+    """``b.log_policy[a, s]`` for index arrays ``s``, ``a`` ``[N]``, without the ``[A, S]`` plane.
+
+    The log-likelihood needs log π only at the demonstrated (s, a); gathering the pieces keeps its
+    reverse pass to N-element scatters instead of reductions over every state.
+    """
+    valid = ops.policy_mask[a, s]
+    n_valid = ops.policy_mask[:, s].sum(0).astype(b.q.dtype)
+    lp = (jnp.where(valid, b.q[a, s], -jnp.inf) - b.q_max[s]) - b.log_total[s]
+    lp = jnp.where(ops.terminal[s], -jnp.log(n_valid), lp)
+    return jnp.where(valid, lp, V.NEG)
 
 
 def _swap(x: Array) -> Array:

@@ -209,3 +209,26 @@ def test_vmap_over_mdps_and_rewards_equals_loop():
     batched = jax.vmap(lambda d: mj.soft_value_iteration(mdps[0], rewards[0], horizon=7, discount=d).v)(ds)
     looped = jnp.stack([mj.soft_value_iteration(mdps[0], rewards[0], horizon=7, discount=d).v for d in ds])
     np.testing.assert_allclose(batched, looped, rtol=1e-6, atol=1e-6)
+
+
+def test_log_policy_at_gathers_the_backups_log_policy(x64, jit_mode, mdp_kind):
+    """The log-likelihood's per-demonstration log π (planning.log_policy_at) equals the full
+    log-policy plane at every (s, a), masked actions, terminal states and impossible q included."""
+    from maxent_jax import planning
+
+    rng = np.random.default_rng(11)
+    arrays = random_dense(rng, 7, 3, num_successors=3, masked=True, terminal=True)
+    mdp = mdp_kind(arrays)
+    r_as = jnp.asarray(rng.normal(size=(3, 7)))
+    v_next = jnp.asarray(rng.normal(size=7)).at[2].set(-1e30)  # an impossible successor value
+    s = jnp.repeat(jnp.arange(7), 3)
+    a = jnp.tile(jnp.arange(3), 7)
+
+    def both(m):
+        ops = m.planes()
+        b = planning.soft_backup(ops, r_as, v_next, 1.0, "causal")
+        return b.log_policy[a, s], planning.log_policy_at(ops, b, s, a)
+
+    full, gathered = jit_mode(both)(mdp)
+    np.testing.assert_array_equal(np.asarray(gathered), np.asarray(full))
+    assert np.all(np.isfinite(np.asarray(full)))
