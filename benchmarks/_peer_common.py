@@ -12,6 +12,7 @@ import resource
 import statistics
 import time
 from dataclasses import dataclass
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
@@ -106,6 +107,11 @@ def make_mdp(kind: str, size: int, *, seed=0, num_actions: int = 4) -> NumpyMDP:
     if kind == "dense":
         return dense_random(size, num_actions, seed=seed)
     raise ValueError(f"make_mdp: unknown kind {kind!r} (expected 'sparse', 'grid' or 'dense')")
+
+
+def make_batch(kind: str, size: int, *, batch: int = 0, seed=0, num_actions: int = 4) -> list[NumpyMDP]:
+    """The MDPs of one case: seeds seed..seed+batch-1 (one MDP when batch is 0)."""
+    return [make_mdp(kind, size, seed=seed + i, num_actions=num_actions) for i in range(batch or 1)]
 
 
 def to_dense(m: NumpyMDP) -> np.ndarray:
@@ -304,6 +310,40 @@ def jax_functions(horizon: int):
         return jax.grad(lambda r: mx.log_likelihood(mdp, r, demos, horizon=horizon))(reward)
 
     return pass_fn, grad_fn
+
+
+class JaxCase(NamedTuple):
+    """The maxent_jax side of one benchmark case: the NumPy MDPs it came from, the (vmapped when
+    batched) pass and gradient functions, and their arguments."""
+
+    mdps_np: list
+    pass_fn: Callable
+    grad_fn: Callable
+    mdp: Any
+    reward: Any
+    demos: Any
+
+
+def jax_case(kind: str, size: int, *, horizon: int, dtype, batch: int = 0, seed: int = 0,
+             num_actions: int = 4) -> JaxCase:
+    """Build a case: `batch` MDPs (seeds seed..seed+batch-1) stacked for jax.vmap, or one MDP;
+    32 demonstrations per MDP; reward and MDP in `dtype`."""
+    import jax
+    import jax.numpy as jnp
+    import maxent_jax as mx
+
+    ms = make_batch(kind, size, batch=batch, seed=seed, num_actions=num_actions)
+    mdps = [jax_mdp(m, dtype) for m in ms]
+    rewards = [jnp.asarray(m.reward, dtype) for m in ms]
+    demos = []
+    for i, m in enumerate(ms):
+        s, a = sample_demos(m, horizon, 32, seed=100 + i)
+        demos.append(mx.Demonstrations(jnp.asarray(s), jnp.asarray(a)))
+    pass_fn, grad_fn = jax_functions(horizon)
+    if not batch:
+        return JaxCase(ms, pass_fn, grad_fn, mdps[0], rewards[0], demos[0])
+    stack = lambda xs: jax.tree_util.tree_map(lambda *l: jnp.stack(l), *xs)  # noqa: E731
+    return JaxCase(ms, jax.vmap(pass_fn), jax.vmap(grad_fn), stack(mdps), stack(rewards), stack(demos))
 
 
 def compile_fn(fn, args):

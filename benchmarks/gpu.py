@@ -49,29 +49,15 @@ def cases(smoke: bool):
 
 
 def run_case(c, *, dtype_name, reps):
-    import jax
     import jax.numpy as jnp
-    import maxent_jax as mx
 
     dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
     T, n = c["horizon"], c.get("batch", 0)
-    ms = [pc.make_mdp(c["kind"], c["size"], seed=i) for i in range(max(n, 1))]
-    mdps = [pc.jax_mdp(m, dtype) for m in ms]
-    rewards = [jnp.asarray(m.reward, dtype) for m in ms]
-    demos = []
-    for i, m in enumerate(ms):
-        s, a = pc.sample_demos(m, T, 32, seed=100 + i)
-        demos.append(mx.Demonstrations(jnp.asarray(s), jnp.asarray(a)))
-    pass_fn, grad_fn = pc.jax_functions(T)
-    if n:
-        stack = lambda xs: jax.tree_util.tree_map(lambda *l: jnp.stack(l), *xs)  # noqa: E731
-        args_p = (stack(mdps), stack(rewards))
-        args_g = args_p + (stack(demos),)
-        pass_fn, grad_fn = jax.vmap(pass_fn), jax.vmap(grad_fn)
-    else:
-        args_p = (mdps[0], rewards[0])
-        args_g = args_p + (demos[0],)
-    del mdps
+    case = pc.jax_case(c["kind"], c["size"], horizon=T, dtype=dtype, batch=n)
+    ms, pass_fn, grad_fn = case.mdps_np, case.pass_fn, case.grad_fn
+    args_p = (case.mdp, case.reward)
+    args_g = args_p + (case.demos,)
+    del case
     pass_c, pass_compile = pc.compile_fn(pass_fn, args_p)
     vis = np.asarray(pass_c(*args_p))
     first = vis[0] if n else vis

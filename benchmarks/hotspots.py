@@ -22,32 +22,10 @@ import json
 import os
 import sys
 import tempfile
-import time
-
-import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import _peer_common as pc  # noqa: E402
-
-
-def build(kind, size, batch, horizon, dtype):
-    import jax
-    import jax.numpy as jnp
-    import maxent_jax as mx
-
-    ms = [pc.make_mdp(kind, size, seed=i) for i in range(batch or 1)]
-    mdps = [pc.jax_mdp(m, dtype) for m in ms]
-    rewards = [jnp.asarray(m.reward, dtype) for m in ms]
-    demos = []
-    for i, m in enumerate(ms):
-        s, a = pc.sample_demos(m, horizon, 32, seed=100 + i)
-        demos.append(mx.Demonstrations(jnp.asarray(s), jnp.asarray(a)))
-    pass_fn, grad_fn = pc.jax_functions(horizon)
-    if not batch:
-        return pass_fn, grad_fn, mdps[0], rewards[0], demos[0]
-    stack = lambda xs: jax.tree_util.tree_map(lambda *l: jnp.stack(l), *xs)  # noqa: E731
-    return jax.vmap(pass_fn), jax.vmap(grad_fn), stack(mdps), stack(rewards), stack(demos)
 
 
 def trace_summary(compiled, args, *, calls=5, top=25):
@@ -81,11 +59,11 @@ def main(argv=None):
     ap.add_argument("--hlo", default=None, help="write the optimised HLO text here")
     args = ap.parse_args(argv)
 
-    import jax
     import jax.numpy as jnp
     import maxent_jax as mx
 
-    pass_fn, grad_fn, mdp, reward, demos = build(args.kind, args.size, args.batch, args.horizon, jnp.float32)
+    case = pc.jax_case(args.kind, args.size, horizon=args.horizon, dtype=jnp.float32, batch=args.batch)
+    pass_fn, grad_fn, mdp, reward, demos = case.pass_fn, case.grad_fn, case.mdp, case.reward, case.demos
     print(f"# maxent_jax from {os.path.dirname(mx.__file__)}; {pc.load_note()}")
     for name, fn, fargs in (("pass", pass_fn, (mdp, reward)), ("grad", grad_fn, (mdp, reward, demos))):
         compiled, compile_s = pc.compile_fn(fn, fargs)

@@ -45,40 +45,24 @@ PEER_DENSE_LIMIT = 600 * 2**20  # largest dense float64 [S, A, S] array handed t
 # --------------------------------------------------------------------------------------------
 
 
-def _batch_arrays(spec):
-    n = spec.get("batch", 0) or 1
-    ms = [pc.make_mdp(spec["kind"], spec["size"], seed=spec.get("seed", 0) + i, num_actions=spec.get("num_actions", 4)) for i in range(n)]
-    return ms
-
-
 def run_jax_case(spec) -> dict:
     import jax
 
     if spec["dtype"] == "float64":
         jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
-    import maxent_jax as mx
 
     dtype = jnp.float64 if spec["dtype"] == "float64" else jnp.float32
     horizon = spec["horizon"]
-    ms = _batch_arrays(spec)
     batched = bool(spec.get("batch"))
     t0 = time.perf_counter()
-    mdps = [pc.jax_mdp(m, dtype) for m in ms]
-    rewards = [jnp.asarray(m.reward, dtype) for m in ms]
-    demo_np = [pc.sample_demos(m, horizon, 32, seed=100 + i) for i, m in enumerate(ms)]
-    demos = [mx.Demonstrations(jnp.asarray(s), jnp.asarray(a)) for s, a in demo_np]
-    if batched:
-        stack = lambda xs: jax.tree_util.tree_map(lambda *l: jnp.stack(l), *xs)  # noqa: E731
-        mdp, reward, demo = stack(mdps), stack(rewards), stack(demos)
-    else:
-        mdp, reward, demo = mdps[0], rewards[0], demos[0]
-    del mdps
+    case = pc.jax_case(spec["kind"], spec["size"], horizon=horizon, dtype=dtype, batch=spec.get("batch", 0),
+                       seed=spec.get("seed", 0), num_actions=spec.get("num_actions", 4))
+    ms, pass_fn, grad_fn = case.mdps_np, case.pass_fn, case.grad_fn
+    mdp, reward, demo = case.mdp, case.reward, case.demos
+    del case
     build_s = time.perf_counter() - t0
 
-    pass_fn, grad_fn = pc.jax_functions(horizon)
-    if batched:
-        pass_fn, grad_fn = jax.vmap(pass_fn), jax.vmap(grad_fn)
     res = {"spec": spec, "build_s": build_s, "device": str(jax.devices()[0])}
 
     # compile (timed apart), then correctness: a fast wrong answer does not count
@@ -136,7 +120,8 @@ def peers_python(venv) -> str | None:
 
 
 def run_peer(py, peer, spec, workdir, *, grad=True) -> dict:
-    ms = _batch_arrays(spec)
+    ms = pc.make_batch(spec["kind"], spec["size"], batch=spec.get("batch", 0), seed=spec.get("seed", 0),
+                       num_actions=spec.get("num_actions", 4))
     job = {
         "peer": peer,
         "horizon": spec["horizon"],
