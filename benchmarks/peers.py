@@ -222,7 +222,9 @@ def main(argv=None):
     ap.add_argument("--no-peers", action="store_true", help="maxent_jax only")
     ap.add_argument("--venv", default=os.path.join(ROOT, ".venv-peers"), help="peers' venv")
     ap.add_argument("--json", default=os.path.join(HERE, "out", "peers.json"))
-    ap.add_argument("--plot", default=os.path.join(HERE, "plots", "peers_time_vs_S.png"))
+    ap.add_argument("--plot", default=None,
+                    help="PNG to draw (default: benchmarks/plots/peers_time_vs_S.png, and only for a run "
+                         "without --only, so that a partial run does not replace README.md's plot)")
     ap.add_argument("--only", default=None, help="comma-separated kinds to run (sparse,grid,dense,batch,memory)")
     ap.add_argument("--replot", default=None, metavar="JSON", help="only redraw --plot from a saved --json")
     ap.add_argument("--_case", default=None, help=argparse.SUPPRESS)
@@ -237,6 +239,8 @@ def main(argv=None):
         if unknown:
             raise ValueError(f"--only: unknown case kinds {sorted(unknown)} "
                              "(expected a comma-separated subset of sparse,grid,dense,batch,memory)")
+    if args.plot is None and (args.replot or not args.only):
+        args.plot = os.path.join(HERE, "plots", "peers_time_vs_S.png")
     if args.replot:
         with open(args.replot) as f:
             plot(json.load(f)["records"], args.plot)
@@ -314,6 +318,9 @@ def main(argv=None):
     pc.print_table(rows, cols)
     os.makedirs(os.path.dirname(args.json), exist_ok=True)
     pc.dump_json(dict(bandwidth=bw, profile=profile, rows=rows, records=records), args.json)
+    if args.plot is None:
+        print("plot: not drawn (--only run; pass --plot FILE to draw one)")
+        return 0
     try:
         plot(records, args.plot)
         print(f"plot: {os.path.relpath(args.plot, ROOT)}")
