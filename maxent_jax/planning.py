@@ -85,12 +85,6 @@ def reward_to_sa(mdp, reward) -> Array:
 # One backup.
 
 
-def _policy_mask(mdp) -> Array:
-    """Actions a policy may put mass on: the valid ones, or all of them at action-less states."""
-    mask = mdp.mask
-    return jnp.where(mask.any(-1, keepdims=True), mask, True)
-
-
 def _reduce_planes(x: Array, op) -> Array:
     """``op``-reduce action planes ``[A, S]`` over the leading axis as A - 1 elementwise ops.
 
@@ -294,7 +288,7 @@ def _hard_backup(mdp, r_sa, v_next, discount):
 
 
 def _greedy(mdp, q):
-    pmask = _policy_mask(mdp)
+    pmask = mdp.planes().policy_mask.T
     a = jnp.argmax(jnp.where(pmask, q, -jnp.inf), axis=-1)
     return jax.nn.one_hot(a, q.shape[-1], dtype=q.dtype)
 

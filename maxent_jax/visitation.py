@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from maxent_jax import _validation as V
+from maxent_jax.mdp import TabularMDP
 from maxent_jax.planning import _fixed_point_iterate, linear_fixed_point_solver
 
 Array = jax.Array
@@ -55,9 +56,8 @@ _FORWARD_COPY_MIN_STEPS = 4
 
 @jax.jit
 def _forward(mdp, policy, d0):
-    P = getattr(mdp, "transitions", None)
-    copy = (P is not None and policy.shape[0] >= _FORWARD_COPY_MIN_STEPS
-            and P.size * P.dtype.itemsize <= _FORWARD_COPY_MAX_BYTES)
+    copy = (isinstance(mdp, TabularMDP) and policy.shape[0] >= _FORWARD_COPY_MIN_STEPS
+            and mdp.transitions.size * mdp.transitions.dtype.itemsize <= _FORWARD_COPY_MAX_BYTES)
     ops = mdp.planes(forward_copy=copy)
 
     def step(d, pi_t):
