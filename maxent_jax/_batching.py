@@ -7,8 +7,11 @@ Two kinds of batch, told apart by the batching rule of each kernel:
   values ``[S, M]`` and action planes ``[A, S, M]`` for a batch of M. A successor gather then
   fetches a contiguous row of M values per index instead of one value per (index, batch element),
   and the MDP's arrays are read once per step for the whole batch (:func:`batch_planes`).
-* **A batch of MDPs** (any MDP leaf batched): the plain kernel, vectorised with ``jax.vmap``
-  (a ``lax.map`` was measured and was not faster; see :func:`_vectorised`).
+* **A batch of MDPs** (any MDP leaf batched): sparse MDPs with their own dynamics run the plain
+  kernel once on their block-diagonal MDP of M·S states (:func:`block_diagonal`); any other
+  batch of MDPs (dense ones, or shared dynamics with batched goals, masks or starts) runs the
+  plain kernel vectorised with ``jax.vmap``. The pullbacks of a batch of MDPs are the plain
+  kernel's, vectorised.
 
 Users call nothing special: each kernel is wrapped by :func:`shared_mdp_call`, a
 ``jax.custom_batching.custom_vmap`` whose rule tells the two apart. ``custom_vmap`` has no reverse
@@ -27,7 +30,7 @@ import numpy as np
 from jax.custom_batching import custom_vmap
 
 from maxent_jax import _validation as V
-from maxent_jax.mdp import _UNROLL, TabularMDP, _DensePlanes, _SparsePlanes, logsumexp_list
+from maxent_jax.mdp import _UNROLL, SparseMDP, TabularMDP, _DensePlanes, _SparsePlanes, logsumexp_list
 
 Array = jax.Array
 tree_map = jax.tree_util.tree_map
@@ -125,29 +128,72 @@ def outermost(x: Array) -> Array:
 
 
 # --------------------------------------------------------------------------------------------
-# Many MDPs: the plain kernel, vectorised.
+# Many MDPs: one block-diagonal MDP, or the plain kernel vectorised.
 
 
 def _vectorised(fn, in_batched, args):
-    """``jax.vmap(fn)`` over the leaves flagged in ``in_batched`` (axis 0). A ``lax.map`` of the
-    plain kernel was measured as the alternative and is not faster at any size tried (S = 64 to
-    4096, 16 to 256 MDPs; benchmarks/README.md), so stacked MDPs are always vectorised."""
+    """``jax.vmap(fn)`` over the leaves flagged in ``in_batched`` (axis 0)."""
     return jax.vmap(fn, in_axes=tree_map(lambda b: 0 if b else None, in_batched))(*args)
+
+
+def stacks_dynamics(mdp, flags) -> bool:
+    """Whether a batch of sparse MDPs has its own dynamics per element (``successors`` or
+    ``probabilities`` batched): the case :func:`block_diagonal` serves. A batch that shares the
+    dynamics and varies only ``terminal`` (a vmap over goals), the mask or the start stays
+    vectorised: a block-diagonal copy would repeat the shared successors M times."""
+    return isinstance(mdp, SparseMDP) and bool(flags.successors or flags.probabilities)
+
+
+def merge_states(x, batched: bool, axis_size: int):
+    """``[M, S, ...] -> [M·S, ...]`` (``x`` ``[S, ...]`` is broadcast to the batch first)."""
+    x = x if batched else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x))
+    return x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:])
+
+
+def split_states(y, axis_size: int, axis: int):
+    """The inverse of :func:`merge_states` on axis ``axis`` of ``y``, with the batch moved first:
+    ``[..., M·S, ...] -> [M, ..., S, ...]``."""
+    y = y.reshape(y.shape[:axis] + (axis_size, -1) + y.shape[axis + 1:])
+    return jnp.moveaxis(y, axis, 0)
+
+
+def block_diagonal(mdp, flags, axis_size: int):
+    """M sparse MDPs of S states (leaves flagged in ``flags`` carry the batch on axis 0) as one
+    :class:`SparseMDP` of M·S states: element m's states are m·S .. m·S + S - 1 and its
+    successors are offset by m·S, so no path leaves its block.
+
+    Why: under ``jax.vmap`` every per-step gather and scatter of a stack of MDPs is a batched
+    gather / scatter, which XLA:CPU runs at 2-3 ns per element with per-step index copies; on
+    the block-diagonal MDP they are the single kernel's one-dimensional gathers and scatters,
+    with block-local (cache-friendly) indices, and one call runs all M. ``features`` are
+    dropped (the kernels take rewards, not features)."""
+    M, S = axis_size, mdp.num_states
+    merge = lambda name: (None if getattr(mdp, name) is None  # noqa: E731
+                          else merge_states(getattr(mdp, name), bool(getattr(flags, name)), M))
+    succ = mdp.successors if flags.successors else jnp.broadcast_to(mdp.successors, (M,) + mdp.successors.shape)
+    succ = succ + (jnp.arange(M, dtype=succ.dtype) * S)[:, None, None, None]
+    return mdp.replace(successors=succ.reshape((M * S,) + succ.shape[2:]), probabilities=merge("probabilities"),
+                       initial=merge("initial"), action_mask=merge("action_mask"), features=None,
+                       terminal=merge("terminal"))
 
 
 # --------------------------------------------------------------------------------------------
 # One shared MDP: chunks of the batch.
 
-# The shared-MDP kernels run the batch in chunks of m elements (a lax.map over chunks): with
-# the whole batch at once the per-step planes and the arrays stacked over T grow M-fold, leave the
-# caches and cost more in memory traffic (and fresh pages) than the shared gathers save.
-# num_states * m is kept near this (measured with benchmarks/batched.py; benchmarks/README.md).
-CHUNK_ELEMENTS = 1 << 13
+# The shared-MDP kernels run the whole batch at once unless one of their stacked [T, A, S, M]
+# arrays would pass CHUNK_ELEMENTS elements (1 GiB of float32); then the batch runs in chunks of m
+# (a lax.map over chunks), which bounds the kernel's temporaries (its reverse pass's residuals
+# above all). Chunks are a memory guard, not a speed-up: one batch is faster at every size
+# measured (S = 1,024 to 16,384, M = 64 and 256; benchmarks/README.md), because under one jit
+# XLA cancels the public-layout transposes between the backward and forward kernels, which each
+# chunk of a lax.map has to do (at S = 4,096, M = 256: 1.9 s as one batch, 4.8 s in chunks of 64).
+CHUNK_ELEMENTS = 1 << 28
 
 
-def chunk_size(num_states: int, axis_size: int) -> int:
-    """The largest divisor m of ``axis_size`` with ``num_states * m <= CHUNK_ELEMENTS`` (>= 1)."""
-    limit = max(1, CHUNK_ELEMENTS // max(1, num_states))
+def chunk_size(item_elements: int, axis_size: int) -> int:
+    """The largest divisor m of ``axis_size`` with ``item_elements * m <= CHUNK_ELEMENTS``
+    (>= 1), ``item_elements`` being the size of a kernel's largest per-element array (T·S·A)."""
+    limit = max(1, CHUNK_ELEMENTS // max(1, item_elements))
     return max(d for d in range(1, axis_size + 1) if axis_size % d == 0 and d <= limit)
 
 
@@ -214,26 +260,30 @@ def _broadcast_args(axis_size, in_batched, args):
     return (args[0], *out), ints_batched
 
 
-def shared_mdp_call(plain, batched, mdp, *args):
+def shared_mdp_call(plain, batched, mdp, *args, vectorised=None, item_elements=None):
     """``plain(mdp, *args)``, with a batching rule for ``jax.vmap``.
 
     Under ``vmap`` with ``mdp`` unbatched, ``batched(mdp, *args, demos_batched=...)`` runs instead,
-    in chunks (:func:`chunk_size`): every floating leaf of ``args`` then has the batch on axis 0
+    in chunks (:func:`chunk_size` of ``item_elements``, the size of the kernel's largest array per
+    batch element; default S): every floating leaf of ``args`` then has the batch on axis 0
     (broadcast where it was not batched), the integer leaves too when ``demos_batched``; it
     returns ``plain``'s outputs with a leading batch axis. With any MDP leaf batched the plain
-    kernel is vectorised. Gradients (``jax.grad`` inside or outside the ``vmap``) take the same
-    paths.
+    kernel runs as ``vectorised(axis_size, in_batched, args)`` when given (an equivalent of
+    ``jax.vmap(plain)``, e.g. on :func:`block_diagonal`), else vectorised. Gradients (``jax.grad`` inside or outside the
+    ``vmap``) take the same paths, except that with the MDP batched the pullback is always the
+    plain kernel's, vectorised.
     """
-    num_states = mdp.num_states
+    vectorised = (lambda _, flags, xs: _vectorised(plain, flags, xs)) if vectorised is None else vectorised
+    item_elements = mdp.num_states if item_elements is None else item_elements
 
     def rule(axis_size, in_batched, *xs):
         in_batched = tuple(in_batched)
         if any(tree_leaves(in_batched[0])):
-            out = _vectorised(plain, in_batched, xs)
+            out = vectorised(axis_size, in_batched, xs)
         else:
             xs, ints_batched = _broadcast_args(axis_size, in_batched, xs)
             out = _in_chunks(lambda *a: batched(xs[0], *a, demos_batched=ints_batched), axis_size,
-                             chunk_size(num_states, axis_size), xs[1:], ints_batched)
+                             chunk_size(item_elements, axis_size), xs[1:], ints_batched)
         return out, tree_map(lambda _: True, out)
 
     @custom_vmap
@@ -262,7 +312,7 @@ def shared_mdp_call(plain, batched, mdp, *args):
             # element as vmap requires (compiled away unless something differentiates the MDP).
             arg_ct = _in_chunks(
                 lambda a, c: _pullback(lambda *b: batched(mdp, *b, demos_batched=ints_batched), a, c),
-                axis_size, chunk_size(num_states, axis_size), (bx[1:], ct), ints_batched)
+                axis_size, chunk_size(item_elements, axis_size), (bx[1:], ct), ints_batched)
             arg_axes = tree_map(lambda b: 0 if b else None, xs_b[1:])
             mdp_ct = jax.vmap(lambda a, c: _pullback(lambda m: plain(m, *a), (mdp,), c),
                               in_axes=(arg_axes, 0))(xs[1:], ct)

@@ -123,7 +123,8 @@ def _one_goal_log_probs(mdp, r_sa, discount, goal, states, actions, step_mask, *
     opts = dict(horizon=horizon, method=method, every=every)
     lp = _batching.shared_mdp_call(functools.partial(_finite_log_probs_plain, **opts),
                                    functools.partial(_finite_log_probs_batched, **opts),
-                                   mdp, r_sa, discount, v_T, states, actions, step_mask)
+                                   mdp, r_sa, discount, v_T, states, actions, step_mask,
+                                   item_elements=horizon * r_sa.size)
     return lp, jnp.array(True)
 
 

@@ -319,6 +319,24 @@ def _soft_finite_batched(mdp, r_sa, discount, v_T, *, horizon, method, demos_bat
     return SoftValues(plane(b.policy), plane(b.log_policy), plane(b.q), v, jnp.ones((M,), bool))
 
 
+def _soft_finite_stacked(axis_size, in_batched, xs, *, horizon, method):
+    """:func:`_soft_finite_plain` for a batch of MDPs: on their block-diagonal MDP when they
+    stack sparse dynamics (``maxent_jax._batching.block_diagonal``), else vectorised."""
+    plain = functools.partial(_soft_finite_plain, horizon=horizon, method=method)
+    mdp, r_sa, discount, v_T = xs
+    flags = in_batched
+    if not _batching.stacks_dynamics(mdp, flags[0]):
+        return _batching._vectorised(plain, in_batched, xs)
+    M, S = axis_size, mdp.num_states
+    # A per-element discount becomes a per-state one: soft_backup broadcasts it over [A, M·S].
+    d = jnp.repeat(discount, S) if flags[2] else discount
+    out = plain(_batching.block_diagonal(mdp, flags[0], M), _batching.merge_states(r_sa, flags[1], M), d,
+                _batching.merge_states(v_T, flags[3], M))
+    split = lambda x: _batching.split_states(x, M, 1)  # noqa: E731  [T, M·S, ...] -> [M, T, S, ...]
+    return SoftValues(split(out.policy), split(out.log_policy), split(out.q), split(out.v),
+                      jnp.broadcast_to(out.converged, (M,)))
+
+
 @functools.partial(jax.jit, static_argnames=("horizon", "method", "boundary", "max_iterations"))
 def _soft_finite(mdp, r_sa, discount, goal=None, *, horizon, method, boundary,
                  max_iterations=10_000) -> SoftValues:
@@ -329,7 +347,9 @@ def _soft_finite(mdp, r_sa, discount, goal=None, *, horizon, method, boundary,
     mdp, v_T = goal_boundary(mdp, r_sa, discount, boundary, goal, max_iterations=max_iterations)
     opts = dict(horizon=horizon, method=method)
     return _batching.shared_mdp_call(functools.partial(_soft_finite_plain, **opts),
-                                     functools.partial(_soft_finite_batched, **opts), mdp, r_sa, discount, v_T)
+                                     functools.partial(_soft_finite_batched, **opts), mdp, r_sa, discount, v_T,
+                                     vectorised=functools.partial(_soft_finite_stacked, **opts),
+                                     item_elements=horizon * r_sa.size)
 
 
 # Below this many ulps of |x| a step is rounding noise: the iteration cannot get closer, so it

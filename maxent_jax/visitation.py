@@ -110,9 +110,25 @@ def _forward_batched(mdp, policy, d0, *, demos_batched=False):
     return jnp.swapaxes(d, 0, 1), jnp.transpose(d_as, (3, 0, 2, 1))
 
 
+def _forward_stacked(axis_size, in_batched, xs):
+    """:func:`_forward_plain` for a batch of MDPs: on their block-diagonal MDP when they stack
+    sparse dynamics (``maxent_jax._batching.block_diagonal``), else vectorised."""
+    mdp, policy, d0 = xs
+    flags = in_batched
+    if not _batching.stacks_dynamics(mdp, flags[0]):
+        return _batching._vectorised(_forward_plain, in_batched, xs)
+    M = axis_size
+    # [M, T, S, A] -> [T, M·S, A]: a copy of contiguous [S, A] blocks.
+    pol = policy if flags[1] else jnp.broadcast_to(policy, (M,) + policy.shape)
+    pol = jnp.moveaxis(pol, 0, 1).reshape((pol.shape[1], -1, pol.shape[-1]))
+    d, d_as = _forward_plain(_batching.block_diagonal(mdp, flags[0], M), pol, _batching.merge_states(d0, flags[2], M))
+    return _batching.split_states(d, M, 1), _batching.split_states(d_as, M, 1)
+
+
 @jax.jit
 def _forward(mdp, policy, d0):
-    return _batching.shared_mdp_call(_forward_plain, _forward_batched, mdp, policy, d0)
+    return _batching.shared_mdp_call(_forward_plain, _forward_batched, mdp, policy, d0, vectorised=_forward_stacked,
+                                     item_elements=policy.size)
 
 
 def _goal_forward(mdp, policy, initial, goal, mesh):

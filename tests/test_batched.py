@@ -135,8 +135,8 @@ def test_jit_nojit_nested_and_chunked(jit_mode, monkeypatch):
         return
     _close(jax.jit(jax.vmap(jax.vmap(f)))(R.reshape(2, 2, S, A)), want.reshape(2, 2, T + 1, S))
     # Chunks of 2 (a lax.map over chunks) instead of one batch of 4, values and gradients.
-    monkeypatch.setattr(_batching, "CHUNK_ELEMENTS", 2 * S)
-    assert _batching.chunk_size(S, M) == 2
+    monkeypatch.setattr(_batching, "CHUNK_ELEMENTS", 2 * T * S * A)
+    assert _batching.chunk_size(T * S * A, M) == 2
     _close(jax.jit(jax.vmap(f))(R), want)
     g = jax.grad(lambda r: f(r)[-1] @ jnp.arange(float(S)))
     _close(jax.jit(jax.vmap(g))(R), _loop(g, R))
@@ -156,7 +156,7 @@ def test_float64(x64):
 
 
 def test_stacked_mdps_and_mdp_gradients():
-    """Batched MDP leaves take the vectorised plain kernel; a gradient w.r.t. the shared MDP's
+    """Stacked MDPs equal the loop; a gradient w.r.t. the shared MDP's
     probabilities under vmap is per element (the plain pullback), not the batch's sum."""
     mdps = [_mdp("sparse", "masked+terminal", seed=s) for s in range(M)]
     stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *mdps)
@@ -167,6 +167,53 @@ def test_stacked_mdps_and_mdp_gradients():
     g = jax.grad(lambda p, r: jnp.sum(f(mdp.replace(probabilities=p), r)[0] ** 2))
     got = jax.vmap(g, in_axes=(None, 0))(mdp.probabilities, R)
     _close(got, jnp.stack([g(mdp.probabilities, R[i]) for i in range(M)]))
+
+
+@pytest.mark.parametrize("method", ["causal", "ziebart2008"])
+def test_stacked_sparse_mdps_run_block_diagonal_and_equal_the_loop(method, monkeypatch):
+    """Stacked sparse dynamics run as one block-diagonal MDP (backward and forward kernels):
+    every output, the state-action visitation, per-element discounts, masked actions, terminal
+    states, dead ends and gradients equal the loop; only the probabilities stacked (shared
+    successors) takes the same path, a batch of goals (only ``terminal`` batched) does not."""
+    built = []
+    real = _batching.block_diagonal
+    monkeypatch.setattr(_batching, "block_diagonal", lambda *a: built.append(a[2]) or real(*a))
+    jax.clear_caches()
+    mdps = [_mdp("sparse", "masked+terminal", seed=s) for s in range(M - 1)] + [_dead_end_mdp("sparse", 30)]
+    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *mdps)
+    R = _rewards(31)
+    gammas = jnp.asarray([0.5, 0.8, 0.9, 1.0])
+
+    def run(m, r, g):
+        sv = mj.soft_value_iteration(m, r, horizon=T, method=method, discount=g)
+        return sv, mj.state_visitation(m, sv.policy), mj.state_action_visitation(m, sv.policy)
+
+    want = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[run(mdps[i], R[i], gammas[i]) for i in range(M)])
+    for mode in (lambda f: f, jax.jit):
+        built.clear()
+        jax.clear_caches()
+        _close(mode(jax.vmap(run))(stacked, R, gammas), want)
+        assert built == [M, M]  # soft_value_iteration and the (cached) visitation kernel
+    # A gradient through both kernels (the pullback is the plain kernel's, vectorised).
+    h = lambda m, r: jnp.sum(mj.state_visitation(m, mj.soft_value_iteration(  # noqa: E731
+        m, r, horizon=T, method=method).policy) * jnp.arange(S))
+    _close(jax.vmap(jax.grad(h, argnums=1))(stacked, R),
+           jnp.stack([jax.grad(h, argnums=1)(mdps[i], R[i]) for i in range(M)]))
+    # Only the probabilities batched: block-diagonal as well.
+    probs = jnp.stack([m.probabilities for m in mdps[:2]] * 2)
+    f = lambda p, r: run(mdps[0].replace(probabilities=p), r, 0.9)  # noqa: E731
+    built.clear()
+    jax.clear_caches()
+    _close(jax.vmap(f)(probs, R), _loop(f, probs, R))
+    assert built
+    # Goals batched (shared dynamics): vectorised, no block-diagonal copy.
+    built.clear()
+    jax.clear_caches()
+    goal = lambda g: mj.state_visitation(  # noqa: E731
+        mdps[0], mj.soft_value_iteration(mdps[0], R[0], horizon=T, goal=g, boundary="goal").policy, goal=g)
+    goals = jnp.arange(M)
+    _close(jax.vmap(goal)(goals), _loop(goal, goals))
+    assert not built
 
 
 def test_fit_under_vmap_equals_the_loop():
