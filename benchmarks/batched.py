@@ -5,7 +5,8 @@
 
 * **sweep**: one sparse MDP (A = 4, B = 4, T = 50, float32), M rewards: the batch a
   hyperparameter sweep makes (maxent_jax takes its batch-innermost fast path).
-* **mdps**: M different sparse MDPs of one shape, stacked (the plain ``jax.vmap``).
+* **mdps**: M different sparse MDPs of one shape, stacked (maxent_jax runs the plain kernels once
+  on their block-diagonal MDP of M·S states).
 
 For each case: **pass** = ``soft_value_iteration`` + ``state_visitation``; **grad** =
 ``jax.vmap(jax.grad(log_likelihood))`` w.r.t. the state reward (32 demonstrations per MDP). The
@@ -166,10 +167,11 @@ def _fmt(r):
 
 
 def crossover(dtype, reps):
-    """Stacked MDPs: jax.vmap of the pass (each kernel vectorised) vs a lax.map of the whole pass
-    (what a user can write instead) vs the loop, median CPU ms."""
-    print("\n# stacked MDPs, pass: jax.vmap vs lax.map of the whole pass vs the loop (median CPU ms)")
-    print("| S | M | vmap | lax.map of the pass | loop |\n|---|---|---|---|---|")
+    """Stacked MDPs: jax.vmap of the pass (sparse dynamics: the block-diagonal kernels) vs a
+    lax.map of the whole pass (what a user can write instead) vs the loop, median wall and CPU ms."""
+    print("\n# stacked MDPs, pass: jax.vmap (block-diagonal) vs lax.map of the whole pass vs the loop; "
+          "median wall ms (CPU ms of this process, all threads)")
+    print("| S | M | vmap | lax.map of the pass | loop | vmap vs loop (wall) |\n|---|---|---|---|---|---|")
     for S in (64, 256, 1024, 4096):
         for M in (16, 64, 256):
             if S * M > 2**18:
@@ -178,10 +180,11 @@ def crossover(dtype, reps):
             vm = jax.jit(jax.vmap(pass_fn, in_axes=axes))
             mapped = jax.jit(lambda m, r, d: jax.lax.map(lambda x: pass_fn(*x), (m, r, d)))
             single = jax.jit(pass_fn)
-            t = [median_times(f, a, reps)[1] for f, a in
+            t = [median_times(f, a, reps) for f, a in
                  ((vm, (mdp, rewards, demos)), (mapped, (mdp, rewards, demos)),
                   (lambda: [single(*it) for it in items], ()))]
-            print(f"| {S} | {M} | {t[0] * 1e3:.1f} | {t[1] * 1e3:.1f} | {t[2] * 1e3:.1f} |", flush=True)
+            cells = " | ".join(f"{w * 1e3:.1f} ({c * 1e3:.1f})" for w, c in t)
+            print(f"| {S} | {M} | {cells} | {t[2][0] / t[0][0]:.2f}x |", flush=True)
 
 
 def main(argv=None):

@@ -153,6 +153,13 @@ def test_float64(x64):
     _close(got, _loop(jax.grad(ll), R), dict(rtol=1e-12, atol=1e-12))
     sv = jax.vmap(lambda r: mj.soft_value_iteration(mdp, r, horizon=T))(R)
     _close(sv, _loop(lambda r: mj.soft_value_iteration(mdp, r, horizon=T), R), dict(rtol=1e-12, atol=1e-12))
+    # Stacked sparse MDPs (the block-diagonal kernels) in float64 as well.
+    mdps = [_mdp("sparse", "masked+terminal", seed=s) for s in range(M)]
+    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *mdps)
+    run = lambda m, r: mj.state_visitation(m, mj.soft_value_iteration(m, r, horizon=T).policy)  # noqa: E731
+    got = jax.vmap(run)(stacked, R)
+    assert got.dtype == jnp.float64
+    _close(got, jnp.stack([run(mdps[i], R[i]) for i in range(M)]), dict(rtol=1e-12, atol=1e-12))
 
 
 def test_stacked_mdps_and_mdp_gradients():
