@@ -269,9 +269,9 @@ def shared_mdp_call(plain, batched, mdp, *args, vectorised=None, item_elements=N
     (broadcast where it was not batched), the integer leaves too when ``demos_batched``; it
     returns ``plain``'s outputs with a leading batch axis. With any MDP leaf batched the plain
     kernel runs as ``vectorised(axis_size, in_batched, args)`` when given (an equivalent of
-    ``jax.vmap(plain)``, e.g. on :func:`block_diagonal`), else vectorised. Gradients (``jax.grad`` inside or outside the
-    ``vmap``) take the same paths, except that with the MDP batched the pullback is always the
-    plain kernel's, vectorised.
+    ``jax.vmap(plain)``, e.g. on :func:`block_diagonal`), else vectorised. Gradients
+    (``jax.grad`` inside or outside the ``vmap``) take the same paths, except that with the MDP
+    batched the pullback is always the plain kernel's, vectorised.
     """
     vectorised = (lambda _, flags, xs: _vectorised(plain, flags, xs)) if vectorised is None else vectorised
     item_elements = mdp.num_states if item_elements is None else item_elements
