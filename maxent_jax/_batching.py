@@ -10,8 +10,7 @@ Two kinds of batch, told apart by the batching rule of each kernel:
 * **A batch of MDPs** (any MDP leaf batched): sparse MDPs with their own dynamics run the plain
   kernel once on their block-diagonal MDP of M·S states (:func:`block_diagonal`); any other
   batch of MDPs (dense ones, or shared dynamics with batched goals, masks or starts) runs the
-  plain kernel vectorised with ``jax.vmap``. The pullbacks of a batch of MDPs are the plain
-  kernel's, vectorised.
+  plain kernel vectorised with ``jax.vmap``; the pullbacks take the same two paths.
 
 Users call nothing special: each kernel is wrapped by :func:`shared_mdp_call`, a
 ``jax.custom_batching.custom_vmap`` whose rule tells the two apart. ``custom_vmap`` has no reverse
@@ -270,9 +269,11 @@ def shared_mdp_call(plain, batched, mdp, *args, vectorised=None, item_elements=N
     returns ``plain``'s outputs with a leading batch axis. With any MDP leaf batched the plain
     kernel runs as ``vectorised(axis_size, in_batched, args)`` when given (an equivalent of
     ``jax.vmap(plain)``, e.g. on :func:`block_diagonal`), else vectorised. Gradients
-    (``jax.grad`` inside or outside the ``vmap``) take the same paths, except that with the MDP
-    batched the pullback is always the plain kernel's, vectorised.
+    (``jax.grad`` inside or outside the ``vmap``) take the same paths: the pullback of a stack of
+    sparse dynamics (:func:`stacks_dynamics`) is ``jax.vjp`` of ``vectorised``, any other batch of
+    MDPs gets the plain kernel's pullback, vectorised.
     """
+    stacked_vjp = vectorised is not None
     vectorised = (lambda _, flags, xs: _vectorised(plain, flags, xs)) if vectorised is None else vectorised
     item_elements = mdp.num_states if item_elements is None else item_elements
 
@@ -302,7 +303,15 @@ def shared_mdp_call(plain, batched, mdp, *args, vectorised=None, item_elements=N
         xs = tuple(xs)
         ct = tree_map(lambda c, b: c if b else jnp.broadcast_to(c, (axis_size,) + c.shape), ct, ct_b)
         ct_b = tree_map(lambda _: True, ct_b)
-        if any(tree_leaves(xs_b[0])):
+        if stacked_vjp and stacks_dynamics(xs[0], xs_b[0]):
+            # Every floating leaf broadcast to the batch, so that the block-diagonal kernel's
+            # reverse pass gives each element its own cotangent (vmap semantics) for shared
+            # leaves too; unused ones are compiled away.
+            flags = tree_map(lambda x, b: True if _is_float(x) else b, xs, xs_b)
+            bx = tree_map(lambda x, b: x if b or not _is_float(x) else jnp.broadcast_to(x, (axis_size,) + x.shape),
+                          xs, xs_b)
+            out = _pullback(lambda *a: vectorised(axis_size, flags, a), bx, ct)
+        elif any(tree_leaves(xs_b[0])):
             out = _vectorised(lambda a, c: _pullback(plain, a, c), (xs_b, ct_b), (xs, ct))
         else:
             bx, ints_batched = _broadcast_args(axis_size, xs_b, xs)

@@ -59,6 +59,10 @@ def _close(a, b, tol=TOL):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), **tol)
 
 
+def _stack(trees):
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
+
+
 def _loop(f, *batched):
     outs = [f(*(x[i] for x in batched)) for i in range(batched[0].shape[0])]
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *outs)
@@ -206,6 +210,34 @@ def test_stacked_sparse_mdps_run_block_diagonal_and_equal_the_loop(method, monke
         m, r, horizon=T, method=method).policy) * jnp.arange(S))
     _close(jax.vmap(jax.grad(h, argnums=1))(stacked, R),
            jnp.stack([jax.grad(h, argnums=1)(mdps[i], R[i]) for i in range(M)]))
+    # The log-likelihood (demonstrations stacked or shared) and its gradients w.r.t. the reward and
+    # the stacked probabilities: block-diagonal forward and reverse passes, no vectorised kernel.
+    keys = jax.random.split(jax.random.PRNGKey(5), M)
+    demo_list = [mj.sample_demonstrations(k, m, mj.soft_value_iteration(m, R[0], horizon=T).policy,
+                                          num_trajectories=6) for k, m in zip(keys[:-1], mdps[:-1])]
+    demo_list.append(_demos_around_dead_end(mdps[-1], R[0], keys[-1]))
+    demos = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *demo_list)
+    ll = lambda p, r, d, m: mj.log_likelihood(m.replace(probabilities=p), r, d, horizon=T,  # noqa: E731
+                                              method=method)
+    dll = jax.grad(ll, argnums=(0, 1))
+    vectorised = []
+    real_vectorised = _batching._vectorised
+    monkeypatch.setattr(_batching, "_vectorised", lambda *a: vectorised.append(1) or real_vectorised(*a))
+    jax.clear_caches()
+    # Shared demonstrations need one support: MDP 0 with its probabilities perturbed per element.
+    p0 = mdps[0].probabilities
+    noise = jnp.asarray(np.random.default_rng(32).uniform(0.5, 1.5, size=(M,) + p0.shape))
+    p_k = p0 * noise / jnp.sum(p0 * noise, -1, keepdims=True)
+    p_k = jnp.where(jnp.sum(p0, -1, keepdims=True) > 0, p_k, 0.0)
+    same = [mdps[0].replace(probabilities=p_k[i]) for i in range(M)]
+    for elems, ds, d_arg, d_axis in ((mdps, demo_list, demos, 0), (same, [demo_list[0]] * M, demo_list[0], None)):
+        st = _stack(elems)
+        axes = (0, 0, d_axis, 0)
+        _close(jax.vmap(ll, in_axes=axes)(st.probabilities, R, d_arg, st),
+               jnp.stack([ll(elems[i].probabilities, R[i], ds[i], elems[i]) for i in range(M)]))
+        _close(jax.vmap(dll, in_axes=axes)(st.probabilities, R, d_arg, st),
+               _stack([dll(elems[i].probabilities, R[i], ds[i], elems[i]) for i in range(M)]))
+    assert not vectorised
     # Only the probabilities batched: block-diagonal as well.
     probs = jnp.stack([m.probabilities for m in mdps[:2]] * 2)
     f = lambda p, r: run(mdps[0].replace(probabilities=p), r, 0.9)  # noqa: E731
