@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 import maxent_jax as mj
+import reference as ref
 
 BENCH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
 sys.path.insert(0, BENCH)
@@ -41,14 +42,8 @@ def imitation_style_partition(P, r, horizon):
 
 
 def imitation_style_occupancy(P, pi, initial):
-    T = pi.shape[0]
-    S, A, _ = P.shape
-    D = np.zeros((T + 1, S))
-    D[0] = initial
-    for t in range(T):
-        for a in range(A):
-            D[t + 1] += (D[t] * pi[t, :, a]) @ P[:, a, :]
-    return D
+    """imitation's undiscounted D [T + 1, S] (tests/reference.py holds the recurrence)."""
+    return ref.imitation_occupancy(P, initial, pi, 1.0)[0]
 
 
 @pytest.mark.parametrize("kind,size", [("sparse", 40), ("grid", 5), ("dense", 30)])
