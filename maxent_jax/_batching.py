@@ -149,6 +149,12 @@ def merge_states(x, batched: bool, axis_size: int):
     return x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:])
 
 
+def per_state(x, batched: bool, num_states: int):
+    """A per-element scalar (a discount) ``[M]`` as the per-state ``[M·S]`` of the block-diagonal
+    MDP (the backups broadcast it over ``[A, M·S]``); unbatched, unchanged."""
+    return jnp.repeat(x, num_states) if batched else x
+
+
 def split_states(y, axis_size: int, axis: int):
     """The inverse of :func:`merge_states` on axis ``axis`` of ``y``, with the batch moved first:
     ``[..., M·S, ...] -> [M, ..., S, ...]``."""
@@ -259,28 +265,30 @@ def _broadcast_args(axis_size, in_batched, args):
     return (args[0], *out), ints_batched
 
 
-def shared_mdp_call(plain, batched, mdp, *args, vectorised=None, item_elements=None):
+def shared_mdp_call(plain, batched, mdp, *args, stacked=None, item_elements=None):
     """``plain(mdp, *args)``, with a batching rule for ``jax.vmap``.
 
     Under ``vmap`` with ``mdp`` unbatched, ``batched(mdp, *args, demos_batched=...)`` runs instead,
     in chunks (:func:`chunk_size` of ``item_elements``, the size of the kernel's largest array per
     batch element; default S): every floating leaf of ``args`` then has the batch on axis 0
     (broadcast where it was not batched), the integer leaves too when ``demos_batched``; it
-    returns ``plain``'s outputs with a leading batch axis. With any MDP leaf batched the plain
-    kernel runs as ``vectorised(axis_size, in_batched, args)`` when given (an equivalent of
-    ``jax.vmap(plain)``, e.g. on :func:`block_diagonal`), else vectorised. Gradients
-    (``jax.grad`` inside or outside the ``vmap``) take the same paths: the pullback of a stack of
-    sparse dynamics (:func:`stacks_dynamics`) is ``jax.vjp`` of ``vectorised``, any other batch of
-    MDPs gets the plain kernel's pullback, vectorised.
+    returns ``plain``'s outputs with a leading batch axis. A stack of sparse dynamics
+    (:func:`stacks_dynamics`) runs ``stacked(axis_size, in_batched, args)`` when given (an
+    equivalent of ``jax.vmap(plain)`` on :func:`block_diagonal`); any other batch of MDPs runs the
+    plain kernel vectorised. Gradients (``jax.grad`` inside or outside the ``vmap``) take the same
+    paths: the pullback of a stack is ``jax.vjp`` of ``stacked``.
     """
-    stacked_vjp = vectorised is not None
-    vectorised = (lambda _, flags, xs: _vectorised(plain, flags, xs)) if vectorised is None else vectorised
+
+    def runs_stacked(mdp, flags):
+        return stacked is not None and stacks_dynamics(mdp, flags)
     item_elements = mdp.num_states if item_elements is None else item_elements
 
     def rule(axis_size, in_batched, *xs):
         in_batched = tuple(in_batched)
-        if any(tree_leaves(in_batched[0])):
-            out = vectorised(axis_size, in_batched, xs)
+        if runs_stacked(xs[0], in_batched[0]):
+            out = stacked(axis_size, in_batched, xs)
+        elif any(tree_leaves(in_batched[0])):
+            out = _vectorised(plain, in_batched, xs)
         else:
             xs, ints_batched = _broadcast_args(axis_size, in_batched, xs)
             out = _in_chunks(lambda *a: batched(xs[0], *a, demos_batched=ints_batched), axis_size,
@@ -303,14 +311,14 @@ def shared_mdp_call(plain, batched, mdp, *args, vectorised=None, item_elements=N
         xs = tuple(xs)
         ct = tree_map(lambda c, b: c if b else jnp.broadcast_to(c, (axis_size,) + c.shape), ct, ct_b)
         ct_b = tree_map(lambda _: True, ct_b)
-        if stacked_vjp and stacks_dynamics(xs[0], xs_b[0]):
+        if runs_stacked(xs[0], xs_b[0]):
             # Every floating leaf broadcast to the batch, so that the block-diagonal kernel's
             # reverse pass gives each element its own cotangent (vmap semantics) for shared
             # leaves too; unused ones are compiled away.
             flags = tree_map(lambda x, b: True if _is_float(x) else b, xs, xs_b)
             bx = tree_map(lambda x, b: x if b or not _is_float(x) else jnp.broadcast_to(x, (axis_size,) + x.shape),
                           xs, xs_b)
-            out = _pullback(lambda *a: vectorised(axis_size, flags, a), bx, ct)
+            out = _pullback(lambda *a: stacked(axis_size, flags, a), bx, ct)
         elif any(tree_leaves(xs_b[0])):
             out = _vectorised(lambda a, c: _pullback(plain, a, c), (xs_b, ct_b), (xs, ct))
         else:

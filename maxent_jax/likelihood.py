@@ -124,7 +124,7 @@ def _one_goal_log_probs(mdp, r_sa, discount, goal, states, actions, step_mask, *
     lp = _batching.shared_mdp_call(functools.partial(_finite_log_probs_plain, **opts),
                                    functools.partial(_finite_log_probs_batched, **opts),
                                    mdp, r_sa, discount, v_T, states, actions, step_mask,
-                                   vectorised=functools.partial(_finite_log_probs_stacked, **opts),
+                                   stacked=functools.partial(_finite_log_probs_stacked, **opts),
                                    item_elements=horizon * r_sa.size)
     return lp, jnp.array(True)
 
@@ -173,21 +173,20 @@ def _finite_log_probs_batched(mdp, r_sa, discount, v_T, states, actions, step_ma
 
 
 def _finite_log_probs_stacked(axis_size, in_batched, xs, *, horizon, method, every):
-    """:func:`_finite_log_probs_plain` for a batch of MDPs: on their block-diagonal MDP when they
-    stack sparse dynamics (``maxent_jax._batching.block_diagonal``; trajectory n of element m
-    becomes trajectory m·N + n, its states offset by m·S), else vectorised: ``[M, N]``."""
-    plain = functools.partial(_finite_log_probs_plain, horizon=horizon, method=method, every=every)
+    """:func:`_finite_log_probs_plain` for a stack of sparse dynamics, on its block-diagonal MDP
+    (``maxent_jax._batching.block_diagonal``; trajectory n of element m becomes trajectory
+    m·N + n, its states offset by m·S): ``[M, N]``."""
     mdp, r_sa, discount, v_T, states, actions, step_mask = xs
     flags = in_batched
-    if not _batching.stacks_dynamics(mdp, flags[0]):
-        return _batching._vectorised(plain, in_batched, xs)
     M, S = axis_size, mdp.num_states
     demo = lambda x, b: _batching.merge_states(x, b, M)  # noqa: E731  [M, N, ...] -> [M·N, ...]
     states = states if flags[4] else jnp.broadcast_to(states, (M,) + states.shape)
     states = states + (jnp.arange(M, dtype=states.dtype) * S)[:, None, None]
-    lp = plain(_batching.block_diagonal(mdp, flags[0], M), _batching.merge_states(r_sa, flags[1], M),
-               jnp.repeat(discount, S) if flags[2] else discount, _batching.merge_states(v_T, flags[3], M),
-               demo(states, True), demo(actions, flags[5]), demo(step_mask, flags[6]))
+    lp = _finite_log_probs_plain(
+        _batching.block_diagonal(mdp, flags[0], M), _batching.merge_states(r_sa, flags[1], M),
+        _batching.per_state(discount, flags[2], S), _batching.merge_states(v_T, flags[3], M),
+        demo(states, True), demo(actions, flags[5]), demo(step_mask, flags[6]),
+        horizon=horizon, method=method, every=every)
     return lp.reshape(M, -1)
 
 

@@ -320,18 +320,14 @@ def _soft_finite_batched(mdp, r_sa, discount, v_T, *, horizon, method, demos_bat
 
 
 def _soft_finite_stacked(axis_size, in_batched, xs, *, horizon, method):
-    """:func:`_soft_finite_plain` for a batch of MDPs: on their block-diagonal MDP when they
-    stack sparse dynamics (``maxent_jax._batching.block_diagonal``), else vectorised."""
-    plain = functools.partial(_soft_finite_plain, horizon=horizon, method=method)
+    """:func:`_soft_finite_plain` for a stack of sparse dynamics, on its block-diagonal MDP
+    (``maxent_jax._batching.block_diagonal``): outputs with a leading ``[M]``."""
     mdp, r_sa, discount, v_T = xs
-    flags = in_batched
-    if not _batching.stacks_dynamics(mdp, flags[0]):
-        return _batching._vectorised(plain, in_batched, xs)
     M, S = axis_size, mdp.num_states
-    # A per-element discount becomes a per-state one: soft_backup broadcasts it over [A, M·S].
-    d = jnp.repeat(discount, S) if flags[2] else discount
-    out = plain(_batching.block_diagonal(mdp, flags[0], M), _batching.merge_states(r_sa, flags[1], M), d,
-                _batching.merge_states(v_T, flags[3], M))
+    out = _soft_finite_plain(_batching.block_diagonal(mdp, in_batched[0], M),
+                             _batching.merge_states(r_sa, in_batched[1], M),
+                             _batching.per_state(discount, in_batched[2], S),
+                             _batching.merge_states(v_T, in_batched[3], M), horizon=horizon, method=method)
     split = lambda x: _batching.split_states(x, M, 1)  # noqa: E731  [T, M·S, ...] -> [M, T, S, ...]
     return SoftValues(split(out.policy), split(out.log_policy), split(out.q), split(out.v),
                       jnp.broadcast_to(out.converged, (M,)))
@@ -348,7 +344,7 @@ def _soft_finite(mdp, r_sa, discount, goal=None, *, horizon, method, boundary,
     opts = dict(horizon=horizon, method=method)
     return _batching.shared_mdp_call(functools.partial(_soft_finite_plain, **opts),
                                      functools.partial(_soft_finite_batched, **opts), mdp, r_sa, discount, v_T,
-                                     vectorised=functools.partial(_soft_finite_stacked, **opts),
+                                     stacked=functools.partial(_soft_finite_stacked, **opts),
                                      item_elements=horizon * r_sa.size)
 
 

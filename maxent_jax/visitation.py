@@ -111,12 +111,10 @@ def _forward_batched(mdp, policy, d0, *, demos_batched=False):
 
 
 def _forward_stacked(axis_size, in_batched, xs):
-    """:func:`_forward_plain` for a batch of MDPs: on their block-diagonal MDP when they stack
-    sparse dynamics (``maxent_jax._batching.block_diagonal``), else vectorised."""
+    """:func:`_forward_plain` for a stack of sparse dynamics, on its block-diagonal MDP
+    (``maxent_jax._batching.block_diagonal``): outputs with a leading ``[M]``."""
     mdp, policy, d0 = xs
     flags = in_batched
-    if not _batching.stacks_dynamics(mdp, flags[0]):
-        return _batching._vectorised(_forward_plain, in_batched, xs)
     M = axis_size
     # [M, T, S, A] -> [T, M·S, A]: a copy of contiguous [S, A] blocks.
     pol = policy if flags[1] else jnp.broadcast_to(policy, (M,) + policy.shape)
@@ -127,7 +125,7 @@ def _forward_stacked(axis_size, in_batched, xs):
 
 @jax.jit
 def _forward(mdp, policy, d0):
-    return _batching.shared_mdp_call(_forward_plain, _forward_batched, mdp, policy, d0, vectorised=_forward_stacked,
+    return _batching.shared_mdp_call(_forward_plain, _forward_batched, mdp, policy, d0, stacked=_forward_stacked,
                                      item_elements=policy.size)
 
 
