@@ -1,32 +1,26 @@
-"""Batched fast paths: what ``jax.vmap`` runs over the planners' kernels.
+"""Explicit-batch kernels' building blocks (mctx style: a batch axis in the arrays, no batching
+rule): what :mod:`maxent_jax.batched` and the batched fits (``fit(restarts=)``, ``sweep``) run.
 
-Two kinds of batch, told apart by the batching rule of each kernel:
+Two kinds of batch:
 
-* **One shared MDP** (rewards, parameters, learning rates, temperatures, discounts, start
-  distributions batched; the MDP unbatched): the kernel runs once on *batch-innermost* planes,
-  values ``[S, M]`` and action planes ``[A, S, M]`` for a batch of M. A successor gather then
-  fetches a contiguous row of M values per index instead of one value per (index, batch element),
-  and the MDP's arrays are read once per step for the whole batch (:func:`batch_planes`).
-* **A batch of MDPs** (any MDP leaf batched): sparse MDPs with their own dynamics run the plain
-  kernel once on their block-diagonal MDP of M·S states (:func:`block_diagonal`); any other
-  batch of MDPs (dense ones, or shared dynamics with batched goals, masks or starts) runs the
-  plain kernel vectorised with ``jax.vmap``; the pullbacks take the same two paths.
+* **One shared MDP** (rewards, discounts, boundaries, starts batched; the MDP shared): the kernel
+  runs once on *batch-innermost* planes, values ``[S, M]`` and action planes ``[A, S, M]`` for a
+  batch of M. A successor gather then fetches a contiguous row of M values per index instead of
+  one value per (index, batch element), and the MDP's arrays are read once per step for the whole
+  batch (:func:`batch_planes`).
+* **A stack of sparse MDPs** (their own dynamics): one block-diagonal MDP of M·S states
+  (:func:`block_diagonal`) on which the plain kernel runs once.
 
-Users call nothing special: each kernel is wrapped by :func:`shared_mdp_call`, a
-``jax.custom_batching.custom_vmap`` whose rule tells the two apart. ``custom_vmap`` has no reverse
-mode of its own, so the wrapper is a ``jax.custom_vjp`` whose forward and backward are both
-``custom_vmap``'d: the backward is ``jax.vjp`` of the same implementation (plain or batched) that
-the forward ran, recomputing the forward pass (no hand-written gradient). Under ``jax.grad``
-alone the primal output of the forward is unused and compiled away; ``value_and_grad`` runs the
-forward pass twice.
+Everything here is ordinary JAX code: ``jit``, ``grad``, ``jvp``, ``hessian``, ``vmap`` and their
+nestings go through it as through the plain kernels. (A ``custom_vmap`` batching rule would pick
+these paths under a user's ``jax.vmap`` by itself, but it cuts off forward mode and every
+second-order derivative; see docs/api.md, "Transformations".)
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
-from jax.custom_batching import custom_vmap
 
 from maxent_jax import _validation as V
 from maxent_jax.mdp import _UNROLL, SparseMDP, TabularMDP, _DensePlanes, _SparsePlanes, logsumexp_list
@@ -130,11 +124,6 @@ def outermost(x: Array) -> Array:
 # Many MDPs: one block-diagonal MDP, or the plain kernel vectorised.
 
 
-def _vectorised(fn, in_batched, args):
-    """``jax.vmap(fn)`` over the leaves flagged in ``in_batched`` (axis 0)."""
-    return jax.vmap(fn, in_axes=tree_map(lambda b: 0 if b else None, in_batched))(*args)
-
-
 def stacks_dynamics(mdp, flags) -> bool:
     """Whether a batch of sparse MDPs has its own dynamics per element (``successors`` or
     ``probabilities`` batched): the case :func:`block_diagonal` serves. A batch that shares the
@@ -180,175 +169,6 @@ def block_diagonal(mdp, flags, axis_size: int):
     return mdp.replace(successors=succ.reshape((M * S,) + succ.shape[2:]), probabilities=merge("probabilities"),
                        initial=merge("initial"), action_mask=merge("action_mask"), features=None,
                        terminal=merge("terminal"))
-
-
-# --------------------------------------------------------------------------------------------
-# One shared MDP: chunks of the batch.
-
-# The shared-MDP kernels run the whole batch at once unless one of their stacked [T, A, S, M]
-# arrays would pass CHUNK_ELEMENTS elements (1 GiB of float32); then the batch runs in chunks of m
-# (a lax.map over chunks), which bounds the kernel's temporaries (its reverse pass's residuals
-# above all). Chunks are a memory guard, not a speed-up: one batch is faster at every size
-# measured (S = 1,024 to 16,384, M = 64 and 256; benchmarks/README.md), because under one jit
-# XLA cancels the public-layout transposes between the backward and forward kernels, which each
-# chunk of a lax.map has to do (at S = 4,096, M = 256: 1.9 s as one batch, 4.8 s in chunks of 64).
-CHUNK_ELEMENTS = 1 << 28
-
-
-def chunk_size(item_elements: int, axis_size: int) -> int:
-    """The largest divisor m of ``axis_size`` with ``item_elements * m <= CHUNK_ELEMENTS``
-    (>= 1), ``item_elements`` being the size of a kernel's largest per-element array (T·S·A)."""
-    limit = max(1, CHUNK_ELEMENTS // max(1, item_elements))
-    return max(d for d in range(1, axis_size + 1) if axis_size % d == 0 and d <= limit)
-
-
-def _in_chunks(fn, axis_size: int, m: int, args, ints_batched: bool):
-    """``fn(*args)`` on leading-axis batches, as a ``lax.map`` over chunks of ``m``; the floating
-    leaves of ``args`` carry the batch, the integer ones when ``ints_batched``."""
-    if m >= axis_size:
-        return fn(*args)
-    n = axis_size // m
-    leaves, treedef = jax.tree_util.tree_flatten(args)
-    split = [_is_float(x) or ints_batched for x in leaves]
-    # float0 leaves (the zero cotangents of boolean outputs such as SoftValues.converged) are
-    # not carried through the map: each chunk gets its own zeros.
-    zero = [jnp.result_type(x) == jax.dtypes.float0 for x in leaves]
-
-    def piece(x, b, z, it):
-        if z:
-            return np.zeros((m,) + np.shape(x)[1:], jax.dtypes.float0)
-        return next(it) if b else x
-
-    def one(chunk):
-        it = iter(chunk)
-        return fn(*jax.tree_util.tree_unflatten(treedef, [piece(x, b, z, it) for x, b, z in zip(leaves, split, zero)]))
-
-    out = jax.lax.map(one, [x.reshape((n, m) + x.shape[1:]) for x, b, z in zip(leaves, split, zero) if b and not z])
-    return tree_map(lambda y: y.reshape((axis_size,) + y.shape[2:]), out)
-
-
-# --------------------------------------------------------------------------------------------
-# The wrapper.
-
-
-def _is_float(x) -> bool:
-    return jnp.issubdtype(jnp.result_type(x), jnp.inexact)
-
-
-def _float_leaves(tree):
-    return [x for x in tree_leaves(tree) if _is_float(x)]
-
-
-def _with_float_leaves(tree, floats):
-    leaves, treedef = jax.tree_util.tree_flatten(tree)
-    it = iter(floats)
-    return jax.tree_util.tree_unflatten(treedef, [next(it) if _is_float(x) else x for x in leaves])
-
-
-def _pullback(fn, args, ct):
-    """Cotangents of ``fn(*args)`` w.r.t. the floating leaves of ``args`` (a flat list)."""
-    _, vjp = jax.vjp(lambda fl: fn(*_with_float_leaves(args, fl)), _float_leaves(args))
-    return vjp(ct)[0]
-
-
-def _broadcast_args(axis_size, in_batched, args):
-    """Every floating leaf of ``args[1:]`` broadcast to the batch (axis 0); the integer leaves
-    (demonstrations) too when any of them is batched. Returns the new args and whether the
-    integer leaves carry the batch."""
-
-    def bcast(x, b):
-        return x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x))
-
-    rest, flags = tuple(args[1:]), tuple(in_batched[1:])
-    ints_batched = any(b for x, b in zip(tree_leaves(rest), tree_leaves(flags)) if not _is_float(x))
-    out = tree_map(lambda x, b: bcast(x, b) if (_is_float(x) or ints_batched) else x, rest, flags)
-    return (args[0], *out), ints_batched
-
-
-def shared_mdp_call(plain, batched, mdp, *args, stacked=None, item_elements=None):
-    """``plain(mdp, *args)``, with a batching rule for ``jax.vmap``.
-
-    Under ``vmap`` with ``mdp`` unbatched, ``batched(mdp, *args, demos_batched=...)`` runs instead,
-    in chunks (:func:`chunk_size` of ``item_elements``, the size of the kernel's largest array per
-    batch element; default S): every floating leaf of ``args`` then has the batch on axis 0
-    (broadcast where it was not batched), the integer leaves too when ``demos_batched``; it
-    returns ``plain``'s outputs with a leading batch axis. A stack of sparse dynamics
-    (:func:`stacks_dynamics`) runs ``stacked(axis_size, in_batched, args)`` when given (an
-    equivalent of ``jax.vmap(plain)`` on :func:`block_diagonal`); any other batch of MDPs runs the
-    plain kernel vectorised. Gradients (``jax.grad`` inside or outside the ``vmap``) take the same
-    paths: the pullback of a stack is ``jax.vjp`` of ``stacked``.
-    """
-
-    def runs_stacked(mdp, flags):
-        return stacked is not None and stacks_dynamics(mdp, flags)
-    item_elements = mdp.num_states if item_elements is None else item_elements
-
-    def rule(axis_size, in_batched, *xs):
-        in_batched = tuple(in_batched)
-        if runs_stacked(xs[0], in_batched[0]):
-            out = stacked(axis_size, in_batched, xs)
-        elif any(tree_leaves(in_batched[0])):
-            out = _vectorised(plain, in_batched, xs)
-        else:
-            xs, ints_batched = _broadcast_args(axis_size, in_batched, xs)
-            out = _in_chunks(lambda *a: batched(xs[0], *a, demos_batched=ints_batched), axis_size,
-                             chunk_size(item_elements, axis_size), xs[1:], ints_batched)
-        return out, tree_map(lambda _: True, out)
-
-    @custom_vmap
-    def primal(*xs):
-        return plain(*xs)
-
-    primal.def_vmap(rule)
-
-    @custom_vmap
-    def pullback(xs, ct):
-        return _pullback(plain, xs, ct)
-
-    @pullback.def_vmap
-    def pullback_rule(axis_size, in_batched, xs, ct):
-        xs_b, ct_b = tuple(in_batched[0]), in_batched[1]
-        xs = tuple(xs)
-        ct = tree_map(lambda c, b: c if b else jnp.broadcast_to(c, (axis_size,) + c.shape), ct, ct_b)
-        ct_b = tree_map(lambda _: True, ct_b)
-        if runs_stacked(xs[0], xs_b[0]):
-            # Every floating leaf broadcast to the batch, so that the block-diagonal kernel's
-            # reverse pass gives each element its own cotangent (vmap semantics) for shared
-            # leaves too; unused ones are compiled away.
-            flags = tree_map(lambda x, b: True if _is_float(x) else b, xs, xs_b)
-            bx = tree_map(lambda x, b: x if b or not _is_float(x) else jnp.broadcast_to(x, (axis_size,) + x.shape),
-                          xs, xs_b)
-            out = _pullback(lambda *a: stacked(axis_size, flags, a), bx, ct)
-        elif any(tree_leaves(xs_b[0])):
-            out = _vectorised(lambda a, c: _pullback(plain, a, c), (xs_b, ct_b), (xs, ct))
-        else:
-            bx, ints_batched = _broadcast_args(axis_size, xs_b, xs)
-            mdp = xs[0]
-            # The arguments' cotangents from the batched kernel (one per batch element, since
-            # every floating argument was broadcast); the shared MDP's from the plain one, per
-            # element as vmap requires (compiled away unless something differentiates the MDP).
-            arg_ct = _in_chunks(
-                lambda a, c: _pullback(lambda *b: batched(mdp, *b, demos_batched=ints_batched), a, c),
-                axis_size, chunk_size(item_elements, axis_size), (bx[1:], ct), ints_batched)
-            arg_axes = tree_map(lambda b: 0 if b else None, xs_b[1:])
-            mdp_ct = jax.vmap(lambda a, c: _pullback(lambda m: plain(m, *a), (mdp,), c),
-                              in_axes=(arg_axes, 0))(xs[1:], ct)
-            out = [*mdp_ct, *arg_ct]
-        return out, [True] * len(out)
-
-    @jax.custom_vjp
-    def call(*xs):
-        return primal(*xs)
-
-    def fwd(*xs):
-        return primal(*xs), xs
-
-    def bwd(xs, ct):
-        flat = iter(pullback(xs, ct))
-        return tuple(tree_map(lambda x: next(flat) if _is_float(x) else None, x) for x in xs)
-
-    call.defvjp(fwd, bwd)
-    return call(mdp, *args)
 
 
 def each_column(log_policy_at):

@@ -92,20 +92,22 @@ def reverse_scan(step, init, xs, *, length: int, every: Optional[int]):
     return carry, ys
 
 
-def _one_goal_log_probs(mdp, r_sa, discount, goal, states, actions, step_mask, *, horizon, method,
-                        boundary, receding, every, max_iterations):
+def _one_goal_log_probs(mdp, r_sa, discount, goal, states, actions, step_mask, v_T=None, *, horizon,
+                        method, boundary, receding, every, max_iterations):
     """``(Σ_t log π(a_t | s_t) [M], True)`` of M trajectories toward one goal (None: the MDP's
-    terminal states). ``states`` ``[M, T + 1]``, ``actions`` / ``step_mask`` ``[M, T]``.
+    terminal states). ``states`` ``[M, T + 1]``, ``actions`` / ``step_mask`` ``[M, T]``;
+    ``v_T`` ``[S]``: the goal's boundary values when already computed (else computed here).
 
     Finite horizon, not receding: log π_t is gathered inside the backward scan, so the
     ``[T, S, A]`` policy is never stored (memory O(S·A + M) per step). Receding (RHIP): the
     H-step backup runs without gathering and every step of every trajectory is scored by its
     first-step policy π^(H).
     """
-    mdp, v_T = goal_boundary(mdp, r_sa, discount, boundary, goal, max_iterations=max_iterations)
+    if v_T is None:
+        mdp, v_T = goal_boundary(mdp, r_sa, discount, boundary, goal, max_iterations=max_iterations)
+    else:
+        mdp = with_goal(mdp, goal)[0]
     if receding:
-        # RHIP runs the plain kernel (under vmap: vectorised by plain jax.vmap); only the
-        # gathering scan below has a batched fast path.
         ops = mdp.planes()
         r_as = r_sa.T
 
@@ -117,15 +119,8 @@ def _one_goal_log_probs(mdp, r_sa, discount, goal, states, actions, step_mask, *
         s, a = states[:, :-1], actions
         lp = log_policy_at(ops, b, s.reshape(-1), a.reshape(-1)).reshape(s.shape)
         return jnp.where(step_mask, lp, 0.0).sum(-1), jnp.array(True)
-    # The goal and boundary are computed above, outside the batching rule, and enter the kernel
-    # as v_T: a batched reward gives v_T [M, S] (fast path); a batched goal changes
-    # mdp.terminal, a batched MDP leaf, so the rule runs the plain kernel vectorised.
-    opts = dict(horizon=horizon, method=method, every=every)
-    lp = _batching.shared_mdp_call(functools.partial(_finite_log_probs_plain, **opts),
-                                   functools.partial(_finite_log_probs_batched, **opts),
-                                   mdp, r_sa, discount, v_T, states, actions, step_mask,
-                                   stacked=functools.partial(_finite_log_probs_stacked, **opts),
-                                   item_elements=horizon * r_sa.size)
+    lp = _finite_log_probs_plain(mdp, r_sa, discount, v_T, states, actions, step_mask, horizon=horizon,
+                                 method=method, every=every)
     return lp, jnp.array(True)
 
 
@@ -190,8 +185,9 @@ def _finite_log_probs_stacked(axis_size, in_batched, xs, *, horizon, method, eve
     return lp.reshape(M, -1)
 
 
-def _infinite_log_probs(mdp, r_sa, discount, goal, states, actions, step_mask, *, method, tol,
+def _infinite_log_probs(mdp, r_sa, discount, goal, states, actions, step_mask, v_T=None, *, method, tol,
                         max_iterations):
+    del v_T  # a finite-horizon boundary
     sv = _soft_infinite(with_goal(mdp, goal)[0], r_sa, discount, method=method, tol=tol,
                         max_iterations=max_iterations)
     lp = sv.log_policy[states[:, :-1], actions]
@@ -219,12 +215,21 @@ def log_probs(mdp, r_sa, discount, demos: Demonstrations, groups, *, horizon, me
     if groups is None:
         return one(mdp, r_sa, discount, None, demos.states, demos.actions, demos.step_mask)
 
-    def per_goal(x):
-        goal, members, valid = x
-        return one(mdp, r_sa, discount, goal, demos.states[members], demos.actions[members],
-                   demos.step_mask[members] & valid[:, None])
+    v_T = None
+    if horizon is not None and boundary == "shortest_path":
+        # The best-path boundaries of all goals first, vmapped, outside the lax.map over goals:
+        # reverse mode of a lax.scan keeps no custom_jvp / custom_root rule in its forward
+        # (primal) part, so a solve inside the map made second-order reverse mode (hessian,
+        # jacrev of grad) reach its while_loop. [G, S] values cost little next to the passes.
+        v_T = jax.vmap(lambda g: goal_boundary(mdp, r_sa, discount, boundary, g,
+                                               max_iterations=max_iterations)[1])(groups.goals)
 
-    lp, converged = _goals.map_goals(per_goal, tuple(groups), batch_size=goal_batch_size, mesh=mesh)
+    def per_goal(x):
+        goal, members, valid, v_goal = x
+        return one(mdp, r_sa, discount, goal, demos.states[members], demos.actions[members],
+                   demos.step_mask[members] & valid[:, None], v_goal)
+
+    lp, converged = _goals.map_goals(per_goal, (*groups, v_T), batch_size=goal_batch_size, mesh=mesh)
     return _goals.scatter_to_trajectories(groups, lp, demos.num_trajectories), jnp.all(converged)
 
 

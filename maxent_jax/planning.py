@@ -336,16 +336,8 @@ def _soft_finite_stacked(axis_size, in_batched, xs, *, horizon, method):
 @functools.partial(jax.jit, static_argnames=("horizon", "method", "boundary", "max_iterations"))
 def _soft_finite(mdp, r_sa, discount, goal=None, *, horizon, method, boundary,
                  max_iterations=10_000) -> SoftValues:
-    # The goal and the boundary values (the shortest-path solve included) are computed here,
-    # outside the batching rule, and enter the kernel as an argument: a batched reward gives a
-    # batched v_T [M, S] (fast path); a batched goal changes mdp.terminal, a batched MDP leaf,
-    # so the rule runs the plain kernel vectorised.
     mdp, v_T = goal_boundary(mdp, r_sa, discount, boundary, goal, max_iterations=max_iterations)
-    opts = dict(horizon=horizon, method=method)
-    return _batching.shared_mdp_call(functools.partial(_soft_finite_plain, **opts),
-                                     functools.partial(_soft_finite_batched, **opts), mdp, r_sa, discount, v_T,
-                                     stacked=functools.partial(_soft_finite_stacked, **opts),
-                                     item_elements=horizon * r_sa.size)
+    return _soft_finite_plain(mdp, r_sa, discount, v_T, horizon=horizon, method=method)
 
 
 # Below this many ulps of |x| a step is rounding noise: the iteration cannot get closer, so it

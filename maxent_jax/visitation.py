@@ -125,8 +125,7 @@ def _forward_stacked(axis_size, in_batched, xs):
 
 @jax.jit
 def _forward(mdp, policy, d0):
-    return _batching.shared_mdp_call(_forward_plain, _forward_batched, mdp, policy, d0, stacked=_forward_stacked,
-                                     item_elements=policy.size)
+    return _forward_plain(mdp, policy, d0)
 
 
 def _goal_forward(mdp, policy, initial, goal, mesh):

@@ -1,0 +1,215 @@
+"""Every JAX transformation composes through the engine: a matrix of configurations x
+transformations, float64, against central finite differences and against the plain path.
+
+The scalar under test is ``f(θ) = log_likelihood(mdp, features @ θ, demos, ...)`` (and, for the
+forward pass, a weighted sum of the state visitation), θ ``[K]``. Every transformation's result is
+compared with an independent one:
+
+* ``grad``, ``jvp``, ``linearize``, ``vjp``, ``jax.checkpoint``: central differences of ``f``
+  (step 1e-5, error O(h²·f''') ~ 1e-9, rtol 1e-6);
+* ``hessian`` (= ``jacfwd(jacrev)``), ``jacfwd(grad)``, ``jacrev(grad)``, ``jvp(grad)``: central
+  differences of the (already checked) ``grad`` (rtol 1e-5: two differencing errors);
+* ``vmap`` of ``hessian`` and ``grad`` of a ``vmap``ped mean: the loop of single calls, 1e-10.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import maxent_jax as mj
+
+# A small deterministic graph with a ring (every state reaches every goal), masked actions,
+# stochastic variants below, and two goals; trajectories toward them.
+S, A, K, T = 6, 3, 3, 4
+_RNG = np.random.default_rng(11)
+SUCC = _RNG.integers(0, S, size=(S, A))
+SUCC[:, 0] = (np.arange(S) + 1) % S
+MASK = np.ones((S, A), bool)
+MASK[[1, 4], [2, 1]] = False
+FEATURES = -np.abs(_RNG.normal(size=(S, A, K))) - 0.1
+THETA = np.array([0.7, 0.4, 1.1])
+TERMINAL = np.zeros(S, bool)
+TERMINAL[3] = True
+
+# (states, actions, goal): each path follows SUCC and ends at its goal
+TRAJ = [
+    ([0, 1, 2, 3], [0, 0, 0], 3),
+    ([1, 2, 3], [0, 0], 3),
+    ([4, 5, 0], [0, 0], 0),
+    ([5, 0, 1], [0, 0], 1),
+    ([2, 3], [0], 3),
+]
+
+
+def _paths():
+    out = []
+    for states, actions, goal in TRAJ:
+        for s, a, s1 in zip(states[:-1], actions, states[1:]):
+            assert SUCC[s, a] == s1 and MASK[s, a]
+        out.append((states, actions, goal))
+    return out
+
+
+def _sparse(stochastic=False, terminal=False):
+    if stochastic:
+        succ = np.stack([SUCC, (SUCC + 2) % S], axis=-1)
+        prob = np.broadcast_to(np.array([0.8, 0.2]), (S, A, 2))
+    else:
+        succ, prob = SUCC[..., None], np.ones((S, A, 1))
+    return mj.SparseMDP(jnp.asarray(succ), jnp.asarray(prob), jnp.full(S, 1 / S), action_mask=MASK,
+                        features=jnp.asarray(FEATURES), terminal=TERMINAL if terminal else None)
+
+
+def _dense(stochastic=False, terminal=False):
+    sp = _sparse(stochastic, terminal)
+    P = np.zeros((S, A, S))
+    for b in range(sp.successors.shape[-1]):
+        np.add.at(P, (np.arange(S)[:, None], np.arange(A)[None], np.asarray(sp.successors)[..., b]),
+                  np.asarray(sp.probabilities)[..., b])
+    P = np.where(MASK[..., None], P, 0.0)
+    return mj.TabularMDP(jnp.asarray(P), jnp.full(S, 1 / S), action_mask=MASK,
+                         features=jnp.asarray(FEATURES), terminal=TERMINAL if terminal else None)
+
+
+def _demos(goals=False, only_goal=None):
+    paths = [p for p in _paths() if only_goal is None or p[2] == only_goal]
+    return mj.Demonstrations(
+        [p[0] for p in paths], [p[1] for p in paths],
+        **({"goals": [p[2] for p in paths]} if goals else {}))
+
+
+# name -> (mdp factory, demos factory, log_likelihood options)
+CONFIGS = {
+    "dense": (lambda: _dense(stochastic=True), _demos, dict(horizon=T)),
+    "sparse": (lambda: _sparse(stochastic=True), _demos, dict(horizon=T)),
+    "ziebart2008": (lambda: _sparse(), _demos, dict(horizon=T, method="ziebart2008")),
+    "discounted": (lambda: _dense(stochastic=True), _demos, dict(horizon=T, discount=0.9)),
+    "infinite": (lambda: _dense(stochastic=True), _demos, dict(horizon=None, discount=0.8, tol=1e-12)),
+    "goal": (lambda: _sparse(terminal=True), lambda: _demos(only_goal=3), dict(horizon=T, boundary="goal")),
+    "maxentpp": (lambda: _sparse(terminal=True), lambda: _demos(only_goal=3),
+                 dict(horizon=T, boundary="shortest_path")),
+    "rhip": (lambda: _sparse(terminal=True), lambda: _demos(only_goal=3),
+             dict(horizon=2, boundary="shortest_path", receding=True)),
+    "goals": (lambda: _sparse(), lambda: _demos(goals=True),
+              dict(horizon=T, boundary="goal", goal_batch_size=None)),
+    "goals_rhip": (lambda: _sparse(), lambda: _demos(goals=True),
+                   dict(horizon=2, boundary="shortest_path", receding=True, goal_batch_size=1)),
+    "checkpointed": (lambda: _dense(stochastic=True), _demos, dict(horizon=T, checkpoint_every=2)),
+}
+
+
+def _problem(name):
+    make_mdp, make_demos, opts = CONFIGS[name]
+    mdp, demos = make_mdp(), make_demos()
+
+    def f(theta):
+        return mj.log_likelihood(mdp, jnp.asarray(FEATURES) @ theta, demos, **opts)
+
+    return f
+
+
+def _fd(f, x, h=1e-5):
+    """Central differences of ``f`` (scalar or array output) at ``x`` ``[K]``: ``[..., K]``."""
+    cols = []
+    for k in range(x.shape[0]):
+        e = np.zeros_like(x)
+        e[k] = h
+        cols.append((np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2 * h))
+    return np.stack(cols, axis=-1)
+
+
+def close(a, b, rtol, atol=1e-9):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=rtol, atol=atol)
+
+
+@pytest.fixture(params=sorted(CONFIGS))
+def problem(request, x64):
+    return _problem(request.param)
+
+
+def test_first_order(problem):
+    """grad, jvp, linearize, vjp and grad of a checkpointed f against central differences of f."""
+    f = problem
+    x = jnp.asarray(THETA)
+    fd = _fd(f, np.asarray(THETA))
+    g = jax.jit(jax.grad(f))(x)
+    close(g, fd, 1e-6)
+    t = jnp.array([0.3, -0.5, 0.2])
+    y, dy = jax.jvp(f, (x,), (t,))
+    close(y, f(x), 1e-12)
+    close(dy, fd @ np.asarray(t), 1e-6)
+    _, lin = jax.linearize(f, x)
+    close(lin(t), dy, 1e-10)
+    _, pullback = jax.vjp(f, x)
+    close(pullback(jnp.ones(()))[0], g, 1e-10)
+    close(jax.grad(jax.checkpoint(f))(x), g, 1e-10)
+
+
+def test_second_order(problem):
+    """hessian, jacfwd(grad), jacrev(grad) and jvp(grad) against central differences of grad."""
+    f = problem
+    x = jnp.asarray(THETA)
+    grad = jax.jit(jax.grad(f))
+    fd = _fd(grad, np.asarray(THETA))
+    H = jax.jit(jax.hessian(f))(x)
+    close(H, fd, 1e-5, atol=1e-8)
+    close(jax.jacfwd(jax.grad(f))(x), H, 1e-10)
+    close(jax.jacrev(jax.grad(f))(x), H, 1e-10)
+    t = jnp.array([0.3, -0.5, 0.2])
+    close(jax.jvp(jax.grad(f), (x,), (t,))[1], H @ t, 1e-10)
+
+
+@pytest.mark.parametrize("name", ["sparse", "maxentpp", "goals"])
+def test_vmap_of_hessian_and_grad_of_vmapped_mean(name, x64):
+    """vmap(hessian) equals the loop of hessians; grad of a vmapped mean equals the mean of grads."""
+    f = _problem(name)
+    xs = jnp.asarray(THETA) * jnp.array([[1.0], [0.5], [1.5]])
+    H = jax.jit(jax.vmap(jax.hessian(f)))(xs)
+    hess = jax.jit(jax.hessian(f))
+    for i in range(xs.shape[0]):
+        close(H[i], hess(xs[i]), 1e-10, atol=1e-12)
+    g = jax.grad(lambda xs: jnp.mean(jax.vmap(f)(xs)))(xs)
+    grad = jax.jit(jax.grad(f))
+    for i in range(xs.shape[0]):
+        close(g[i], grad(xs[i]) / xs.shape[0], 1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["dense", "sparse"])
+def test_planning_and_visitation_compose(kind, x64):
+    """soft_value_iteration -> state_visitation / state_action_visitation: jvp and hessian of a
+    weighted visitation against differences; vmap of its jvp against the loop."""
+    mdp = _dense(stochastic=True) if kind == "dense" else _sparse(stochastic=True)
+    w = jnp.asarray(np.random.default_rng(0).normal(size=(T + 1, S)))
+
+    def f(theta):
+        pol = mj.soft_value_iteration(mdp, jnp.asarray(FEATURES) @ theta, horizon=T).policy
+        d = mj.state_visitation(mdp, pol)
+        dsa = mj.state_action_visitation(mdp, pol)
+        return jnp.sum(w * d) + jnp.sum(dsa[..., 0])
+
+    x = jnp.asarray(THETA)
+    t = jnp.array([0.3, -0.5, 0.2])
+    fd = _fd(f, np.asarray(THETA))
+    close(jax.jvp(f, (x,), (t,))[1], fd @ np.asarray(t), 1e-6)
+    close(jax.hessian(f)(x), _fd(jax.jit(jax.grad(f)), np.asarray(THETA)), 1e-5, atol=1e-8)
+    xs = x * jnp.array([[1.0], [0.5]])
+    tangents = jax.vmap(lambda y: jax.jvp(f, (y,), (t,))[1])(xs)
+    for i in range(2):
+        close(tangents[i], jax.jvp(f, (xs[i],), (t,))[1], 1e-10, atol=1e-12)
+
+
+def test_discounted_occupancy_composes(x64):
+    mdp = _dense(stochastic=True)
+
+    def f(theta):
+        sv = mj.soft_value_iteration(mdp, jnp.asarray(FEATURES) @ theta, horizon=None, discount=0.8,
+                                     tol=1e-12)
+        return jnp.sum(mj.discounted_state_action_occupancy(mdp, sv.policy, discount=0.8)[:, 1])
+
+    x = jnp.asarray(THETA)
+    close(jax.hessian(f)(x), _fd(jax.jit(jax.grad(f)), np.asarray(THETA)), 1e-5, atol=1e-8)
