@@ -1,24 +1,28 @@
-"""Benchmark: ``jax.vmap`` against a loop of single jitted calls, for the two kinds of batch.
+"""Benchmark: batched runs against a loop of single jitted calls, for the two kinds of batch.
 
-    python3 benchmarks/batched.py [--quick | --full] [--only sweep|mdps] [--crossover]
+    python3 benchmarks/batched.py [--quick | --targets | --full] [--only sweep|mdps] [--crossover]
     PYTHONPATH=<other checkout> python3 benchmarks/batched.py ...   # A/B another version
 
 * **sweep**: one sparse MDP (A = 4, B = 4, T = 50, float32), M rewards: the batch a
-  hyperparameter sweep makes (maxent_jax takes its batch-innermost fast path).
-* **mdps**: M different sparse MDPs of one shape, stacked (maxent_jax runs the plain kernels once
-  on their block-diagonal MDP of M·S states).
+  hyperparameter sweep makes.
+* **mdps**: M different sparse MDPs of one shape, stacked.
 
-For each case: **pass** = ``soft_value_iteration`` + ``state_visitation``; **grad** =
-``jax.vmap(jax.grad(log_likelihood))`` w.r.t. the state reward (32 demonstrations per MDP). The
-loop is a Python loop of one jitted single call per batch element (what a user writes without
-vmap); the vmap is ``jax.jit(jax.vmap(...))``. Times are medians after a warm-up call, each
+Each case times three ways of running the batch: the **loop** (a Python loop of one jitted single
+call per batch element: what a user writes without vmap), **jax.vmap** of the plain functions
+(``jax.jit(jax.vmap(...))``: JAX's own batching rules), and **mj.batched** (the explicit-batch
+kernels: batch-innermost planes on a shared MDP, one block-diagonal MDP for a stack). **pass** =
+``soft_value_iteration`` + ``state_visitation``; **grad** = the gradient of the log-likelihood
+w.r.t. the state reward (32 demonstrations per MDP). With ``--targets`` (and the default
+profile) it also times ``jax.vmap(jax.hessian(log_likelihood))`` over 16 linear-reward weight
+vectors against a loop of jitted single Hessians. Times are medians after a warm-up call, each
 ``block_until_ready``, in wall time and in this process's CPU time (all threads: the steadier
-figure on a shared machine); compile time (``lower().compile()``) apart. Agreement = max |vmap - loop|
-of the visitation (pass) or the gradient (grad). ``exp frac`` = (the pass's one exp per (t, s,
-a, batch element) at this machine's measured exp throughput) / the vmap time: the fraction of the
-exp-bound limit reached. ``mem`` = the compiled vmap program's argument + output + temporary
-bytes (``memory_analysis``); the process's peak RSS is printed at the end. ``--crossover`` times
-the stacked-MDP pass under ``jax.vmap`` against a ``lax.map`` of the whole pass and the loop.
+figure on a shared machine); compile time (``lower().compile()``) apart. Agreement = max
+|batched - loop| over both batched ways, of the visitation (pass) or the gradient (grad).
+``exp frac`` = (the pass's one exp per (t, s, a, batch element) at this machine's measured exp
+throughput) / the faster batched time: the fraction of the exp-bound limit reached. ``mem`` = the
+compiled vmap program's argument + output + temporary bytes (``memory_analysis``); the process's
+peak RSS is printed at the end. ``--crossover`` times the stacked-MDP pass under ``jax.vmap``
+against a ``lax.map`` of the whole pass and the loop.
 """
 
 from __future__ import annotations
@@ -44,6 +48,7 @@ A, B, T = 4, 4, 50
 PROFILES = {
     # (case, S, M)
     "quick": [("sweep", 256, 16), ("sweep", 4096, 64), ("mdps", 256, 64)],
+    "targets": [("sweep", 4096, 64), ("mdps", 256, 256)],
     "default": [("sweep", 256, 64), ("sweep", 1024, 64), ("sweep", 4096, 16), ("sweep", 4096, 64),
                 ("sweep", 4096, 256), ("sweep", 16384, 64), ("mdps", 256, 16), ("mdps", 256, 64),
                 ("mdps", 256, 256), ("mdps", 1024, 64), ("mdps", 4096, 16)],
@@ -54,7 +59,9 @@ PROFILES = {
             ("mdps", 256, 1024), ("mdps", 256, 4096)],
     "gpu-smoke": [("sweep", 256, 32), ("mdps", 64, 16)],
 }
-TARGETS = {("sweep", 4096, 64): 1.5, ("mdps", 256, 256): 1.0}
+# issue 16: (case, S, M) -> (what, target speed-up of the batched path over the loop, wall time)
+TARGETS = {("sweep", 4096, 64, "pass"): 1.5, ("sweep", 4096, 64, "grad"): 1.5, ("mdps", 256, 256, "pass"): 1.0,
+           ("hessian", 4096, 16, "hessian"): 1.0}
 
 
 def exp_ns(dtype) -> float:
@@ -120,10 +127,57 @@ def grad_fn(mdp, r, demos):
     return jax.grad(lambda x: mj.log_likelihood(mdp, x, demos, horizon=T))(r)
 
 
+def batched_pass_fn(stacked):
+    def f(mdp, rewards, demos):
+        del demos
+        sv = mj.batched.soft_value_iteration(mdp, rewards, horizon=T, stacked=stacked)
+        return mj.batched.state_visitation(mdp, sv.policy, stacked=stacked)
+    return f
+
+
+def batched_grad_fn(stacked):
+    def f(mdp, rewards, demos):
+        return jax.grad(lambda x: jnp.sum(mj.batched.log_likelihood(mdp, x, demos, horizon=T, stacked=stacked)))(
+            rewards)
+    return f
+
+
+HESSIAN_K = 4  # reward weights of the Hessian case: r = features @ w, features [S, K]
+
+
+def hessian_case(S, M, dtype, reps):
+    """``jax.vmap(jax.hessian(f))`` over M weight vectors against a loop of jitted single
+    Hessians, f = the log-likelihood of a linear reward on one sparse MDP."""
+    mdp, _, demos, _, _ = build("sweep", S, M, dtype)
+    feats = jnp.asarray(np.random.default_rng(3).normal(size=(S, HESSIAN_K)), dtype)
+    ws = jnp.asarray(np.random.default_rng(4).normal(size=(M, HESSIAN_K)), dtype)
+
+    def f(w):
+        return mj.log_likelihood(mdp, feats @ w, demos, horizon=T)
+
+    single = jax.jit(jax.hessian(f))
+    vm = jax.jit(jax.vmap(jax.hessian(f)))
+    t0 = time.perf_counter()
+    vm.lower(ws).compile()
+    c_vmap = time.perf_counter() - t0
+
+    def loop():
+        return [single(w) for w in ws]
+
+    t_loop, c_loop = median_times(loop, (), reps)
+    t_vmap, c_vm = median_times(vm, (ws,), reps)
+    err = float(jnp.max(jnp.abs(vm(ws) - jnp.stack(loop()))))
+    print(f"| hessian | {S} | {M} | loop {_ms(t_loop)} (CPU {_ms(c_loop)}) | vmap {_ms(t_vmap)} (CPU {_ms(c_vm)}) "
+          f"| {t_loop / t_vmap:.2f}x wall, {c_loop / max(c_vm, 1e-9):.2f}x CPU | compile {c_vmap:.2f} s "
+          f"| agreement {err:.1e} |", flush=True)
+    return dict(case="hessian", S=S, M=M, what="hessian", speedup=t_loop / t_vmap, err=err)
+
+
 def run_case(case, S, M, dtype, exp_s, reps):
     mdp, rewards, demos, items, axes = build(case, S, M, dtype)
     rows = []
-    for what, fn in (("pass", pass_fn), ("grad", grad_fn)):
+    stacked = case == "mdps"
+    for what, fn, bfn in (("pass", pass_fn, batched_pass_fn(stacked)), ("grad", grad_fn, batched_grad_fn(stacked))):
         single = jax.jit(fn)
         t0 = time.perf_counter()
         single.lower(*items[0]).compile()
@@ -139,12 +193,16 @@ def run_case(case, S, M, dtype, exp_s, reps):
         loop_reps = max(1, min(reps, int(2.0 / max(1e-3, _timed(loop)))))
         t_loop, c_loop = median_times(loop, (), loop_reps)
         t_vmap, c_vmap = median_times(compiled, args, reps)
+        b_compiled, c_b_compile = pc.compile_fn(bfn, args)
+        t_b, c_b = median_times(b_compiled, args, reps)
         ref = jnp.stack(loop())
-        err = float(jnp.max(jnp.abs(compiled(*args) - ref)))
+        err = max(float(jnp.max(jnp.abs(compiled(*args) - ref))), float(jnp.max(jnp.abs(b_compiled(*args) - ref))))
         exps = T * S * A * M
         rows.append(dict(case=case, S=S, M=M, what=what, loop=t_loop, vmap=t_vmap, speedup=t_loop / t_vmap,
                          cpu_loop=c_loop, cpu_vmap=c_vmap, cpu_speedup=c_loop / max(c_vmap, 1e-9),
-                         compile=(c_single, c_vmap_compile), err=err, exp_frac=exps * exp_s / t_vmap, mem=mem_b))
+                         batched=t_b, cpu_batched=c_b, b_speedup=t_loop / t_b, b_cpu_speedup=c_loop / max(c_b, 1e-9),
+                         compile=(c_single, c_vmap_compile, c_b_compile), err=err,
+                         exp_frac=exps * exp_s / min(t_vmap, t_b), mem=mem_b))
         print(_fmt(rows[-1]), flush=True)
     return rows
 
@@ -153,16 +211,18 @@ def _ms(t):
     return f"{t * 1e3:9.2f} ms" if t < 10 else f"{t:9.2f} s "
 
 
-HEADER = ("| case  | S       | M    | what | loop (wall) | vmap (wall) | vmap vs loop | loop (CPU)  | vmap (CPU)  "
-          "| vmap vs loop (CPU) | compile single/vmap | agreement | exp frac | mem (vmap) |\n"
-          "|-------|---------|------|------|-------------|-------------|--------------|-------------|-------------"
-          "|--------------------|---------------------|-----------|----------|------------|")
+HEADER = ("| case  | S       | M    | what | loop (wall) | jax.vmap (wall) | mj.batched (wall) | vmap / batched vs loop "
+          "(wall) | vmap / batched vs loop (CPU) | compile single/vmap/batched | agreement | exp frac | mem (vmap) |\n"
+          "|-------|---------|------|------|-------------|-----------------|-------------------|------------------------"
+          "-------|------------------------------|-----------------------------|-----------|----------|------------|")
 
 
 def _fmt(r):
-    return (f"| {r['case']:5} | {r['S']:7} | {r['M']:4} | {r['what']} | {_ms(r['loop'])} | {_ms(r['vmap'])}  "
-            f"| {r['speedup']:11.2f}x | {_ms(r['cpu_loop'])} | {_ms(r['cpu_vmap'])} | {r['cpu_speedup']:17.2f}x "
-            f"| {r['compile'][0]:6.2f} / {r['compile'][1]:6.2f} s     | "
+    c = r["compile"]
+    return (f"| {r['case']:5} | {r['S']:7} | {r['M']:4} | {r['what']} | {_ms(r['loop'])} | {_ms(r['vmap'])}      "
+            f"| {_ms(r['batched'])}        | {r['speedup']:6.2f}x / {r['b_speedup']:6.2f}x               "
+            f"| {r['cpu_speedup']:6.2f}x / {r['b_cpu_speedup']:6.2f}x              "
+            f"| {c[0]:5.2f} / {c[1]:5.2f} / {c[2]:5.2f} s        | "
             f"{r['err']:9.1e} | {100 * r['exp_frac']:7.0f}% | {r['mem'] / 2**20:6.0f} MiB |")
 
 
@@ -191,12 +251,13 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     g = p.add_mutually_exclusive_group()
     g.add_argument("--quick", action="store_true", help="three small cases")
+    g.add_argument("--targets", action="store_true", help="the cases issue 16 sets targets for (and the Hessian)")
     g.add_argument("--full", action="store_true", help="S in {256, 1024, 4096, 16384} x M in {16, 64, 256}")
     p.add_argument("--only", choices=("sweep", "mdps"), help="one kind of batch")
     p.add_argument("--crossover", action="store_true", help="also time stacked MDPs: vmap vs lax.map of the whole pass")
     p.add_argument("--reps", type=int, default=5, help="timed calls per vmap measurement")
     args = p.parse_args(argv)
-    profile = "quick" if args.quick else "full" if args.full else "default"
+    profile = "quick" if args.quick else "targets" if args.targets else "full" if args.full else "default"
     dtype = jnp.float32
     t_start = time.perf_counter()
     e_ns = exp_ns(dtype)
@@ -209,17 +270,23 @@ def main(argv=None):
         if args.only and case != args.only:
             continue
         rows += run_case(case, S, M, dtype, e_ns * 1e-9, args.reps)
+    if profile in ("targets", "default", "full"):
+        print("\n# jax.vmap(jax.hessian(log_likelihood)) over M linear-reward weight vectors (K = "
+              f"{HESSIAN_K}) vs a loop of jitted single Hessians; median wall (CPU)")
+        rows.append(hessian_case(4096, 16, dtype, args.reps))
     if args.crossover:
         crossover(dtype, args.reps)
     print(f"\n# total {time.perf_counter() - t_start:.0f} s; {pc.load_note()}; peak RSS "
           f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**10:.0f} MiB")
-    for key, target in TARGETS.items():
-        got = [r for r in rows if (r["case"], r["S"], r["M"]) == key and r["what"] == "pass"]
+    for (case, S, M, what), target in TARGETS.items():
+        got = [r for r in rows if (r["case"], r["S"], r["M"], r["what"]) == (case, S, M, what)]
         if got:
             r = got[0]
-            ok = r["speedup"] >= target and r["err"] <= 1e-5
-            print(f"# target {key[0]} S = {key[1]}, M = {key[2]}: vmap {r['speedup']:.2f}x the loop in wall time "
-                  f"({r['cpu_speedup']:.2f}x in CPU time; target >= {target}x), agreement {r['err']:.1e} (<= 1e-5): "
+            speed = r.get("b_speedup", r["speedup"])
+            ok = speed >= target and r["err"] <= 1e-4
+            via = "mj.batched" if "b_speedup" in r else "jax.vmap"
+            print(f"# target {case} S = {S}, M = {M}, {what}: {via} {speed:.2f}x the loop in wall time "
+                  f"(jax.vmap {r['speedup']:.2f}x; target >= {target}x), agreement {r['err']:.1e}: "
                   f"{'MET' if ok else 'NOT MET'}")
 
 

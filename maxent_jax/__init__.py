@@ -1,5 +1,6 @@
 """maxent-jax: differentiable Maximum Entropy and Maximum Causal Entropy IRL in JAX."""
 
+from maxent_jax import batched
 from maxent_jax.demonstrations import Demonstrations
 from maxent_jax.likelihood import log_likelihood, trajectory_log_probs
 from maxent_jax.mdp import SparseMDP, TabularMDP
@@ -42,6 +43,7 @@ __all__ = [
     "SparseMDP",
     "TabularMDP",
     "Values",
+    "batched",
     "demonstration_occupancy",
     "discounted_occupancy",
     "discounted_state_action_occupancy",
