@@ -103,6 +103,28 @@ def shard_batch(tree: Any, mesh: Optional[Mesh] = None, *, axis_name: str = AXIS
     return jax.tree_util.tree_map(lambda x: jax.device_put(x, sharding), tree)
 
 
+def _every_process_sharding(mesh: Mesh, axis_name: str) -> Optional[NamedSharding]:
+    """The sharding ``sharded_vmap`` gives its outputs: None (its ``P(axis_name)`` blocks) on a
+    mesh of one process; on a mesh over several processes (``jax.distributed``), the batch split
+    over each process's own devices and replicated across processes.
+
+    Each device computes its block of the batch without communication; only the outputs are
+    all-gathered across processes once, so that every process holds the whole result (as in one
+    process, ``np.asarray`` / ``jax.device_get`` / ``sweep``'s table work on every process) while a
+    device still holds only ``1 / local_device_count`` of it. Devices are grouped by process in
+    mesh order; a mesh whose processes hold different numbers of devices replicates fully.
+    """
+    devices = list(mesh.devices.flat)
+    procs = sorted({d.process_index for d in devices})
+    if len(procs) == 1:
+        return None
+    by_proc = [[d for d in devices if d.process_index == p] for p in procs]
+    if len({len(g) for g in by_proc}) != 1:
+        return NamedSharding(mesh, P())
+    grid = Mesh(np.array(by_proc, dtype=object), ("process", axis_name))
+    return NamedSharding(grid, P(axis_name))
+
+
 def _normalise_in_axes(in_axes, nargs: int) -> tuple:
     if isinstance(in_axes, (int, type(None))):
         in_axes = (in_axes,) * nargs
@@ -156,7 +178,7 @@ def sharded_vmap(fn: Callable, *, in_axes: Union[int, None, Sequence[Optional[in
         specs = tuple(P(axis_name) if a == 0 else P() for a in axes)
         mapped = jax.shard_map(local, mesh=mesh_, in_specs=specs, out_specs=P(axis_name),
                                check_vma=False)
-        return jax.jit(mapped)
+        return jax.jit(mapped, out_shardings=_every_process_sharding(mesh_, axis_name))
 
     def wrapper(*args):
         axes = _normalise_in_axes(in_axes, len(args))
