@@ -1,8 +1,10 @@
 """Tests for maxent_jax.sharding.
 
-The multi-device checks run in a subprocess with ``XLA_FLAGS=--xla_force_host_platform_device_count=8``
-(the flag must be set before jax initialises its CPU backend), and compare every sharded result
-with the same computation on one device.
+The multi-device checks run in one subprocess with ``XLA_FLAGS=--xla_force_host_platform_device_count=8``
+(the flag must be set before jax initialises its CPU backend), in float64, and compare every
+sharded result with the same computation on one device at 1e-10: the two paths differ only in
+reduction order, which float64 leaves at ~1e-16 relative on any CPU (a float32 comparison of five
+Adam steps failed on an AVX2-only CPU at rtol 1e-5).
 """
 
 import os
@@ -22,13 +24,15 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 EIGHT_DEVICES = textwrap.dedent(
     r"""
-    import jax, jax.numpy as jnp, numpy as np
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp, numpy as np
     assert jax.device_count() == 8, jax.devices()
     import maxent_jax as mj
     from maxent_jax import sharding
     from maxent_jax.sweep import sweep
 
-    def close(a, b, what, rtol=1e-5, atol=1e-6):
+    def close(a, b, what, rtol=1e-10, atol=1e-12):
         for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol,
                                        err_msg=what)
@@ -44,9 +48,10 @@ EIGHT_DEVICES = textwrap.dedent(
             return c, c.sum()
         return jax.lax.scan(body, x, None, length=6)
     rng = np.random.default_rng(0)
-    w = jnp.asarray(rng.normal(size=(4, 4)), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(4, 4)))
     for n in (16, 13):
-        xs = jnp.asarray(rng.normal(size=(n, 4)), jnp.float32)
+        xs = jnp.asarray(rng.normal(size=(n, 4)))
+        assert xs.dtype == jnp.float64
         out = sharding.sharded_vmap(f, in_axes=(0, None), mesh=mesh)(xs, w)
         ref = jax.jit(jax.vmap(f, in_axes=(0, None)))(xs, w)
         assert out[0].shape == (n, 4) and out[1].shape == (n, 6)
@@ -71,7 +76,7 @@ EIGHT_DEVICES = textwrap.dedent(
     for a, b in zip(many.rows, one.rows):
         assert a.keys() == b.keys()
         for k in a:
-            assert np.isclose(a[k], b[k], rtol=1e-5, atol=1e-6), (k, a[k], b[k])
+            assert np.isclose(a[k], b[k], rtol=1e-10, atol=1e-12), (k, a[k], b[k])
     print("ok: sweep rows", flush=True)
 
     # 3. goal-conditioned passes on a sparse graph, sharded over destinations (the model's
