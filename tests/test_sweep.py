@@ -1,4 +1,9 @@
-"""Tests for maxent_jax.sweep: every grid point equals its own separate ``fit``."""
+"""Tests for maxent_jax.sweep: every grid point equals its own separate ``fit``.
+
+The module runs in float64: a sweep point and its separate ``fit`` are the same arithmetic in a
+different program (vmapped vs not), so they differ only in reduction order, ~1e-16 relative per
+step; after a few Adam steps that stays far below the 1e-10 the comparisons allow, on any CPU.
+"""
 
 import itertools
 
@@ -27,8 +32,14 @@ def _demos(mdp, seed, n=30):
                                     num_trajectories=n)
 
 
+@pytest.fixture(scope="module", autouse=True)
+def float64():
+    with jax.enable_x64(True):
+        yield
+
+
 @pytest.fixture(scope="module")
-def problem():
+def problem(float64):
     mdp = _mdp(0)
     return mdp, _demos(mdp, 0), _demos(mdp, 1)
 
@@ -57,20 +68,20 @@ def test_every_grid_point_equals_a_separate_fit(problem):
                 continue
             ref = mj.fit(mdp, demos, horizon=T, reward_model=model, learning_rate=lr, l2=l2,
                          steps=STEPS)
-            np.testing.assert_allclose(res.params[i], ref.params, rtol=2e-5, atol=1e-6)
-            np.testing.assert_allclose(res.history.loss[i], ref.history.loss, rtol=2e-5)
-            np.testing.assert_allclose(res.reward[i], ref.reward, rtol=2e-5, atol=1e-6)
+            np.testing.assert_allclose(res.params[i], ref.params, rtol=1e-10, atol=1e-12)
+            np.testing.assert_allclose(res.history.loss[i], ref.history.loss, rtol=1e-10)
+            np.testing.assert_allclose(res.reward[i], ref.reward, rtol=1e-10, atol=1e-12)
             row = res.rows[i]
-            assert row["final_loss"] == pytest.approx(float(ref.history.loss[-1]), rel=2e-5)
+            assert row["final_loss"] == pytest.approx(float(ref.history.loss[-1]), rel=1e-10)
             assert row["final_grad_norm"] == pytest.approx(float(ref.history.grad_norm[-1]),
-                                                           rel=1e-4, abs=1e-6)
+                                                           rel=1e-10, abs=1e-12)
             ll = mj.log_likelihood(mdp, ref.reward, held_out, horizon=T)
-            assert row["eval_log_likelihood"] == pytest.approx(float(ll), rel=1e-5)
+            assert row["eval_log_likelihood"] == pytest.approx(float(ll), rel=1e-10)
             evd = mj.expected_value_difference(mdp, true_r, ref.reward, horizon=T)
-            assert row["evd"] == pytest.approx(float(evd), rel=1e-4, abs=1e-6)
+            assert row["evd"] == pytest.approx(float(evd), rel=1e-10, abs=1e-12)
     # the temperature really scales the reward the model plans with
     np.testing.assert_allclose(res.reward, np.einsum("bk,sk->bs", res.params, mdp.features)
-                               / res.grid["temperature"][:, None], rtol=1e-5, atol=1e-6)
+                               / res.grid["temperature"][:, None], rtol=1e-12, atol=1e-12)
     best = res.best("eval_log_likelihood", mode="max")
     assert best["eval_log_likelihood"] == max(r["eval_log_likelihood"] for r in res.rows)
     ax = res.plot(x="learning_rate", y="final_loss", hue="temperature")
@@ -97,8 +108,8 @@ def test_mdp_axis_and_chunked_progress(problem):
     for i, (m, d) in enumerate([(mdp0, demos0), (mdp1, demos1)]):
         ref = mj.fit(m, d, horizon=T, learning_rate=0.1, steps=STEPS, reward_model=model)
         i = 2 * i
-        np.testing.assert_allclose(res.params[i], ref.params, rtol=2e-5, atol=1e-6)
-        np.testing.assert_allclose(res.history.loss[i], ref.history.loss, rtol=2e-5)
+        np.testing.assert_allclose(res.params[i], ref.params, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(res.history.loss[i], ref.history.loss, rtol=1e-10)
     # a linear reward starts at zero whatever the seed: seeds 0 and 1 agree
     np.testing.assert_allclose(res.params[0], res.params[1])
 
@@ -113,12 +124,12 @@ def test_seeds_initialise_mlp_rewards_differently(problem):
     init7 = model.init(jax.random.PRNGKey(7), mdp.features)
     ref = mj.fit(mdp, demos, horizon=T, learning_rate=0.05, steps=2, params=init7,
                  reward_model=_scaled(model, 1.0))
-    np.testing.assert_allclose(res.history.loss[1], ref.history.loss, rtol=2e-5)
+    np.testing.assert_allclose(res.history.loss[1], ref.history.loss, rtol=1e-10)
     # (the output bias is left out: a constant reward offset leaves the policy unchanged, so its
     # gradient is round-off noise that Adam normalises to full-size steps)
     leaves = jax.tree_util.tree_leaves(res.params)[:-1]
     for a, b in zip(leaves, jax.tree_util.tree_leaves(ref.params)[:-1]):
-        np.testing.assert_allclose(a[1], b, rtol=2e-5, atol=1e-6)
+        np.testing.assert_allclose(a[1], b, rtol=1e-10, atol=1e-12)
 
 
 @pytest.mark.parametrize(
