@@ -87,24 +87,39 @@ def test_l2_and_mlp_reward_and_optimizer(grid_problem):
     assert np.all(np.isfinite(mlp.history.grad_norm))
 
 
-def test_vmap_over_learning_rates_and_seeds_equals_loop(grid_problem):
-    mdp, _, _, T, demos = grid_problem
+@pytest.fixture(scope="module")
+def tiny64():
+    """A 3 x 3 gridworld in float64, for the tests that compare two execution paths of one fit
+    (vmap vs loop, resumed vs not, restarts vs separate fits): they differ only in reduction
+    order, ~1e-16 relative per step in float64 whatever the CPU, and are compared at 1e-10; the
+    size proves nothing there."""
+    with jax.enable_x64(True):
+        mdp = gridworld(3, slip=0.1, features=default_features(3))
+        r = mdp.features @ jnp.asarray([2.0, -1.5, 0.5, 0.3])
+        pol = mj.soft_value_iteration(mdp, r, horizon=4).policy
+        demos = mj.sample_demonstrations(jax.random.PRNGKey(0), mdp, pol, num_trajectories=20)
+        assert mdp.transitions.dtype == jnp.float64
+    return mdp, 4, demos
+
+
+def test_vmap_over_learning_rates_and_seeds_equals_loop(x64, tiny64):
+    mdp, T, demos = tiny64
     lrs = jnp.array([0.01, 0.05, 0.2])
     batched = jax.vmap(lambda lr: mj.fit(mdp, demos, horizon=T, steps=10, learning_rate=lr).params)(lrs)
     looped = jnp.stack([mj.fit(mdp, demos, horizon=T, steps=10, learning_rate=lr).params for lr in lrs])
-    np.testing.assert_allclose(batched, looped, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(batched, looped, rtol=1e-10, atol=1e-12)
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     model = mj.mlp_reward((8,))
-    # The likelihood ignores constant reward shifts, so the output bias's gradient is float32
+    # The likelihood ignores constant reward shifts, so the output bias's gradient is round-off
     # noise that Adam normalises into full steps: compare rewards up to a constant.
     centred = lambda r: r - r.mean(-1, keepdims=True)  # noqa: E731
     batched = jax.vmap(lambda k: mj.fit(mdp, demos, horizon=T, steps=5, reward_model=model, key=k).reward)(keys)
     looped = jnp.stack([mj.fit(mdp, demos, horizon=T, steps=5, reward_model=model, key=k).reward for k in keys])
-    np.testing.assert_allclose(centred(batched), centred(looped), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(centred(batched), centred(looped), rtol=1e-10, atol=1e-10)
     assert not np.allclose(centred(looped[0]), centred(looped[1]), atol=1e-3)  # the seeds matter
 
 
-def test_vmap_fit_over_a_batch_of_mdps(grid_problem):
+def test_vmap_fit_over_a_batch_of_mdps(x64):
     rng = np.random.default_rng(5)
     mdps = [mj.TabularMDP(**random_dense(rng, 6, 2, num_successors=2)) for _ in range(3)]
     T = 4
@@ -115,16 +130,17 @@ def test_vmap_fit_over_a_batch_of_mdps(grid_problem):
     run = lambda m, d: mj.fit(m, d, horizon=T, steps=10).params  # noqa: E731
     batched = jax.vmap(run)(stack(mdps), stack(demos))
     looped = jnp.stack([run(m, d) for m, d in zip(mdps, demos)])
-    np.testing.assert_allclose(batched, looped, rtol=1e-5, atol=1e-6)
+    assert batched.dtype == jnp.float64
+    np.testing.assert_allclose(batched, looped, rtol=1e-10, atol=1e-12)
 
 
-def test_resume_equals_uninterrupted(grid_problem):
-    mdp, _, _, T, demos = grid_problem
+def test_resume_equals_uninterrupted(x64, tiny64):
+    mdp, T, demos = tiny64
     full = mj.fit(mdp, demos, horizon=T, steps=30, learning_rate=0.1)
     half = mj.fit(mdp, demos, horizon=T, steps=15, learning_rate=0.1)
     rest = mj.fit(mdp, demos, horizon=T, steps=15, learning_rate=0.1, params=half.params, opt_state=half.opt_state)
-    np.testing.assert_allclose(rest.params, full.params, rtol=1e-6, atol=1e-7)
-    np.testing.assert_allclose(rest.history.loss, full.history.loss[15:], rtol=1e-6)
+    np.testing.assert_allclose(rest.params, full.params, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(rest.history.loss, full.history.loss[15:], rtol=1e-10)
 
 
 def test_fit_rejects_bad_options(grid_problem):
@@ -326,11 +342,11 @@ def tiny_problem():
     return mdp, 4, demos
 
 
-def test_restarts_agree_with_separate_fits_from_the_same_starts(tiny_problem):
+def test_restarts_agree_with_separate_fits_from_the_same_starts(x64, tiny64):
     """The vmapped restarts are K plain fits: each start's result equals fit(params=start), start
     0 is the plain fit's own start, and the returned fit is the one with the smallest final
     objective, recomputed here with log_likelihood."""
-    mdp, T, demos = tiny_problem
+    mdp, T, demos = tiny64
     opts = dict(horizon=T, steps=8, learning_rate=0.2, l2=0.01)
     res = mj.fit(mdp, demos, restarts=3, key=jax.random.PRNGKey(3), **opts)
     R = res.restarts
@@ -341,16 +357,16 @@ def test_restarts_agree_with_separate_fits_from_the_same_starts(tiny_problem):
     losses = []
     for k in range(3):
         one = mj.fit(mdp, demos, params=R.starts[k], **opts)
-        np.testing.assert_allclose(R.params[k], one.params, rtol=1e-4, atol=1e-4)  # float32, 8 Adam steps
-        np.testing.assert_allclose(R.history.loss[k], one.history.loss, rtol=1e-4)
+        np.testing.assert_allclose(R.params[k], one.params, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(R.history.loss[k], one.history.loss, rtol=1e-10)
         ll = float(mj.log_likelihood(mdp, one.reward, demos, horizon=T))
-        np.testing.assert_allclose(R.log_likelihood[k], ll, rtol=1e-4)
+        np.testing.assert_allclose(R.log_likelihood[k], ll, rtol=1e-10)
         losses.append(-ll + 0.5 * 0.01 * float(jnp.sum(one.params**2)))
-    np.testing.assert_allclose(R.loss, losses, rtol=1e-4)
+    np.testing.assert_allclose(R.loss, losses, rtol=1e-10)
     assert int(R.best) == int(np.argmin(losses))
     np.testing.assert_allclose(res.params, R.params[int(R.best)])
     np.testing.assert_allclose(res.history.loss, R.history.loss[int(R.best)])
-    np.testing.assert_allclose(res.reward, mdp.features @ res.params, rtol=1e-6)
+    np.testing.assert_allclose(res.reward, mdp.features @ res.params, rtol=1e-12)
 
 
 @pytest.mark.slow
