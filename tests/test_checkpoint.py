@@ -160,6 +160,14 @@ import maxent_jax as mj  # noqa: E402
 
 @pytest.fixture(scope="module")
 def problem():
+    """A small float64 problem: the resume tests compare a resumed fit with an uninterrupted one
+    (the same steps in differently chunked programs, equal up to reduction order: ~1e-16 relative
+    in float64 on any CPU), at 1e-10; the tests that use it take the ``x64`` fixture."""
+    with jax.enable_x64(True):
+        return _problem()
+
+
+def _problem():
     rng = np.random.default_rng(0)
     S, A, K, T = 6, 3, 3, 5
     P = rng.dirichlet(np.ones(S), size=(S, A))
@@ -171,13 +179,13 @@ def problem():
     return mdp, demos, T
 
 
-def _assert_results_close(a, b, rtol=1e-5, atol=1e-6):
+def _assert_results_close(a, b, rtol=1e-10, atol=1e-12):
     for x, y in zip(jax.tree_util.tree_leaves((a.params, a.opt_state, a.history, a.reward)),
                     jax.tree_util.tree_leaves((b.params, b.opt_state, b.history, b.reward))):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol)
 
 
-def test_resume_from_saved_state_equals_uninterrupted_fit(tmp_path, problem):
+def test_resume_from_saved_state_equals_uninterrupted_fit(tmp_path, x64, problem):
     mdp, demos, T = problem
     opts = dict(horizon=T, learning_rate=0.1, l2=0.01)
     full = mj.fit(mdp, demos, steps=8, **opts)
@@ -187,15 +195,16 @@ def test_resume_from_saved_state_equals_uninterrupted_fit(tmp_path, problem):
     saved = ck.load_checkpoint(tmp_path / "c.npz", like=first)  # a fresh process would do this
     assert saved.step == 4
     rest = mj.fit(mdp, demos, steps=4, params=saved.params, opt_state=saved.opt_state, **opts)
-    np.testing.assert_allclose(rest.params, full.params, rtol=1e-5, atol=1e-6)
+    assert rest.params.dtype == np.float64
+    np.testing.assert_allclose(rest.params, full.params, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(np.concatenate([saved.history.loss, rest.history.loss]),
-                               full.history.loss, rtol=1e-5, atol=1e-6)
+                               full.history.loss, rtol=1e-10, atol=1e-12)
     # without the optimizer state, Adam restarts its moments: a different path
     cold = mj.fit(mdp, demos, steps=4, params=saved.params, **opts)
     assert not np.allclose(cold.params, full.params, rtol=1e-4, atol=1e-5)
 
 
-def test_fit_with_checkpoints_survives_a_crash(tmp_path, problem):
+def test_fit_with_checkpoints_survives_a_crash(tmp_path, x64, problem):
     mdp, demos, T = problem
     model = mj.mlp_reward((8,))
     opt = optax.chain(optax.clip_by_global_norm(5.0), optax.adam(0.05))
