@@ -1,5 +1,9 @@
 """Per-trajectory destinations (``Demonstrations(goals=)``, ``goal=``), dead ends, and the
-rematerialised backward scan, against exhaustive path enumeration on tiny deterministic graphs."""
+rematerialised backward scan, against exhaustive path enumeration on tiny deterministic graphs.
+
+The tests that compare two paths of one computation (a goal batch vs one goal at a time, chunked
+vs whole, rematerialised vs stored) and the enumerations run in float64 (the ``x64`` fixture) at
+1e-10: the paths differ only in reduction order, ~1e-16 relative on any CPU."""
 
 import itertools
 
@@ -85,35 +89,35 @@ def demos(**kw):
 
 @pytest.mark.parametrize("make, boundary", [(sparse, "goal"), (sparse, "fixed"), (dense, "goal")],
                          ids=["sparse-goal", "sparse-fixed", "dense-goal"])
-def test_goal_log_probs_match_path_enumeration(make, boundary):
+def test_goal_log_probs_match_path_enumeration(x64, make, boundary):
     T = 5
     d = demos()
     for method in ("ziebart2008", "causal"):  # the same for deterministic dynamics
         lp = mj.trajectory_log_probs(make(), R, d, horizon=T, method=method, boundary=boundary)
         ref = [path_return(R, s, a) - enumerate_log_z(R, s[0], g, T, boundary) for s, a, g in TRAJ]
-        np.testing.assert_allclose(lp, ref, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(lp, ref, rtol=1e-10, atol=1e-10)
 
 
-def test_goal_batch_size_and_single_goal_calls_agree():
+def test_goal_batch_size_and_single_goal_calls_agree(x64):
     d = demos()
     ref = mj.trajectory_log_probs(sparse(), R, d, horizon=5, boundary="goal", goal_batch_size=None)
     for gb in (1, 2, 8):
         lp = mj.trajectory_log_probs(sparse(), R, d, horizon=5, boundary="goal", goal_batch_size=gb)
-        np.testing.assert_allclose(lp, ref, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(lp, ref, rtol=1e-10, atol=1e-12)
     for i, (s, a, g) in enumerate(TRAJ):  # one trajectory at a time, its goal the only terminal
         m = sparse().replace(terminal=jnp.arange(S) == g)  # 4 is then a trap: the same values
         one = mj.trajectory_log_probs(m, R, mj.Demonstrations([s], [a]), horizon=5, boundary="goal")
-        np.testing.assert_allclose(one[0], ref[i], rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(one[0], ref[i], rtol=1e-10, atol=1e-12)
 
 
-def test_infinite_horizon_goals_equal_a_loop_over_goals():
+def test_infinite_horizon_goals_equal_a_loop_over_goals(x64):
     mdp = sparse()
     d = mj.Demonstrations([[0, 1, 3], [1, 2]], [[0, 1], [0]], goals=[3, 2])
     lp = mj.trajectory_log_probs(mdp, R, d, horizon=None, discount=0.9)
     for i, g in enumerate([3, 2]):
         m = mdp.replace(terminal=jnp.asarray(TERMINAL) | (jnp.arange(S) == g))
         one = mj.trajectory_log_probs(m, R, d[i], horizon=None, discount=0.9)
-        np.testing.assert_allclose(lp[i], one[0], rtol=1e-5)
+        np.testing.assert_allclose(lp[i], one[0], rtol=1e-10)
 
 
 def test_unreachable_goal_is_finite_and_impossible():
@@ -145,7 +149,7 @@ def test_dead_ends_and_non_goal_absorbing_states_get_no_mass():
     np.testing.assert_allclose(Df.sum(1), 1.0, rtol=1e-6)
 
 
-def test_goal_argument_equals_a_loop_over_goals(jit_mode):
+def test_goal_argument_equals_a_loop_over_goals(x64, jit_mode):
     goals = np.array([3, 1, 4])
     mdp = sparse()
     sv = jit_mode(lambda r: mj.soft_value_iteration(mdp, r, horizon=4, boundary="goal",
@@ -156,12 +160,12 @@ def test_goal_argument_equals_a_loop_over_goals(jit_mode):
     for i, g in enumerate(goals):
         one = mj.soft_value_iteration(mdp, R, horizon=4, boundary="goal", goal=int(g))
         for x, y in zip(one, sv):
-            np.testing.assert_allclose(y[i], x, rtol=1e-6, atol=1e-6)
+            np.testing.assert_allclose(y[i], x, rtol=1e-10, atol=1e-12)
         vone = mj.value_iteration(mdp, R, horizon=4, boundary="shortest_path", goal=int(g))
         for x, y in zip(vone, vi):
-            np.testing.assert_allclose(y[i], x, rtol=1e-6, atol=1e-6)
+            np.testing.assert_allclose(y[i], x, rtol=1e-10, atol=1e-12)
         d1 = mj.state_visitation(mdp, one.policy, initial=np.eye(S)[[0, 2, 6][i]], goal=int(g))
-        np.testing.assert_allclose(D[i], d1, rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(D[i], d1, rtol=1e-10, atol=1e-12)
     # goal=None keeps the MDP's own terminal states as the goals (as before goals existed)
     np.testing.assert_allclose(mj.soft_value_iteration(mdp, R, horizon=4, boundary="goal").v,
                                mj.soft_value_iteration(mdp, R, horizon=4, boundary="goal", goal=4).v)
@@ -186,7 +190,7 @@ def test_indexing_and_padding_carry_goals():
     np.testing.assert_array_equal(d.pad_to(7).goals, d.goals)
 
 
-def test_rematerialised_equals_stored():
+def test_rematerialised_equals_stored(x64):
     d = demos()
     for kw in (dict(boundary="goal"), dict(boundary="shortest_path", receding=True)):
         f = lambda r, every: mj.log_likelihood(sparse(), r, d, horizon=7, method="ziebart2008",  # noqa: E731
@@ -194,8 +198,8 @@ def test_rematerialised_equals_stored():
         vg = jax.jit(jax.value_and_grad(f), static_argnums=1)
         ref_v, ref_g = vg(jnp.asarray(R), None)
         v, g = vg(jnp.asarray(R), 3)  # 2 segments of 3 steps + a tail of 1 (receding: 2 + 0)
-        np.testing.assert_allclose(v, ref_v, rtol=1e-6)
-        np.testing.assert_allclose(g, ref_g, rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(v, ref_v, rtol=1e-10)
+        np.testing.assert_allclose(g, ref_g, rtol=1e-10, atol=1e-12)
         assert np.abs(np.asarray(ref_g)).max() > 1e-3
 
 
