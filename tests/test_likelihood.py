@@ -86,7 +86,7 @@ def test_stochastic_gradient_differs_by_a_zero_mean_dynamics_term(x64):
     assert np.max(np.abs(grad - fm)) < 6 * max(scale, 1e-3)
 
 
-def test_log_likelihood_is_mean_of_per_trajectory_log_probs(mdp_kind):
+def test_log_likelihood_is_mean_of_per_trajectory_log_probs(x64, mdp_kind):
     rng = np.random.default_rng(4)
     arrays = random_dense(rng, 5, 2, num_successors=2, terminal=True)
     mdp = mdp_kind(arrays)
@@ -96,8 +96,8 @@ def test_log_likelihood_is_mean_of_per_trajectory_log_probs(mdp_kind):
     pol = np.asarray(mj.soft_value_iteration(mdp, r, horizon=6).log_policy)
     s, a, L = map(np.asarray, (demos.states, demos.actions, demos.lengths))
     by_hand = [sum(pol[t, s[i, t], a[i, t]] for t in range(L[i])) for i in range(12)]
-    np.testing.assert_allclose(lp, by_hand, rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(mj.log_likelihood(mdp, r, demos, horizon=6), np.mean(by_hand), rtol=1e-5)
+    np.testing.assert_allclose(lp, by_hand, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(mj.log_likelihood(mdp, r, demos, horizon=6), np.mean(by_hand), rtol=1e-10)
     # shorter demonstrations are padded to the horizon; the horizon may exceed them
     lp_long = mj.trajectory_log_probs(mdp, r, demos, horizon=8)
     assert lp_long.shape == (12,)
@@ -117,14 +117,15 @@ def test_infinite_horizon_likelihood_gradient(x64, mdp_kind):
     np.testing.assert_allclose(jax.grad(f)(th), fd, atol=1e-6)
 
 
-def test_jit_and_no_jit_likelihood_agree(jit_mode):
+def test_jit_and_no_jit_likelihood_agree(x64, jit_mode):
     rng = np.random.default_rng(7)
     arrays = random_dense(rng, 6, 3, num_successors=3, masked=True)
     mdp = make_dense(arrays)
-    r = jnp.asarray(rng.normal(size=(6, 3)), jnp.float32)
+    r = jnp.asarray(rng.normal(size=(6, 3)))
     demos = _demos_from(mdp, r, 5, 10, 0)
     f = lambda r: jax.value_and_grad(lambda x: mj.log_likelihood(mdp, x, demos, horizon=5))(r)  # noqa: E731
     v0, g0 = jax.jit(f)(r)
     v1, g1 = jit_mode(f)(r)
-    np.testing.assert_allclose(v1, v0, rtol=1e-6)
-    np.testing.assert_allclose(g1, g0, rtol=1e-5, atol=1e-6)
+    assert g1.dtype == jnp.float64
+    np.testing.assert_allclose(v1, v0, rtol=1e-10)
+    np.testing.assert_allclose(g1, g0, rtol=1e-10, atol=1e-12)

@@ -73,22 +73,30 @@ def test_deterministic_ziebart2008_equals_path_enumeration(x64, mdp_kind, bounda
         np.testing.assert_allclose(np.asarray(lp), [l for *_, l in chosen], atol=1e-10)
 
 
-def test_dense_and_sparse_agree_float32(mdp_kind):
+def test_dense_and_sparse_agree_float32():
+    # float32 is the point here (float64 agreement: test_matches_numpy_reference_on_stochastic_mdps)
     rng = np.random.default_rng(7)
-    arrays = random_dense(rng, 20, 4, num_successors=4, masked=True, terminal=True)
-    reward = rng.normal(size=(20, 4))
-    a = mj.soft_value_iteration(make_dense(arrays), reward, horizon=30)
-    b = mj.soft_value_iteration(make_sparse(arrays), reward, horizon=30)
+    S, A, B, T = 20, 4, 4, 30
+    arrays = random_dense(rng, S, A, num_successors=B, masked=True, terminal=True)
+    reward = rng.normal(size=(S, A))
+    a = mj.soft_value_iteration(make_dense(arrays), reward, horizon=T)
+    b = mj.soft_value_iteration(make_sparse(arrays), reward, horizon=T)
     assert a.policy.dtype == jnp.float32
-    np.testing.assert_allclose(a.policy, b.policy, atol=1e-5)
-    np.testing.assert_allclose(a.v, b.v, rtol=1e-5, atol=1e-4)
+    # Each backup rounds a logsumexp over A actions and an expectation over B successors (dense:
+    # S terms, most of them 0): a relative error of at most ~(A + B + 2) eps of |V|; errors carry
+    # through later backups as weighted averages (no growth), so after T steps
+    # |V_dense - V_sparse| <= T (A + B + 2) eps max|V|, and pi = exp(Q - V) errs by twice that.
+    v = np.abs(np.asarray(a.v)[np.isfinite(np.asarray(a.v))])
+    bound = T * (A + B + 2) * np.finfo(np.float32).eps * v.max()
+    np.testing.assert_allclose(a.v, b.v, rtol=0, atol=bound)
+    np.testing.assert_allclose(a.policy, b.policy, rtol=0, atol=2 * bound)
 
 
-def test_jit_and_no_jit_agree(jit_mode):
+def test_jit_and_no_jit_agree(x64, jit_mode):
     rng = np.random.default_rng(1)
     arrays = random_dense(rng, 8, 3, num_successors=3, masked=True, terminal=True)
     mdp = make_sparse(arrays)
-    reward = jnp.asarray(rng.normal(size=8), jnp.float32)
+    reward = jnp.asarray(rng.normal(size=8))
 
     def f(r):
         sv = mj.soft_value_iteration(mdp, r, horizon=6, method="ziebart2008")
@@ -96,8 +104,9 @@ def test_jit_and_no_jit_agree(jit_mode):
 
     v_ref, d_ref = jax.jit(f)(reward)
     v, d = jit_mode(f)(reward)
-    np.testing.assert_allclose(v, v_ref, rtol=1e-6, atol=1e-6)
-    np.testing.assert_allclose(d, d_ref, rtol=1e-6, atol=1e-6)
+    assert v.dtype == jnp.float64
+    np.testing.assert_allclose(v, v_ref, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(d, d_ref, rtol=1e-10, atol=1e-12)
 
 
 @pytest.mark.parametrize("method", ["causal", "ziebart2008"])
@@ -197,20 +206,21 @@ def test_value_iteration_against_numpy(x64, mdp_kind):
         np.testing.assert_allclose(Q[ok, chosen[ok]], V[ok], atol=1e-10)
 
 
-def test_vmap_over_mdps_and_rewards_equals_loop():
+def test_vmap_over_mdps_and_rewards_equals_loop(x64):
     rng = np.random.default_rng(9)
     mdps = [make_sparse(random_dense(rng, 10, 3, num_successors=2)) for _ in range(4)]
     batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *mdps)
-    rewards = jnp.asarray(rng.normal(size=(4, 10)), jnp.float32)
+    rewards = jnp.asarray(rng.normal(size=(4, 10)))
     f = lambda m, r: mj.soft_value_iteration(m, r, horizon=7).v  # noqa: E731
     batched = jax.vmap(f)(batch, rewards)
     looped = jnp.stack([f(m, r) for m, r in zip(mdps, rewards)])
-    np.testing.assert_allclose(batched, looped, rtol=1e-6, atol=1e-6)
+    assert batched.dtype == jnp.float64
+    np.testing.assert_allclose(batched, looped, rtol=1e-10, atol=1e-12)
     # vmap over discounts (a hyperparameter) of one MDP
     ds = jnp.array([0.5, 0.9, 1.0])
     batched = jax.vmap(lambda d: mj.soft_value_iteration(mdps[0], rewards[0], horizon=7, discount=d).v)(ds)
     looped = jnp.stack([mj.soft_value_iteration(mdps[0], rewards[0], horizon=7, discount=d).v for d in ds])
-    np.testing.assert_allclose(batched, looped, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(batched, looped, rtol=1e-10, atol=1e-12)
 
 
 def test_log_policy_at_gathers_the_backups_log_policy(x64, jit_mode, mdp_kind):
