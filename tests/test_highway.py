@@ -115,7 +115,7 @@ def test_live_mdp_matches_simulator():
     env.close()
 
 
-def test_pad_and_stack_keep_likelihoods():
+def test_pad_and_stack_keep_likelihoods(x64):
     rng = np.random.default_rng(2)
     small = hw.arrays_to_mdp(hw.ttc_arrays(_random_grid(rng, 3, 2, 6), 0, 1))
     big = hw.arrays_to_mdp(hw.ttc_arrays(_random_grid(rng, 3, 4, 6), 2, 0))
@@ -127,11 +127,12 @@ def test_pad_and_stack_keep_likelihoods():
     padded = hw.pad_mdp(small, big.num_states)
     assert padded.num_states == big.num_states
     np.testing.assert_allclose(float(mj.log_likelihood(padded, padded.features @ theta, demos[0], horizon=5)),
-                               direct[0], rtol=1e-5)
+                               direct[0], rtol=1e-10)
     batch = hw.stack_mdps([small, big])
     dbatch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *demos)
     ll = float(exp.batch_log_likelihood(theta, batch, dbatch, horizon=5))
-    np.testing.assert_allclose(ll, np.mean(direct), rtol=1e-5)
+    assert batch.features.dtype == jnp.float64
+    np.testing.assert_allclose(ll, np.mean(direct), rtol=1e-10)
     with pytest.raises(ValueError, match="pad"):
         hw.pad_mdp(big, small.num_states)
 

@@ -93,7 +93,7 @@ def demos():
     return mj.Demonstrations([r[0] for r in ROUTES], [r[1] for r in ROUTES], goals=GOALS)
 
 
-def test_shortest_path_boundary_matches_bellman_ford(jit_mode):
+def test_shortest_path_boundary_matches_bellman_ford(x64, jit_mode):
     goals = np.array([2, 5, 7])
     vi = jit_mode(lambda r: mj.value_iteration(mdp(), r, horizon=3, boundary="shortest_path",
                                                goal=goals))(jnp.asarray(R))
@@ -104,23 +104,23 @@ def test_shortest_path_boundary_matches_bellman_ford(jit_mode):
         assert not reach[8] and not reach[9] and reach[:8].all()
         for v in (np.asarray(vi.v[i]), np.asarray(sv.v[i, -1])):
             np.testing.assert_allclose(v[-1][reach] if v.ndim == 2 else v[reach], ref[reach],
-                                       rtol=1e-5)
+                                       rtol=1e-10)
             assert np.all((v[-1] if v.ndim == 2 else v)[~reach] < -1e20)
         # hard values are already converged: every row of the time-indexed V equals V_T
         np.testing.assert_allclose(np.asarray(vi.v[i])[:, reach], np.broadcast_to(ref[reach], (4, reach.sum())),
-                                   rtol=1e-5)
+                                   rtol=1e-10)
 
 
 @pytest.mark.parametrize("H", [1, 2, 5])
-def test_rhip_log_probs_match_numpy_definition(H):
+def test_rhip_log_probs_match_numpy_definition(x64, H):
     lp = mj.trajectory_log_probs(mdp(), R, demos(), horizon=H, method="ziebart2008",
                                  boundary="shortest_path", receding=True)
     ref = [rhip_log_prob(R, s[:-1], a, g, H) for (s, a), g in zip(ROUTES, GOALS)]
     assert max(len(a) for _, a in ROUTES) > H or H == 5  # routes longer than the horizon
-    np.testing.assert_allclose(lp, ref, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(lp, ref, rtol=1e-10, atol=1e-10)
 
 
-def test_maxentpp_equals_maxent_at_convergence():
+def test_maxentpp_equals_maxent_at_convergence(x64):
     # Costs >= 1.7 per move: Σ_a e^r < 0.6 per state, so the weight of the paths still on their
     # way after t steps shrinks like 0.6^t and both boundaries reach the same fixed point.
     r = R - 1.5
@@ -129,8 +129,9 @@ def test_maxentpp_equals_maxent_at_convergence():
     goal = mj.log_likelihood(mdp(), r, demos(), horizon=T, boundary="goal", **kw)
     pp = mj.log_likelihood(mdp(), r, demos(), horizon=T, boundary="shortest_path", **kw)
     rhip = mj.log_likelihood(mdp(), r, demos(), horizon=T, boundary="shortest_path", receding=True, **kw)
-    np.testing.assert_allclose(pp, goal, atol=1e-4)
-    np.testing.assert_allclose(rhip, goal, atol=1e-4)
+    # float64: the boundaries differ by the weight of paths still on their way, ~0.6^60 = 5e-14
+    np.testing.assert_allclose(pp, goal, atol=1e-10)
+    np.testing.assert_allclose(rhip, goal, atol=1e-10)
     # and far from convergence they differ (RHIP with H = 2 is mostly the deterministic planner)
     rhip2 = mj.log_likelihood(mdp(), r, demos(), horizon=2, boundary="shortest_path", receding=True, **kw)
     assert abs(float(rhip2) - float(goal)) > 1e-2

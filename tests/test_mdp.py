@@ -74,16 +74,17 @@ def test_from_edges_builds_a_deterministic_graph():
     assert np.all(np.isfinite(sv.policy))
 
 
-def test_mdps_are_pytrees_that_jit_and_vmap():
+def test_mdps_are_pytrees_that_jit_and_vmap(x64):
     rng = np.random.default_rng(1)
     mdps = [mj.TabularMDP(**random_dense(rng, 4, 2)) for _ in range(3)]
     batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *mdps)
     assert isinstance(batch, mj.TabularMDP) and batch.transitions.shape == (3, 4, 2, 4)
     out = jax.jit(jax.vmap(lambda m: m.expected_next(jnp.arange(4.0))))(batch)
-    np.testing.assert_allclose(out[1], mdps[1].expected_next(jnp.arange(4.0)), rtol=1e-6)
+    assert out.dtype == jnp.float64
+    np.testing.assert_allclose(out[1], mdps[1].expected_next(jnp.arange(4.0)), rtol=1e-12)
     # building an MDP from traced arrays skips the eager checks and works inside jit
     f = jax.jit(lambda P: mj.TabularMDP(P, mdps[0].initial).expected_next(jnp.ones(4)))
-    np.testing.assert_allclose(f(mdps[0].transitions), np.ones((4, 2)), rtol=1e-6)
+    np.testing.assert_allclose(f(mdps[0].transitions), np.ones((4, 2)), rtol=1e-12)
 
 
 def test_float64_when_x64_is_on(x64):
