@@ -186,12 +186,23 @@ def test_float32_agrees_with_float64(case, method):
     with jax.enable_x64(True):
         p64, v64, d64, ll64 = compute()
         assert p64.dtype == jnp.float64
-        np.testing.assert_allclose(np.asarray(p32), np.asarray(p64), rtol=1e-4, atol=1e-5)
-        np.testing.assert_allclose(np.asarray(d32), np.asarray(d64), rtol=1e-4, atol=1e-5)
         finite = np.asarray(v64) > -1e20  # unreachable-goal values are a large finite negative
-        np.testing.assert_allclose(np.asarray(v32)[finite], np.asarray(v64)[finite], rtol=1e-4,
-                                   atol=1e-4)
-        np.testing.assert_allclose(float(ll32), float(ll64), rtol=1e-4, atol=1e-4)
+        # float32 is the point here, so the tolerances come from the computation: each of the T
+        # backups rounds a logsumexp over A actions and a dense expectation over S successors,
+        # a relative error of ~(A + S + 2) eps of max(1, |V|); later backups carry it as weighted
+        # averages (no growth), so |dV| <= T (A + S + 2) eps max(1, |V|), times 4 for the
+        # rounding of the inputs and of exp / log themselves. pi = exp(Q - V) and log pi err by
+        # 2 |dV|; the visitation's L1 error grows by A |d pi| + (S + A) eps per step; the
+        # log-likelihood sums at most T log pi terms.
+        S, A = np.shape(arrays["transitions"])[:2]
+        eps = float(np.finfo(np.float32).eps)
+        dv = 4 * T * (A + S + 2) * eps * max(1.0, float(np.abs(np.asarray(v64)[finite]).max()))
+        np.testing.assert_allclose(np.asarray(p32), np.asarray(p64), rtol=0, atol=2 * dv)
+        np.testing.assert_allclose(np.asarray(d32), np.asarray(d64), rtol=0,
+                                   atol=T * (A * 2 * dv + (S + A) * eps))
+        np.testing.assert_allclose(np.asarray(v32)[finite], np.asarray(v64)[finite], rtol=0,
+                                   atol=dv)
+        np.testing.assert_allclose(float(ll32), float(ll64), rtol=0, atol=T * 2 * dv)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -231,8 +231,9 @@ def test_goal_inputs_are_checked():
         mj.state_visitation(sp, np.full((3, S, A), 0.5), initial=np.eye(S)[:2], goal=np.array([2, 3, 1]))
 
 
-def test_sharded_vmap_batch_size_maps_in_chunks():
+def test_sharded_vmap_batch_size_maps_in_chunks(x64):
     f = lambda x, y: jnp.sin(x) * y  # noqa: E731
     x = jnp.arange(7.0)
     got = sharding.sharded_vmap(f, in_axes=(0, None), batch_size=3)(x, 2.0)
-    np.testing.assert_allclose(got, jax.vmap(f, in_axes=(0, None))(x, 2.0), rtol=1e-6)
+    assert got.dtype == jnp.float64
+    np.testing.assert_allclose(got, jax.vmap(f, in_axes=(0, None))(x, 2.0), rtol=1e-12)

@@ -295,7 +295,8 @@ def test_integer_features_and_params_are_cast_to_the_float_dtype(fit_problem, x6
         for m, params in ((mdp_i, None), (mdp_f, jnp.zeros(3, jnp.int32)), (mdp_i, [0, 0, 0])):
             res = mj.fit(m, demos, horizon=4, steps=5, params=params)
             assert res.params.dtype == want
-            np.testing.assert_allclose(res.params, ref.params, rtol=1e-6, atol=1e-7)
+            # the cast happens at the boundary: the same program on the same values, bit for bit
+            np.testing.assert_array_equal(res.params, ref.params)
         grad = jax.grad(lambda p: mj.log_likelihood(
             mdp, mj.linear_reward().apply(p, int_f), demos, horizon=4))(p0)
         assert np.all(np.isfinite(grad)) and np.any(np.asarray(grad) != 0)
