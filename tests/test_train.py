@@ -52,8 +52,8 @@ def test_feature_matching_gradient_equals_likelihood_gradient_on_deterministic_m
     np.testing.assert_allclose(a.history.grad_norm, b.history.grad_norm, atol=1e-10)
 
 
-def test_compiled_once_not_retraced_per_step(grid_problem):
-    mdp, _, _, T, demos = grid_problem
+def test_compiled_once_not_retraced_per_step(tiny_problem):
+    mdp, T, demos = tiny_problem  # tracing counts do not depend on the size
     traces = []
 
     def reward_fn(params, features):
