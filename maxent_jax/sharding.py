@@ -19,8 +19,10 @@ a vmap with its batch axis split across the devices of a one-axis ``Mesh``:
   spatially compact region of a road graph.
 
 On one host with several GPUs, ``jax.devices()`` lists them all and the code is unchanged. On a
-multi-host TPU or GPU cluster, call ``jax.distributed.initialize()`` first on every host;
-``batch_mesh()`` then spans ``jax.devices()`` of all hosts (see docs/sharding.md).
+multi-host TPU or GPU cluster, call ``jax.distributed.initialize()`` first in every process;
+``batch_mesh()`` then spans ``jax.devices()`` of all processes, every process passes the same full
+inputs, and every process gets the whole result (see docs/sharding.md; tested with two processes
+in tests/test_multiprocess.py).
 
 Testing without accelerators: ``XLA_FLAGS=--xla_force_host_platform_device_count=8`` (set before
 ``import jax``) makes the CPU appear as 8 devices.
