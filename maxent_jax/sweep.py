@@ -360,6 +360,28 @@ def _compiled(reward_model, many: bool, horizon, method: str, boundary: str, gra
                                                       discount=discount)
         return out
 
+    from maxent_jax import _batched_fit
+    from maxent_jax.likelihood import segment_length
+
+    batched = (not many and mesh is None and horizon is not None
+               and _batched_fit.covers(kind="demos", groups=None, horizon=horizon, gradient=gradient,
+                                       optimizer=None, ll_opts=()))
+
+    if batched:
+        # One shared MDP: the grid's fits run on the explicit-batch kernels (maxent_jax.batched),
+        # the same numbers as the vmapped fits (tests/test_sweep.py) without JAX's batch-first
+        # gathers; the temperature scales the reward (1 / tau) per grid point.
+        @jax.jit
+        def batched_chunk(params, opt_state, lr, l2_, temp, i, env):
+            del i
+            m, d, _, _ = env
+            m = mj.train._checked_features(m)
+            d = _prepare(m, d, horizon)
+            return _batched_fit.run(params, opt_state, m, d, lr, l2_, jnp.asarray(discount, lr.dtype), 1.0 / temp,
+                                    apply_fn=reward_model.apply, optimizer=None, horizon=horizon, method=method,
+                                    boundary=boundary, num_steps=chunk, max_iterations=10_000,
+                                    every=segment_length(horizon, "auto"))
+
     if mesh is None:
         def vm(fn, in_axes):
             return jax.jit(jax.vmap(fn, in_axes=in_axes))
@@ -370,5 +392,5 @@ def _compiled(reward_model, many: bool, horizon, method: str, boundary: str, gra
             return sharded_vmap(fn, in_axes=in_axes, mesh=mesh)
 
     return (vm(init_point, (0, 0, 0, None)),
-            vm(chunk_point, (0, 0, 0, 0, 0, 0, None)),
+            batched_chunk if batched else vm(chunk_point, (0, 0, 0, 0, 0, 0, None)),
             vm(eval_point, (0, 0, 0, None)))

@@ -174,3 +174,33 @@ def test_bad_input_is_named():
         mj.batched.soft_value_iteration(mdp, jnp.zeros((M, S)), horizon=T, stacked=True)
     with pytest.raises(ValueError, match="policies must have shape"):
         mj.batched.state_visitation(mdp, jnp.zeros((T, S, A)))
+
+
+def test_restarts_and_sweeps_take_the_batched_loop_and_equal_separate_fits(monkeypatch, x64):
+    """fit(restarts=) and a single-MDP sweep run on the explicit-batch kernels (the batched loop's
+    objective is traced), and give what separate fits give (1e-10)."""
+    from maxent_jax import _batched_fit
+    from maxent_jax.sweep import _compiled, sweep
+
+    traced = []
+    real = _batched_fit.objective
+    monkeypatch.setattr(_batched_fit, "objective", lambda *a, **k: traced.append(1) or real(*a, **k))
+    jax.clear_caches()
+    _compiled.cache_clear()
+    mdp = _mdp("sparse", "plain")
+    demos = _demos(mdp, 4)
+    res = mj.fit(mdp, demos, horizon=T, steps=5, restarts=3, key=jax.random.PRNGKey(1))
+    assert traced, "fit(restarts=) did not run the batched loop"
+    for k in range(3):
+        one = mj.fit(mdp, demos, horizon=T, steps=5, params=res.restarts.starts[k])
+        _close(res.restarts.params[k], one.params)
+        _close(res.restarts.history.loss[k], one.history.loss)
+    traced.clear()
+    out = sweep(mdp, demos, horizon=T, learning_rate=[0.05, 0.1], temperature=[1.0, 2.0], steps=4)
+    assert traced, "sweep did not run the batched loop"
+    for b, row in enumerate(out.rows):
+        model = mj.RewardModel(mj.linear_reward().init,
+                               lambda p, f, t=row["temperature"]: mj.linear_reward().apply(p, f) / t)
+        one = mj.fit(mdp, demos, horizon=T, steps=4, learning_rate=row["learning_rate"], reward_model=model,
+                     params=mj.linear_reward().init(jax.random.PRNGKey(row["seed"]), mdp.features))
+        _close(out.params[b], one.params)
