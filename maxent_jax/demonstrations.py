@@ -60,6 +60,18 @@ class Demonstrations:
         states are the goals.
 
     ``Demonstrations(states_list, actions_list)`` also takes ragged lists of sequences.
+
+    Examples:
+      >>> import maxent_jax as mj
+      >>> demos = mj.Demonstrations([[0, 1, 2], [0, 3]], [[1, 1], [2]])  # ragged lists
+      >>> demos.states.shape, demos.actions.shape      # [N, T + 1], [N, T], padded
+      ((2, 3), (2, 2))
+      >>> demos.lengths.tolist(), demos.states.tolist()[1]  # padding repeats the last state
+      ([2, 1], [0, 3, 3])
+      >>> mj.Demonstrations([[0, 1]], [[1, 1]])
+      Traceback (most recent call last):
+      ...
+      ValueError: trajectory 0 has 2 states and 2 actions: it needs one more state than actions
     """
 
     states: Array

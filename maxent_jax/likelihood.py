@@ -354,6 +354,22 @@ def log_likelihood(
 
     Returns:
       A scalar (≤ 0).
+
+    Examples:
+      >>> import jax, jax.numpy as jnp
+      >>> import maxent_jax as mj
+      >>> from maxent_jax.envs import gridworld
+      >>> mdp = gridworld(3)                           # deterministic moves, one-hot state features
+      >>> demos = mj.Demonstrations([[0, 1, 2, 5, 8]], [[1, 1, 2, 2]])  # right, right, down, down
+      >>> reward = jnp.zeros(9).at[8].set(1.0)
+      >>> ll = mj.log_likelihood(mdp, reward, demos, horizon=4)
+      >>> print(f"{float(ll):.3f}")
+      -5.545
+      >>> grad = jax.grad(lambda r: mj.log_likelihood(mdp, r, demos, horizon=4))(reward)
+      >>> grad.shape                                   # d LL / d reward, one entry per state
+      (9,)
+      >>> bool(mj.log_likelihood(mdp, reward + 0.5 * grad, demos, horizon=4) > ll)
+      True
     """
     return jnp.mean(trajectory_log_probs(mdp, reward, demos, horizon=horizon, discount=discount,
                                          method=method, boundary=boundary, receding=receding,

@@ -238,6 +238,20 @@ class TabularMDP(_MDPBase):
       terminal: bool ``[S]``: absorbing goal states (no decision, no reward once reached), or None.
       action_mask: bool ``[S, A]``: valid actions, or None (all valid). Rows of masked actions
         may be anything (all zeros included).
+
+    Examples:
+      >>> import numpy as np
+      >>> import maxent_jax as mj
+      >>> P = np.zeros((3, 2, 3))                      # a ring of 3 states
+      >>> P[:, 0] = np.eye(3)                          # action 0: stay
+      >>> P[:, 1] = np.roll(np.eye(3), 1, axis=1)      # action 1: move to s + 1 (mod 3)
+      >>> mdp = mj.TabularMDP(P, initial=np.array([1.0, 0.0, 0.0]), features=np.eye(3))
+      >>> mdp.num_states, mdp.num_actions, mdp.num_features
+      (3, 2, 3)
+      >>> mj.TabularMDP(0.5 * P, initial=np.ones(3) / 3)
+      Traceback (most recent call last):
+      ...
+      ValueError: transition probabilities of state 0, action 0 sum to 0.5, not 1
     """
 
     transitions: Array
@@ -331,6 +345,19 @@ class SparseMDP(_MDPBase):
       terminal: bool ``[S]`` absorbing goal states, or None.
 
     B = 1 is a deterministic graph (road networks). Every operation costs O(S·A·B).
+
+    Examples:
+      >>> import numpy as np
+      >>> import maxent_jax as mj
+      >>> successors = np.array([[[0], [1]], [[1], [2]], [[2], [0]]])  # [S, A, B]: the ring again
+      >>> mdp = mj.SparseMDP(successors, np.ones((3, 2, 1)), initial=np.array([1.0, 0.0, 0.0]))
+      >>> mdp.num_states, mdp.num_actions
+      (3, 2)
+      >>> mdp.to_dense().transitions.shape             # [S, A, S]
+      (3, 2, 3)
+      >>> back = mj.SparseMDP.from_dense(mdp.to_dense())
+      >>> bool((back.to_dense().transitions == mdp.to_dense().transitions).all())
+      True
     """
 
     successors: Array

@@ -494,6 +494,23 @@ def soft_value_iteration(
 
     Returns:
       :class:`SoftValues`.
+
+    Examples:
+      >>> import jax.numpy as jnp
+      >>> import maxent_jax as mj
+      >>> from maxent_jax.envs import gridworld
+      >>> mdp = gridworld(3, slip=0.1)                 # 9 states, actions up, right, down, left
+      >>> reward = jnp.zeros(9).at[8].set(1.0)         # reward in the bottom-right corner
+      >>> sv = mj.soft_value_iteration(mdp, reward, horizon=5)
+      >>> sv.policy.shape, sv.v.shape                  # [T, S, A], [T + 1, S]
+      ((5, 9, 4), (6, 9))
+      >>> print(f"{float(sv.policy[0, 5].sum()):.3f}")  # each row is a distribution over actions
+      1.000
+      >>> int(sv.policy[0, 5].argmax())                # from (1, 2) the likeliest move is down
+      2
+      >>> stationary = mj.soft_value_iteration(mdp, reward, horizon=None, discount=0.9)
+      >>> stationary.policy.shape, stationary.v.shape, bool(stationary.converged)
+      ((9, 4), (9,), True)
     """
     check_options(method, boundary, horizon, discount)
     check_goal_boundary(mdp, boundary, goal)

@@ -66,6 +66,20 @@ def linear_reward(bias: bool = False) -> RewardModel:
     (imitation's ``BasicRewardNet(hid_sizes=[])``, a linear layer with a bias). A constant shift
     of the reward changes no soft-optimal policy unless some paths stop early (terminal states):
     without them the bias's gradient is 0 and it stays at its start.
+
+    Examples:
+      >>> import jax, jax.numpy as jnp
+      >>> import maxent_jax as mj
+      >>> features = jnp.eye(3)                        # [S, K]
+      >>> model = mj.linear_reward()
+      >>> theta = model.init(jax.random.PRNGKey(0), features)
+      >>> theta.tolist()                               # initialised at 0
+      [0.0, 0.0, 0.0]
+      >>> model.apply(jnp.array([1.0, -2.0, 0.5]), features).tolist()  # features @ theta
+      [1.0, -2.0, 0.5]
+      >>> w, b = mj.linear_reward(bias=True).init(jax.random.PRNGKey(0), features)
+      >>> w.shape, b.shape
+      ((3,), ())
     """
     return _LINEAR_BIAS if bias else _LINEAR
 

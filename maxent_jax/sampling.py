@@ -68,6 +68,20 @@ def sample_demonstrations(key, mdp, policy, *, num_trajectories: int, initial=No
 
     Returns:
       :class:`Demonstrations` with states ``[N, T + 1]`` and actions ``[N, T]``.
+
+    Examples:
+      >>> import jax, jax.numpy as jnp
+      >>> import maxent_jax as mj
+      >>> from maxent_jax.envs import gridworld
+      >>> terminal = jnp.zeros(9, bool).at[8].set(True)
+      >>> mdp = gridworld(3, slip=0.1, terminal=terminal)
+      >>> policy = mj.soft_value_iteration(mdp, jnp.zeros(9), horizon=6).policy
+      >>> demos = mj.sample_demonstrations(jax.random.PRNGKey(0), mdp, policy, num_trajectories=20)
+      >>> demos.states.shape, demos.actions.shape      # [N, T + 1], [N, T]
+      ((20, 7), (20, 6))
+      >>> # each trajectory has all 6 actions or stopped early at the terminal corner
+      >>> bool(((demos.lengths == 6) | (demos.states[:, -1] == 8)).all())
+      True
     """
     stationary = getattr(policy, "ndim", None) == 2
     if stationary:

@@ -582,6 +582,20 @@ def fit(
         where), ``boundary="goal"`` on an MDP without a terminal state, and (eager calls only) a
         loss, gradient or parameter that becomes non-finite, naming the step. Under ``jit`` /
         ``vmap`` the last is reported by ``History.finite`` only.
+
+    Examples:
+      >>> import maxent_jax as mj
+      >>> from maxent_jax.envs import gridworld
+      >>> mdp = gridworld(3)                           # one-hot features: one weight per state
+      >>> demos = mj.Demonstrations(                   # three walks to the bottom-right corner
+      ...     [[0, 1, 2, 5, 8], [0, 3, 6, 7, 8], [4, 5, 8]], [[1, 1, 2, 2], [2, 2, 1, 1], [1, 2]])
+      >>> result = mj.fit(mdp, demos, horizon=4, steps=50, learning_rate=0.1)
+      >>> result.params.shape, result.reward.shape, result.history.loss.shape
+      ((9,), (9,), (50,))
+      >>> bool(result.history.loss[-1] < result.history.loss[0]), bool(result.history.finite.all())
+      (True, True)
+      >>> int(result.reward.argmax())                  # the demonstrated destination
+      8
     """
     if not isinstance(steps, int) or steps < 1:
         raise ValueError(f"steps must be a positive int, got {steps!r}")

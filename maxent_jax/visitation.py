@@ -164,6 +164,20 @@ def state_visitation(mdp, policy, *, initial=None, goal=None, mesh=None) -> Arra
 
     Returns:
       ``[T + 1, S]`` with ``D[0] = initial``.
+
+    Examples:
+      >>> import jax.numpy as jnp
+      >>> import maxent_jax as mj
+      >>> from maxent_jax.envs import gridworld
+      >>> mdp = gridworld(3, slip=0.1)                 # starts uniform over the 9 states
+      >>> policy = mj.soft_value_iteration(mdp, jnp.zeros(9).at[8].set(1.0), horizon=5).policy
+      >>> D = mj.state_visitation(mdp, policy)
+      >>> D.shape                                      # [T + 1, S]; D[0] = mdp.initial
+      (6, 9)
+      >>> print(" ".join(f"{float(d):.3f}" for d in D.sum(axis=1)))  # a distribution at every t
+      1.000 1.000 1.000 1.000 1.000 1.000
+      >>> bool(D[5, 8] > D[0, 8])                      # mass moves to the rewarded corner
+      True
     """
     return _goal_forward(mdp, policy, initial, goal, mesh)[0]
 
