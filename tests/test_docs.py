@@ -125,3 +125,13 @@ def test_docstring_examples():
     assert results.failed == 0, f"{results.failed} of {results.attempted} docstring examples failed (above)"
     missing = sorted(set(MUST_HAVE_EXAMPLES) - have)
     assert not missing, f"no Examples: section in {missing}"
+
+
+def test_readme_quickstart_runs():
+    text = (ROOT / "README.md").read_text()
+    start = text.index("```python\n", text.index("## Quickstart")) + len("```python\n")
+    code = text[start:text.index("```", start)]
+    namespace: dict = {}
+    exec(compile(code, "README.md (quickstart)", "exec"), namespace)
+    assert namespace["result"].reward.shape == (namespace["mdp"].num_states,)
+    assert bool(namespace["result"].history.finite.all())
