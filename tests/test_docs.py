@@ -17,6 +17,7 @@ import doctest
 import importlib
 import os
 import pathlib
+import re
 import subprocess
 import sys
 
@@ -135,3 +136,26 @@ def test_readme_quickstart_runs():
     exec(compile(code, "README.md (quickstart)", "exec"), namespace)
     assert namespace["result"].reward.shape == (namespace["mdp"].num_states,)
     assert bool(namespace["result"].history.finite.all())
+
+
+def _github_slug(heading: str) -> str:
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
+@pytest.mark.parametrize("page", ["README.md", "benchmarks/README.md"])
+def test_links_outside_the_site_resolve(page):
+    """README.md and benchmarks/README.md are read on GitHub, not built: check their relative links."""
+    source = ROOT / page
+    bad = []
+    for target in re.findall(r"\]\(([^)\s]+)\)", source.read_text()):
+        if re.match(r"[a-z]+://", target):
+            continue
+        path, _, anchor = target.partition("#")
+        file = (source.parent / path).resolve() if path else source
+        if not file.exists():
+            bad.append(f"{target}: no such file")
+        elif anchor and file.suffix == ".md":
+            slugs = {_github_slug(h) for h in re.findall(r"^#+ (.+)$", file.read_text(), re.M)}
+            if anchor not in slugs:
+                bad.append(f"{target}: no heading with that anchor")
+    assert not bad, f"broken links in {page}: {bad}"
