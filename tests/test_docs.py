@@ -128,14 +128,20 @@ def test_docstring_examples():
     assert not missing, f"no Examples: section in {missing}"
 
 
-def test_readme_quickstart_runs():
-    text = (ROOT / "README.md").read_text()
-    start = text.index("```python\n", text.index("## Quickstart")) + len("```python\n")
-    code = text[start:text.index("```", start)]
-    namespace: dict = {}
-    exec(compile(code, "README.md (quickstart)", "exec"), namespace)
-    assert namespace["result"].reward.shape == (namespace["mdp"].num_states,)
-    assert bool(namespace["result"].history.finite.all())
+def test_quickstart_runs():
+    """The front pages' quickstart runs: README.md's and docs/index.md's, the same code (one test,
+    so that the second reuses the first's compiled programs)."""
+    codes = []
+    for page in ("README.md", "docs/index.md"):
+        text = (ROOT / page).read_text()
+        start = text.index("```python\n", text.index("## Quickstart")) + len("```python\n")
+        codes.append((page, text[start:text.index("```", start)]))
+    assert codes[0][1] == codes[1][1], "README.md and docs/index.md have different quickstarts"
+    for page, code in codes:
+        namespace: dict = {}
+        exec(compile(code, f"{page} (quickstart)", "exec"), namespace)
+        assert namespace["result"].reward.shape == (namespace["mdp"].num_states,)
+        assert bool(namespace["result"].history.finite.all())
 
 
 def _github_slug(heading: str) -> str:
