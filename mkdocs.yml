@@ -95,6 +95,7 @@ nav:
       - MDPs and demonstrations: reference/mdp.md
       - Planning: reference/planning.md
       - Visitation: reference/visitation.md
+      - Batched runs: reference/batched.md
       - Likelihood and fitting: reference/fit.md
       - Rewards, sampling, metrics: reference/rewards.md
       - Sweeps: reference/sweep.md

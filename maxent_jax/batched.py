@@ -116,8 +116,17 @@ def soft_value_iteration(mdp, rewards, *, horizon: Optional[int], discount=1.0, 
       mdp: one MDP shared by the batch, or (``stacked=True``) an MDP whose every leaf has a
         leading ``[M]`` axis (``jax.tree_util.tree_map(lambda *x: jnp.stack(x), *mdps)``).
       rewards: ``[M, S]`` or ``[M, S, A]``.
-      horizon, discount (scalar or ``[M]``), method, boundary, tol, max_iterations: as in
+      discount: γ, a scalar or ``[M]`` (one per batch element).
+      horizon, method, boundary, tol, max_iterations: as in
         :func:`maxent_jax.soft_value_iteration`.
+      stacked: whether ``mdp`` carries the batch (see ``mdp``).
+
+    Examples:
+      >>> import jax.numpy as jnp, maxent_jax as mj
+      >>> mdp = mj.TabularMDP(jnp.full((3, 2, 3), 1 / 3), jnp.full(3, 1 / 3))
+      >>> sv = mj.batched.soft_value_iteration(mdp, jnp.zeros((4, 3)), horizon=2)
+      >>> sv.policy.shape
+      (4, 2, 3, 2)
 
     Returns:
       :class:`~maxent_jax.SoftValues` with a leading ``[M]`` on every field (``converged`` ``[M]``).
