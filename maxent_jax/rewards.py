@@ -59,13 +59,28 @@ def _linear_bias_apply(params, features):
 _LINEAR_BIAS = RewardModel(_linear_bias_init, _linear_bias_apply)
 
 
+def _linear_bias_inert_apply(params, features):
+    """:func:`_linear_bias_apply` whose bias gets exactly zero gradient: what ``fit`` uses where
+    a constant shift of the reward cannot change its objective (``train._bias_is_inert``)."""
+    w, b = params
+    return _linear_apply(w, features) + jax.lax.stop_gradient(b)
+
+
+_LINEAR_BIAS_INERT = RewardModel(_linear_bias_init, _linear_bias_inert_apply)
+
+
 def linear_reward(bias: bool = False) -> RewardModel:
     """r = features @ θ with θ ``[K]`` initialised at 0 (Ziebart 2008).
 
     ``bias=True``: r = features @ w + b with params ``(w [K], b [])``, both initialised at 0
     (imitation's ``BasicRewardNet(hid_sizes=[])``, a linear layer with a bias). A constant shift
-    of the reward changes no soft-optimal policy unless some paths stop early (terminal states):
-    without them the bias's gradient is 0 and it stays at its start.
+    of the reward changes no soft-optimal policy unless some paths stop early (terminal states,
+    dead ends, ``boundary="goal"``, per-trajectory goals). Where it cannot change ``fit``'s
+    objective (none of those, and for the MCE dual of ``gradient="feature_matching"`` also
+    demonstrated counts of full mass: every trajectory T decisions long, or an occupancy summing
+    to Σ_t γ^t over its rows), ``fit`` and ``loss_and_grad`` give the bias exactly zero gradient
+    (``stop_gradient``; its L2 term is kept), so it stays at its start under any optimizer:
+    computed, its gradient would be float rounding noise, which Adam scales to full-size steps.
     """
     return _LINEAR_BIAS if bias else _LINEAR
 

@@ -10,6 +10,9 @@ distribution. That is the gradient of the discounted MCE objective (the dual
 E_{s0}[V_0(s0)] - Σ_t γ^t E_D[r(s_t, a_t)], whose planner is soft value iteration with the same γ).
 The two gradients coincide for deterministic dynamics, γ = 1 and full-length demonstrations; with
 stochastic dynamics the likelihood gradient has an extra zero-mean term from the dynamics' noise.
+Either way ``History.loss`` is the objective whose gradient is followed (the negative mean
+log-likelihood, or that dual), so a line search (``optax.lbfgs()``) and a logged curve see one
+function.
 
 Instead of ``Demonstrations``, ``gradient="feature_matching"`` also takes the demonstrations'
 occupancy measure (imitation's ``MCEIRL(demonstrations=<array>)``): see :func:`fit`.
@@ -32,8 +35,15 @@ import optax
 from maxent_jax import _validation as V
 from maxent_jax.demonstrations import Demonstrations
 from maxent_jax.likelihood import _prepare, check_likelihood_options, goal_groups, log_probs
-from maxent_jax.planning import check_goal_boundary, check_options, reward_to_sa, soft_value_iteration
-from maxent_jax.rewards import RewardModel, _linear_apply, linear_reward
+from maxent_jax.planning import (
+    check_goal_boundary,
+    check_options,
+    goal_boundary,
+    reward_to_sa,
+    soft_backup,
+    soft_value_iteration,
+)
+from maxent_jax.rewards import _LINEAR_BIAS, _LINEAR_BIAS_INERT, RewardModel, _linear_apply, linear_reward
 from maxent_jax.visitation import (
     discounted_occupancy,
     discounted_state_action_occupancy,
@@ -48,7 +58,8 @@ GRADIENTS = ("likelihood", "feature_matching")
 
 class History(NamedTuple):
     """Per-step training curves, each ``[steps]``: the loss (negative mean log-likelihood plus the
-    L2 term; with an occupancy measure in place of demonstrations, the MCE dual plus the L2 term),
+    L2 term; with ``gradient="feature_matching"``, the MCE dual plus the L2 term: the objective
+    whose gradient the step follows, see :func:`loss_and_grad`),
     the gradient's global norm, |E_demo f - E_model f|₂ (or the L1 distance of the occupancies
     when the MDP has no features), and ``finite`` (bool: the loss, the gradient and the updated
     parameters of that step are all finite). An eager ``fit`` raises at the first non-finite step;
@@ -66,9 +77,14 @@ class Restarts(NamedTuple):
     ``starts`` and ``params`` (first and final parameters), ``history`` (:class:`History`,
     ``[K, steps]`` leaves), ``loss`` ``[K]`` (the objective at the final parameters, as
     ``History.loss`` defines it: negative mean log-likelihood plus the L2 term, or the MCE dual
-    plus the L2 term with an occupancy measure), ``log_likelihood`` ``[K]`` (mean, at the final
-    parameters; None with an occupancy measure) and ``best`` (the index returned in
-    ``FitResult.params``: the smallest finite ``loss``).
+    plus the L2 term with ``gradient="feature_matching"``), ``log_likelihood`` ``[K]`` (mean, at the final
+    parameters; None with an occupancy measure), ``best`` (the index returned in
+    ``FitResult.params``: the smallest finite ``loss``) and ``spread`` (max - min of the finite
+    ``loss``: 0 when every start ended at one objective; more than
+    ``RESTARTS_RTOL · max(1, |loss[best]|)`` warns :class:`RestartsWarning`).
+
+    Starts that all agree do not prove the optimum global (they may share one basin); starts that
+    disagree show the objective has several, and more restarts may find a better one.
     """
 
     starts: Any
@@ -77,6 +93,36 @@ class Restarts(NamedTuple):
     loss: Array
     log_likelihood: Array
     best: Array
+    spread: Optional[Array] = None
+
+
+RESTARTS_RTOL = 1e-3
+
+
+class RestartsWarning(UserWarning):
+    """``fit(..., restarts=K)``: the starts ended at final objectives further apart than
+    ``RESTARTS_RTOL · max(1, |best|)`` (``Restarts.spread``): the objective has several local
+    optima (or the starts have not converged), and more restarts may find a better one."""
+
+
+def _warn_if_restarts_disagree(loss) -> Optional[Array]:
+    """``max - min`` of the finite final losses (NaN if none is finite); warns eagerly when they
+    disagree."""
+    finite = jnp.isfinite(loss)
+    spread = jnp.where(finite.any(), jnp.max(jnp.where(finite, loss, -jnp.inf))
+                       - jnp.min(jnp.where(finite, loss, jnp.inf)), jnp.nan)
+    if V.is_concrete(loss):
+        lo = float(jnp.min(jnp.where(finite, loss, jnp.inf)))
+        if np.isfinite(float(spread)) and float(spread) > RESTARTS_RTOL * max(1.0, abs(lo)):
+            import warnings
+
+            vals = ", ".join(f"{float(x):.6g}" for x in np.asarray(loss))
+            warnings.warn(f"fit: the {len(vals.split(', '))} restarts ended at different objectives "
+                          f"({vals}; spread {float(spread):.3g}): the objective has several local "
+                          "optima or the starts have not converged; the best is returned, and more "
+                          "restarts (or a larger restart_scale) may find a better one",
+                          RestartsWarning, stacklevel=3)
+    return spread
 
 
 class FitResult(NamedTuple):
@@ -160,6 +206,43 @@ def _expected(mdp, r_sa, d0, *, kind, horizon, discount, method, boundary, tol, 
     return jnp.einsum("t,tsa->sa", w[:horizon], state_action_visitation(mdp, sv.policy, initial=d0)), sv
 
 
+def _state_form(mdp, r_s, d0, *, horizon, discount, method, boundary, tol, max_iterations):
+    """The MCE dual for a state occupancy ``[S]`` in imitation's convention: ``(expected [S],
+    W_0 [S])``.
+
+    The occupancy counts T + 1 state rows (the state after the last decision included, and an
+    absorbed terminal state at every row it sits), while E_{s0}[V_0] of soft value iteration
+    covers the T decisions only; imitation's update (T + 1 expected rows under the T-decision
+    policy) is the gradient of no function (its Jacobian is not symmetric, tests/test_train.py).
+    The objective here is the log-partition function of the model whose path reward counts the
+    same rows, R(ζ) = Σ_{t=0}^{T} γ^t r(s_t): W_T = V_T + r, W_t = r + log Σ_a exp(γ E W_{t+1})
+    (``method="causal"``), and an absorbed terminal state collects r at every row it sits
+    (W_t = r + γ W_{t+1} there; infinite horizon: r / (1 - γ), folded into the reward of the moves
+    into it). Its gradient in r is Σ_t γ^t D_t(s) over the T + 1 rows under W's own policy, which
+    is what is returned (with ``method="ziebart2008"`` and stochastic dynamics the forward pass is,
+    as everywhere, the seed's approximation)."""
+    term = mdp.terminal_mask
+    if horizon is None:
+        into_terminal = mdp.expected_next(jnp.where(term, r_s, 0.0))
+        shaped = r_s[:, None] + discount / (1 - discount) * into_terminal
+        sv = soft_value_iteration(mdp, shaped, horizon=None, discount=discount, method=method,
+                                  tol=tol, max_iterations=max_iterations)
+        w0 = jnp.where(term, r_s / (1 - discount), sv.v)
+        return discounted_occupancy(mdp, sv.policy, discount=discount, initial=d0), w0
+    r_sa = reward_to_sa(mdp, r_s)
+    _, v_T = goal_boundary(mdp, r_sa, discount, boundary, None, max_iterations=max_iterations)
+    ops = mdp.planes()
+    r_as = r_sa.T
+
+    def step(w_next, _):
+        b = soft_backup(ops, r_as, w_next, discount, method, v_terminal=r_s + discount * w_next)
+        return b.v, b.policy
+
+    w0, policy = jax.lax.scan(step, v_T + r_s, None, length=horizon, reverse=True)
+    d = state_visitation(mdp, jnp.swapaxes(policy, -1, -2), initial=d0)
+    return (discount ** jnp.arange(horizon + 1)) @ d, w0
+
+
 def _objective(mdp, demos, discount, l2, groups=None, *, apply_fn, horizon, method, boundary,
                gradient, kind, tol, max_iterations, ll_opts=()):
     """``params -> (loss, grads, feature_gap)``: the one definition of what ``fit`` optimises.
@@ -214,15 +297,17 @@ def _objective(mdp, demos, discount, l2, groups=None, *, apply_fn, horizon, meth
             loss_data, grads = jax.value_and_grad(neg_ll)(p)
             exp, _ = _expected(mdp, reward_of(p), d0, kind="state_action", **opts)
         else:
+            # The MCE dual E_{s0}[V_0(s0)] - <demonstrated occupancy, r>, with the forward pass's
+            # expected counts as its gradient (exact for method="causal": ∂V_0/∂r is the
+            # policy's discounted occupancy). With Demonstrations, s0 ~ their own first states.
             r, pullback = jax.vjp(reward_of, p)
-            exp, sv = _expected(mdp, r, d0, kind="state_action" if kind == "demos" else kind, **opts)
-            (grads,) = pullback((exp - emp).astype(r.dtype))
-            if kind == "demos":
-                loss_data = neg_ll(p)
+            if state:
+                exp, v0 = _state_form(mdp, r, d0, **opts)
             else:
-                # the MCE dual: E_{s0}[V_0(s0)] - <demonstrated occupancy, r>
+                exp, sv = _expected(mdp, r, d0, kind="state_action", **opts)
                 v0 = sv.v if horizon is None else sv.v[0]
-                loss_data = d0 @ v0 - jnp.sum(emp * r)
+            (grads,) = pullback((exp - emp).astype(r.dtype))
+            loss_data = d0 @ v0 - jnp.sum(emp * r)
         grads = jax.tree_util.tree_map(lambda g, x: g + l2 * x, grads, p)
         diff = emp - exp
         if f is not None:
@@ -247,16 +332,29 @@ def _run(params, opt_state, mdp, demos, learning_rate, l2, discount, groups=None
                            method=method, boundary=boundary, gradient=gradient, kind=kind, tol=tol,
                            max_iterations=max_iterations, ll_opts=ll_opts)
 
+    def value_fn(p):
+        return objective(p)[0]
+
     def step(carry, _):
         p, s = carry
         loss, grads, gap = objective(p)
-        updates, s = opt.update(grads, s, p)
+        updates, s = _update(opt, grads, s, p, loss, value_fn)
         p_new = optax.apply_updates(p, updates)
         finite = jnp.isfinite(loss) & _all_finite(grads) & _all_finite(p_new)
         return (p_new, s), (loss, optax.tree.norm(grads), gap, finite)
 
     (params, opt_state), hist = jax.lax.scan(step, (params, opt_state), None, length=num_steps)
     return params, opt_state, History(*hist)
+
+
+def _update(opt, grads, state, params, loss, value_fn):
+    """``opt.update`` for any optax transformation: one with extra arguments
+    (``GradientTransformationExtraArgs``, e.g. ``optax.lbfgs()``, whose line search evaluates the
+    objective at trial points) gets ``value``, ``grad`` and ``value_fn`` (the loss, as
+    ``History.loss`` defines it, of the parameters alone); a plain one ignores them."""
+    if isinstance(opt, optax.GradientTransformationExtraArgs):
+        return opt.update(grads, state, params, value=loss, grad=grads, value_fn=value_fn)
+    return opt.update(grads, state, params)
 
 
 def _all_finite(tree) -> Array:
@@ -333,6 +431,33 @@ def _as_target(mdp, occupancy, *, horizon, discount, gradient):
     return jnp.asarray(a, V.float_dtype()), kind
 
 
+def _bias_is_inert(mdp, target, kind, *, horizon, boundary, discount, gradient, goals,
+                   receding) -> bool:
+    """Whether a constant added to the reward leaves the objective unchanged (concrete inputs
+    only; False when unsure): no path stops early (no terminal state, no dead end, the fixed
+    boundary, no per-trajectory goal, no RHIP), so every soft-optimal policy and the likelihood
+    are unchanged, and for the MCE dual the demonstrated counts have the model's mass (c times
+    which is what the shift adds to each side)."""
+    if goals or receding or (horizon is not None and boundary != "fixed"):
+        return False
+    if not V.is_concrete(mdp.terminal, mdp.action_mask, target, discount):
+        return False
+    if np.asarray(mdp.terminal_mask).any() or not np.asarray(mdp.mask).any(-1).all():
+        return False
+    if kind == "demos" and gradient == "likelihood":
+        return True
+    g = float(np.max(np.asarray(discount)))
+    if horizon is None:
+        if kind == "demos":
+            return False  # finite trajectories never have the 1 / (1 - γ) of the model
+        return bool(np.isclose(float(np.sum(np.asarray(target, np.float64))), 1 / (1 - g), rtol=1e-5))
+    if kind == "demos":
+        return bool(np.all(np.asarray(target.lengths) == horizon))
+    rows = horizon + 1 if kind == "state" else horizon
+    total = float(np.sum(g ** np.arange(rows)))
+    return bool(np.isclose(float(np.sum(np.asarray(target, np.float64))), total, rtol=1e-5))
+
+
 def _setup(mdp, demos, *, horizon, method, boundary, discount, reward_model, params, gradient, key,
            receding=False, goal_batch_size="auto", checkpoint_every="auto", mesh=None):
     """The checks and defaults shared by :func:`fit` and :func:`loss_and_grad`; returns
@@ -375,6 +500,11 @@ def _setup(mdp, demos, *, horizon, method, boundary, discount, reward_model, par
         if out.shape != (mdp.num_states,):
             raise ValueError(f"a state occupancy [S] needs a state reward [S]; the reward model gives "
                              f"shape {tuple(out.shape)}: pass a state-action occupancy [S, A]")
+    if reward_model is _LINEAR_BIAS and _bias_is_inert(mdp, demos, kind, horizon=horizon,
+                                                       boundary=boundary, discount=discount,
+                                                       gradient=gradient, goals=groups is not None,
+                                                       receding=receding):
+        reward_model = _LINEAR_BIAS_INERT
     # boundary="goal" needs a goal: the MDP's terminal states, or the trajectories' own goals.
     check_goal_boundary(mdp, boundary, goal=None if groups is None else demos.goals)
     ll_opts = (("receding", receding), ("goal_batch_size", goal_batch_size),
@@ -403,13 +533,27 @@ def loss_and_grad(
 ):
     """The objective and gradient one step of :func:`fit` uses, at ``params``: ``(loss, grads)``.
 
-    ``loss`` is what ``fit`` records in ``History.loss``: the negative mean log-likelihood (with
-    ``Demonstrations``; for both gradients) or, with an occupancy measure, the MCE dual
-    E_{s0~initial}[V_0(s0)] - <occupancy, r>; plus ``l2 / 2 · |params|²``. ``grads`` has the
-    structure of ``params``: ``jax.grad`` of the loss (``"likelihood"``) or expected minus
-    demonstrated occupancy pulled back through the reward model (``"feature_matching"``; for an
-    ``[S, A]`` occupancy or ``Demonstrations`` this is the gradient of the dual). Arguments as in
-    :func:`fit`. Jitted; call it inside your own loop (imitation's ``MCEIRL._train_step``).
+    ``loss`` is what ``fit`` records in ``History.loss``, plus ``l2 / 2 · |params|²``, and
+    ``grads`` (the structure of ``params``) is its gradient:
+
+    * ``gradient="likelihood"``: the negative mean log-likelihood of ``Demonstrations``, and
+      ``jax.grad`` of it.
+    * ``gradient="feature_matching"``: the MCE dual E_{s0}[V_0(s0)] - <demonstrated counts, r>
+      (s0 from the demonstrations' first states, or ``mdp.initial`` with an occupancy), and as
+      gradient expected minus demonstrated counts pulled back through the reward model. With
+      ``Demonstrations``, ``[S, A]`` and ``[T, S, A]`` the counts are the T decisions' and V is
+      soft value iteration's. With a state occupancy ``[S]`` / ``[T + 1, S]`` (imitation's T + 1
+      rows) V is the log-partition function of the path reward Σ_{t=0}^{T} γ^t r(s_t) over the
+      same rows (the state after the last decision, and an absorbed terminal state at every row,
+      count): imitation's update on such an occupancy (T + 1 expected rows under the T-decision
+      policy) is the gradient of no function, so this form plans with that final-state reward
+      and differs from imitation's update by it.
+
+    The gradient is exact for ``method="causal"`` (and for ``"ziebart2008"`` with deterministic
+    dynamics); finite differences of ``loss`` check it (tests/test_fit_promises.py). With
+    ``method="ziebart2008"`` and stochastic dynamics the feature-matching gradient is the seed's
+    forward pass, not the dual's gradient. Arguments as in :func:`fit`. Jitted; call it inside
+    your own loop (imitation's ``MCEIRL._train_step``).
     """
     mdp, demos, kind, reward_model, params, groups, ll_opts = _setup(
         mdp, demos, horizon=horizon, method=method, boundary=boundary, discount=discount,
@@ -546,8 +690,8 @@ def fit(
         ``[S]`` (discounted state visits over t = 0..T, imitation's convention, for a state
         reward), ``[S, A]`` (discounted decisions t < T), or time-indexed ``[T + 1, S]`` /
         ``[T, S, A]`` (discounted and summed here). The model's counts then follow the same
-        convention, start from ``mdp.initial``, and ``History.loss`` is the MCE dual (see
-        :func:`loss_and_grad`).
+        convention and start from ``mdp.initial``; ``History.loss`` is the MCE dual whose
+        gradient ``fit`` follows (see :func:`loss_and_grad`).
       horizon, method, boundary, discount: as in ``soft_value_iteration``.
       reward_model: None (linear in ``mdp.features``), a :class:`RewardModel`
         (``linear_reward()``, ``mlp_reward(...)``), or any ``reward_fn(params, features)`` (then
@@ -555,7 +699,15 @@ def fit(
       params: initial parameters (default ``reward_model.init(key, features)``); pass a previous
         result's ``params`` and ``opt_state`` to resume. Integer leaves are cast to the float
         dtype; non-finite values or a shape the reward model rejects raise ``ValueError``.
-      optimizer: any optax ``GradientTransformation`` (default ``optax.adam(learning_rate)``).
+      optimizer: any optax ``GradientTransformation`` (default ``optax.adam(learning_rate)``),
+        ``GradientTransformationExtraArgs`` included: those get ``value`` (the loss),
+        ``grad`` and ``value_fn`` (the loss as a function of the parameters) in their update, so
+        ``optax.lbfgs()`` and its zoom line search run inside the compiled loop. For a linear
+        reward (``gradient="likelihood"`` with ``method="causal"``, or the MCE dual of
+        ``"feature_matching"``: concave objectives) ``optax.lbfgs()`` is the one to reach for:
+        it needs no learning rate and converges in tens of steps where Adam needs hundreds. Its
+        line search differentiates ``value_fn`` with ``jax.grad``, which is the gradient
+        ``fit`` uses wherever that is exact (see :func:`loss_and_grad`).
       learning_rate, l2: array leaves (vmap them for sweeps); ``learning_rate`` is used only by the
         default optimizer.
       steps: number of optimisation steps (static).
@@ -567,12 +719,17 @@ def fit(
       key: PRNG key for ``reward_model.init`` and the restarts' starts (default ``PRNGKey(0)``).
       opt_state: optimizer state to resume from (not with ``restarts``).
       progress: show a tqdm progress bar (off by default).
-      restarts: K >= 1 starts run as one ``vmap`` of the compiled fit: start 0 is the plain fit's
-        start (``params`` or ``reward_model.init(key, ...)``), starts 1..K-1 add
-        ``restart_scale · N(0, 1)`` to every parameter. The start with the smallest final
-        objective (negative mean log-likelihood plus the L2 term) is returned; every start is in
-        ``FitResult.restarts``. Use it where the objective is not concave (``ziebart2008`` with
-        stochastic dynamics, non-linear reward models; see docs/api.md).
+      restarts: K >= 1 starts run as one ``vmap`` of the compiled fit. How they are drawn: start
+        0 is the plain fit's start (``params`` or ``reward_model.init(key, ...)``); starts 1..K-1
+        add independent ``restart_scale · N(0, 1)`` noise to every parameter entry, from
+        ``fold_in(key, 1)`` split once per parameter leaf (so a different ``key`` gives other
+        starts, and the noise is isotropic around start 0: pick ``restart_scale`` on the scale
+        of the parameters you expect). The start with the smallest final objective (as
+        ``History.loss``) is returned; every start is in ``FitResult.restarts``, with
+        ``spread`` = max - min of the final objectives, and the starts disagreeing by more than
+        ``RESTARTS_RTOL · max(1, |best|)`` warns :class:`RestartsWarning` (eagerly). Use it
+        where the objective is not concave (``ziebart2008`` with stochastic dynamics,
+        non-linear reward models; see docs/api.md).
 
     Returns:
       :class:`FitResult` ``(params, reward, history, opt_state, restarts)``.
@@ -643,9 +800,17 @@ def fit(
                          **{k: v for k, v in static.items() if k != "optimizer"})
     penalty = 0.5 * l2 * sum(jnp.sum(x.reshape(x.shape[0], -1) ** 2, axis=1)
                              for x in jax.tree_util.tree_leaves(params))
-    ll = -(loss - penalty) if kind == "demos" else None
+    if kind != "demos":
+        ll = None
+    elif gradient == "likelihood":
+        ll = -(loss - penalty)
+    else:  # the loss is the MCE dual: the likelihood is its own pass
+        ll = -(_final_losses(params, mdp, demos, l2, discount, groups, **{
+            **{k: v for k, v in static.items() if k != "optimizer"}, "gradient": "likelihood"})
+            - penalty)
     best = jnp.argmin(jnp.where(jnp.isfinite(loss), loss, jnp.inf))
     pick = functools.partial(jax.tree_util.tree_map, lambda x: x[best])
     best_params = pick(params)
     return FitResult(best_params, reward_model.apply(best_params, mdp.features), pick(history),
-                     pick(opt_state), Restarts(starts, params, history, loss, ll, best))
+                     pick(opt_state), Restarts(starts, params, history, loss, ll, best,
+                                               _warn_if_restarts_disagree(loss)))

@@ -179,3 +179,17 @@ def imitation_demo_occupancy(trajectories, S, discount):
             om[s] += w
             w *= discount
     return om / len(trajectories)
+
+
+def state_occupancy_dual(P, initial, r_s, T, discount, om, terminal=None):
+    """The MCE dual of a state occupancy in imitation's T + 1-row convention, written out:
+    log-partition of the path reward Σ_{t=0}^{T} γ^t r(s_t) (W_T = r; W_t = r + log Σ_a
+    exp(γ P W_{t+1}); an absorbed terminal state keeps collecting r) minus <om, r>."""
+    S = P.shape[0]
+    term = np.zeros(S, bool) if terminal is None else np.asarray(terminal)
+    W = r_s.copy()
+    for _ in range(T):
+        c = discount * (P @ W)
+        m = c.max(1)
+        W = np.where(term, r_s + discount * W, r_s + m + np.log(np.exp(c - m[:, None]).sum(1)))
+    return initial @ W - om @ r_s

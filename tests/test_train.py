@@ -175,11 +175,21 @@ def test_discounted_feature_matching_against_imitation(x64, mce_problem):
     # the helper is imitation's demo_state_om
     om = mj.demonstration_occupancy(mdp, demos, horizon=T, discount=gamma)
     np.testing.assert_allclose(om, demo_om, atol=1e-12)
-    # with imitation's occupancy, loss_and_grad gives imitation's update (T + 1 rows both sides)
+    # with imitation's occupancy, loss_and_grad gives the exact gradient of the dual that counts
+    # the same T + 1 rows (the final state's reward included); imitation's update is the
+    # gradient of no function (tests/test_fit_promises.py) and differs from it by that reward
+    loss, g = mj.loss_and_grad(mdp, om, jnp.asarray(theta), horizon=T, discount=gamma,
+                               gradient="feature_matching")
+
+    def state_dual(th):
+        return ref.state_occupancy_dual(P, arrays["initial"], F @ th, T, gamma, demo_om)
+
+    eps = 1e-6
+    np.testing.assert_allclose(loss, state_dual(theta), atol=1e-10)
+    fd = [(state_dual(theta + eps * e) - state_dual(theta - eps * e)) / (2 * eps) for e in np.eye(3)]
+    np.testing.assert_allclose(g, fd, atol=1e-7)
     g_imit, D = _imitation_grad(arrays, T, gamma, theta, demo_om)
-    _, g = mj.loss_and_grad(mdp, om, jnp.asarray(theta), horizon=T, discount=gamma,
-                            gradient="feature_matching")
-    np.testing.assert_allclose(g, g_imit, atol=1e-10)
+    assert np.abs(np.asarray(g) - g_imit).max() > 1e-3
     # with Demonstrations, both counts are discounted over the T decisions: imitation's rows 0..T-1
     # (its Dcum and demo_state_om less row T), which is the gradient of the discounted MCE dual
     # E_{s0}[V_0] - Σ_t γ^t E_D r(s_t) (before: undiscounted empirical counts, 0.25 off here)
@@ -207,23 +217,29 @@ def test_discounted_feature_matching_against_imitation(x64, mce_problem):
 
 def test_fit_on_an_occupancy_is_imitations_mce_irl_loop(x64, mce_problem):
     arrays, T, gamma, demos = mce_problem
-    F = arrays["features"]
+    P, F = arrays["transitions"], arrays["features"]
     mdp = mj.TabularMDP(**arrays)
     om = np.asarray(mj.demonstration_occupancy(mdp, demos, horizon=T, discount=gamma))
     lr, steps = 0.05, 4
     theta = np.zeros(3)
-    for _ in range(steps):  # imitation's MCEIRL.train with SGD, in NumPy
-        theta = theta - lr * _imitation_grad(arrays, T, gamma, theta, om)[0]
+    eps = 1e-6
+
+    def state_dual(th):
+        return ref.state_occupancy_dual(P, arrays["initial"], F @ th, T, gamma, om)
+
+    for _ in range(steps):  # MCEIRL.train's SGD loop in NumPy, on the T + 1-row dual
+        g = [(state_dual(theta + eps * e) - state_dual(theta - eps * e)) / (2 * eps) for e in np.eye(3)]
+        theta = theta - lr * np.asarray(g)
     res = mj.fit(mdp, om, horizon=T, discount=gamma, gradient="feature_matching",
                  optimizer=optax.sgd(lr), steps=steps)
-    np.testing.assert_allclose(res.params, theta, atol=1e-10)
+    np.testing.assert_allclose(res.params, theta, atol=1e-8)
     # the time-indexed form [T + 1, S] (imitation's D) gives the same fit
     D_demo = np.zeros((T + 1, 6))
     for t in range(T + 1):
         np.add.at(D_demo[t], np.asarray(demos.states[:, t]), 1.0 / demos.num_trajectories)
     res_t = mj.fit(mdp, D_demo, horizon=T, discount=gamma, gradient="feature_matching",
                    optimizer=optax.sgd(lr), steps=steps)
-    np.testing.assert_allclose(res_t.params, theta, atol=1e-10)
+    np.testing.assert_allclose(res_t.params, res.params, atol=1e-10)
     # state-action occupancy [S, A] and [T, S, A]: the Demonstrations' own update (an occupancy
     # carries no start distribution: the model starts from mdp.initial, here the demos' one)
     mdp = mdp.replace(initial=demos.initial_distribution(6))
