@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from maxent_jax import _validation as V
 from maxent_jax.demonstrations import Demonstrations
 from maxent_jax.visitation import _check_policy, _initial
 
@@ -21,17 +22,20 @@ def _sample_next(key, mdp, s, a):
     return mdp.successors[s, a, b]
 
 
-@functools.partial(jax.jit, static_argnames=("num_trajectories", "horizon"))
-def _rollout(key, mdp, policy, d0, *, num_trajectories, horizon):
-    def one(key):
+@functools.partial(jax.jit, static_argnames=("num_trajectories", "horizon", "per_trajectory"))
+def _rollout(key, mdp, policy, d0, goals=None, *, num_trajectories, horizon, per_trajectory=False):
+    def one(key, policy, goal):
         k0, key = jax.random.split(key)
         s0 = jax.random.categorical(k0, jnp.log(d0))
+        absorbing = mdp.terminal_mask
+        if goal is not None:
+            absorbing = absorbing | (jnp.arange(mdp.num_states) == goal)
 
         def step(carry, inputs):
             s, done = carry
             k, pi_t = inputs
             ka, ks = jax.random.split(k)
-            done = done | mdp.terminal_mask[s]
+            done = done | absorbing[s]
             a = jax.random.categorical(ka, jnp.log(pi_t[s]))
             s_next = _sample_next(ks, mdp, s, a)
             s_next = jnp.where(done, s, s_next)
@@ -47,14 +51,39 @@ def _rollout(key, mdp, policy, d0, *, num_trajectories, horizon):
         return jnp.concatenate([s0[None], s_rest]), a, live.sum()
 
     keys = jax.random.split(key, num_trajectories)
-    return jax.vmap(one)(keys)
+    if goals is None:
+        return jax.vmap(lambda k: one(k, policy, None))(keys)
+    return jax.vmap(one, in_axes=(0, 0 if per_trajectory else None, 0))(keys, policy, goals)
+
+
+def _check_goal(goal, mdp, num_trajectories):
+    """``goal`` as int32 ``[N]`` (or None) and whether it was given per trajectory."""
+    if goal is None:
+        return None, False
+    if not V.is_concrete(goal):
+        raise ValueError("sample_demonstrations: goal must be concrete (call it outside jit)")
+    g = np.asarray(goal)
+    if g.dtype.kind not in "iu" or g.ndim > 1:
+        raise ValueError(f"sample_demonstrations: goal must be an int or an int array [N], got "
+                         f"{g.dtype} of shape {g.shape}")
+    if g.ndim == 1 and g.shape != (num_trajectories,):
+        raise ValueError(f"sample_demonstrations: goal [N] must have N = num_trajectories = "
+                         f"{num_trajectories} entries, got shape {g.shape}")
+    bad = (g < 0) | (g >= mdp.num_states)
+    if bad.any():
+        i = int(np.argmax(np.atleast_1d(bad)))
+        where = f"goal[{i}]" if g.ndim else "goal"
+        raise ValueError(f"sample_demonstrations: {where} = {np.atleast_1d(g)[i]} is out of range "
+                         f"[0, {mdp.num_states})")
+    return jnp.broadcast_to(jnp.asarray(g, jnp.int32), (num_trajectories,)), g.ndim == 1
 
 
 def sample_demonstrations(key, mdp, policy, *, num_trajectories: int, initial=None,
-                          horizon: int | None = None) -> Demonstrations:
+                          horizon: int | None = None, goal=None) -> Demonstrations:
     """Sample trajectories from a time-indexed policy ``[T, S, A]`` or a stationary one ``[S, A]``.
 
-    Trajectories stop when they reach a terminal state (their ``lengths`` say where).
+    Trajectories stop when they reach a terminal state (their ``lengths`` say where), and with
+    ``goal`` also when they reach their goal.
 
     Args:
       key: a PRNG key.
@@ -65,10 +94,32 @@ def sample_demonstrations(key, mdp, policy, *, num_trajectories: int, initial=No
       initial: ``[S]`` start distribution (default ``mdp.initial``).
       horizon: T, the number of actions per trajectory (static); required with an ``[S, A]``
         policy, and must equal ``policy.shape[0]`` if given with a ``[T, S, A]`` one.
+      goal: None, an int, or int ``[N]`` (one per trajectory): the goal absorbs, as
+        ``mdp.replace(terminal=mdp.terminal_mask | one_hot(goal))`` would make it, so each
+        trajectory ends where it first reaches its goal (a goal-conditioned policy, e.g.
+        ``soft_value_iteration(mdp, r, horizon=T, boundary="goal", goal=g).policy``, is uniform
+        there and would otherwise run past it). With goals ``[N]`` the policy may also be given
+        per trajectory, ``[N, T, S, A]`` (``soft_value_iteration(..., goal=goals).policy``), and
+        the returned demonstrations carry ``goals=`` (what the goal-conditioned likelihood and
+        ``fit`` read); with an int goal they carry none (score them on the MDP with that goal
+        terminal, or pass ``goal=jnp.full(N, g)``).
 
     Returns:
       :class:`Demonstrations` with states ``[N, T + 1]`` and actions ``[N, T]``.
     """
+    goals, per_goal = _check_goal(goal, mdp, num_trajectories)
+    per_trajectory = per_goal and getattr(policy, "ndim", None) == 4
+    if per_trajectory:
+        if policy.shape[0] != num_trajectories:
+            raise ValueError(f"sample_demonstrations: a per-trajectory policy [N, T, S, A] needs "
+                             f"N = num_trajectories = {num_trajectories}, got {tuple(policy.shape)}")
+        if horizon is not None and horizon != policy.shape[1]:
+            raise ValueError(f"horizon={horizon} does not match the policy's {policy.shape[1]} steps")
+        _check_policy(mdp, policy[0], 3)
+        d0 = _initial(mdp, initial)
+        s, a, lengths = _rollout(key, mdp, policy, d0, goals, num_trajectories=int(num_trajectories),
+                                 horizon=int(policy.shape[1]), per_trajectory=True)
+        return Demonstrations(s, a, lengths, goals=goals)
     stationary = getattr(policy, "ndim", None) == 2
     if stationary:
         if horizon is None:
@@ -83,6 +134,6 @@ def sample_demonstrations(key, mdp, policy, *, num_trajectories: int, initial=No
     if num_trajectories < 1:
         raise ValueError(f"num_trajectories must be positive, got {num_trajectories}")
     d0 = _initial(mdp, initial)
-    s, a, lengths = _rollout(key, mdp, policy, d0, num_trajectories=int(num_trajectories),
+    s, a, lengths = _rollout(key, mdp, policy, d0, goals, num_trajectories=int(num_trajectories),
                              horizon=int(horizon))
-    return Demonstrations(s, a, lengths)
+    return Demonstrations(s, a, lengths, goals=goals if per_goal else None)
