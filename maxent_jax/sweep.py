@@ -43,7 +43,7 @@ from maxent_jax.train import _chunking
 __all__ = ["sweep", "SweepResult", "GRID_COLUMNS", "METRIC_COLUMNS"]
 
 GRID_COLUMNS = ("mdp", "learning_rate", "l2", "temperature", "seed")
-METRIC_COLUMNS = ("final_loss", "min_loss", "final_grad_norm", "final_feature_gap",
+METRIC_COLUMNS = ("final_loss", "min_loss", "final_grad_norm", "final_feature_gap", "finite",
                   "train_log_likelihood", "eval_log_likelihood", "evd")
 
 
@@ -52,8 +52,9 @@ class SweepResult(NamedTuple):
 
     Attributes:
       rows: list of B dicts: the grid columns (mdp, learning_rate, l2, temperature, seed) and the
-        metrics (final_loss, min_loss, final_grad_norm, final_feature_gap,
-        train_log_likelihood, plus eval_log_likelihood when ``eval_demos`` was given and evd,
+        metrics (final_loss, min_loss, final_grad_norm, final_feature_gap, finite (bool: every
+        step's loss, gradient and parameters finite, ``History.finite``; a diverged point is
+        False), train_log_likelihood, plus eval_log_likelihood when ``eval_demos`` was given and evd,
         the expected value difference, when ``true_reward`` was given).
       params: learned reward parameters, leaves ``[B, ...]``.
       reward: learned (temperature-scaled) reward, ``[B, S]`` or ``[B, S, A]``.
@@ -140,6 +141,27 @@ def _stack(items: Sequence[Any], what: str):
     return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *items)
 
 
+def _model_and_params(reward_model, params, mdp):
+    """``fit``'s reward models: None (linear), a ``RewardModel``, or a plain
+    ``reward_fn(params, features)`` with ``params``; initial params checked as ``fit`` checks
+    them. Returns ``(RewardModel, params or None)``."""
+    import maxent_jax as mj
+    from maxent_jax.train import _checked_features, _checked_params
+
+    if reward_model is None:
+        reward_model = mj.linear_reward()
+    elif not isinstance(reward_model, mj.RewardModel):
+        if not callable(reward_model):
+            raise ValueError("sweep: reward_model must be a RewardModel or a callable "
+                             "reward_fn(params, features)")
+        if params is None:
+            raise ValueError("sweep: a plain reward_fn(params, features) needs initial params=")
+        reward_model = mj.RewardModel(None, reward_model)
+    if params is not None:
+        params = _checked_params(params, reward_model, _checked_features(mdp))
+    return reward_model, params
+
+
 def _chunk_size(steps: int, chunk_steps: Optional[int], progress: bool) -> int:
     if chunk_steps is not None:
         if isinstance(chunk_steps, bool) or not isinstance(chunk_steps, int) or chunk_steps < 1:
@@ -152,7 +174,8 @@ def _chunk_size(steps: int, chunk_steps: Optional[int], progress: bool) -> int:
 
 def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, temperature=1.0,
           seeds=0, steps: int = 200, method: str = "causal", boundary: str = "fixed",
-          discount=1.0, reward_model=None, gradient: str = "likelihood", true_reward=None,
+          discount=1.0, reward_model=None, params=None, optimizer=None,
+          gradient: str = "likelihood", true_reward=None,
           eval_demos=None, mesh=None, chunk_steps: Optional[int] = None,
           progress: bool = False) -> SweepResult:
     """Fit the full grid learning_rate x l2 x temperature x seeds (x MDPs) as one compiled vmap.
@@ -162,11 +185,16 @@ def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, tem
       demos: ``Demonstrations`` for ``mdp`` (or a list, one per MDP; one N for all, horizons
         padded to ``horizon``).
       horizon, method, boundary, discount, gradient, steps: as for ``maxent_jax.fit`` (shared).
-      learning_rate: Adam step size(s) (> 0).
+      learning_rate: Adam step size(s) (> 0); with ``optimizer`` a single value (unused).
       l2: L2 weight(s) (>= 0).
       temperature: demonstrator temperature(s) tau (> 0); the reward used is ``apply(...) / tau``.
       seeds: int seed(s) of ``reward_model.init``.
-      reward_model: a ``RewardModel`` (default ``linear_reward()``).
+      reward_model: as for ``fit``: a ``RewardModel`` (default ``linear_reward()``) or a plain
+        ``reward_fn(params, features)`` (then ``params`` is required).
+      params: initial parameters shared by every grid point (default ``reward_model.init`` with
+        each point's seed); required with a plain ``reward_fn``.
+      optimizer: any optax ``GradientTransformation`` as for ``fit`` (default Adam at each
+        point's ``learning_rate``).
       true_reward: optional ``[S]`` / ``[S, A]`` true reward (or a list, one per MDP): adds the
         column ``evd`` (``expected_value_difference`` of the learned reward).
       eval_demos: optional held-out ``Demonstrations`` (or a list, one per MDP): adds
@@ -214,10 +242,14 @@ def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, tem
     demos_l = per_mdp(demos, "demos", True)
     eval_l = per_mdp(eval_demos, "eval_demos", False)
     true_l = per_mdp(true_reward, "true_reward", False)
-    if reward_model is None:
-        reward_model = mj.linear_reward()
-    if not isinstance(reward_model, mj.RewardModel):
-        raise ValueError("sweep: reward_model must be a maxent_jax.RewardModel (init, apply)")
+    reward_model, params = _model_and_params(reward_model, params, mdps[0])
+    if optimizer is not None:
+        if not isinstance(optimizer, optax.GradientTransformation):
+            raise ValueError(f"sweep: optimizer must be an optax GradientTransformation (as for "
+                             f"fit), got {type(optimizer).__name__}")
+        if lrs.size > 1:
+            raise ValueError("sweep: learning_rate is Adam's, the default optimizer's: with "
+                             "optimizer= give one value (or sweep optimizers in a loop)")
 
     # Eager checks on concrete inputs, and demonstrations padded to one horizon, before tracing.
     def prepared(m, d, what, i):
@@ -278,8 +310,8 @@ def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, tem
     # The discount is compiled in as a constant (a traced discount makes XLA's programs ~2x
     # slower on CPU, measured with benchmarks/sweep.py).
     init_fn, chunk_fn, eval_fn = _compiled(reward_model, many, horizon, method, boundary,
-                                           gradient, chunk, mesh, float(d))
-    params, opt_state = init_fn(hyper[0], keys, idx, env)
+                                           gradient, chunk, mesh, float(d), optimizer)
+    params, opt_state = init_fn(hyper[0], keys, idx, env, params)
     histories = []
     bar = None
     if progress:
@@ -310,6 +342,7 @@ def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, tem
         row["min_loss"] = float(np.min(loss)) if np.all(np.isfinite(loss)) else float("nan")
         row["final_grad_norm"] = float(host["history"].grad_norm[b][-1])
         row["final_feature_gap"] = float(host["history"].feature_gap[b][-1])
+        row["finite"] = bool(np.all(host["history"].finite[b]))
         for k in ("train_log_likelihood", "eval_log_likelihood", "evd"):
             if k in host:
                 row[k] = float(host[k][b])
@@ -320,7 +353,7 @@ def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, tem
 
 @functools.lru_cache(maxsize=64)
 def _compiled(reward_model, many: bool, horizon, method: str, boundary: str, gradient: str,
-              chunk: int, mesh, discount: float):
+              chunk: int, mesh, discount: float, optimizer=None):
     """The three batched programs of a sweep configuration (cached: repeated sweeps of one
     configuration and shape do not recompile)."""
     import maxent_jax as mj
@@ -336,15 +369,16 @@ def _compiled(reward_model, many: bool, horizon, method: str, boundary: str, gra
         base = reward_model
         return mj.RewardModel(base.init, lambda p, f: base.apply(p, f) / temp)
 
-    def init_point(lr, key, i, env):
+    def init_point(lr, key, i, env, params0):
         m = select(env, i)[0]
-        params = reward_model.init(key, m.features)
-        return params, optax.adam(lr).init(params)
+        params = reward_model.init(key, m.features) if params0 is None else params0
+        return params, (optax.adam(lr) if optimizer is None else optimizer).init(params)
 
     def chunk_point(params, opt_state, lr, l2_, temp, i, env):
         m, d, _, _ = select(env, i)
         res = mj.fit(m, d, reward_model=scaled(temp), params=params, opt_state=opt_state,
-                     learning_rate=lr, l2=l2_, steps=chunk, discount=discount, **fit_opts)
+                     learning_rate=lr, l2=l2_, steps=chunk, discount=discount, optimizer=optimizer,
+                     **fit_opts)
         return res.params, res.opt_state, res.history
 
     def eval_point(params, temp, i, env):
@@ -369,6 +403,6 @@ def _compiled(reward_model, many: bool, horizon, method: str, boundary: str, gra
         def vm(fn, in_axes):
             return sharded_vmap(fn, in_axes=in_axes, mesh=mesh)
 
-    return (vm(init_point, (0, 0, 0, None)),
+    return (vm(init_point, (0, 0, 0, None, None)),
             vm(chunk_point, (0, 0, 0, 0, 0, 0, None)),
             vm(eval_point, (0, 0, 0, None)))

@@ -169,3 +169,35 @@ def test_per_trajectory_goals_are_rejected_not_ignored():
     demos = mj.Demonstrations(np.array([[0, 1, 2, 3]]), np.array([[0, 0, 0]]), goals=np.array([3]))
     with pytest.raises(ValueError, match=r"goals=\) are not supported"):
         sweep(mdp, demos, horizon=4, boundary="goal", learning_rate=[0.1], steps=2)
+
+
+def test_sweep_takes_what_fit_takes_and_reports_finite(problem):
+    """A plain reward_fn with params=, an optimizer, and a finite column (issue #18 item 4)."""
+    import jax.numpy as jnp
+    import optax
+
+    mdp, demos, _ = problem
+
+    def reward_fn(p, f):  # a plain function, as fit accepts
+        return f @ p["w"] + 0.0 * jnp.sqrt(p["c"])
+
+    start = {"w": jnp.asarray([0.1, 0.0, -0.1]), "c": jnp.asarray(1.0)}
+    opt = optax.sgd(0.1)
+    res = sweep(mdp, demos, horizon=T, reward_model=reward_fn, params=start, optimizer=opt,
+                l2=[0.0, 0.5], steps=STEPS)
+    for i, l2 in enumerate([0.0, 0.5]):
+        ref = mj.fit(mdp, demos, horizon=T, reward_model=reward_fn, params=start, optimizer=opt,
+                     l2=l2, steps=STEPS)
+        np.testing.assert_allclose(res.params["w"][i], ref.params["w"], rtol=2e-5, atol=1e-6)
+        np.testing.assert_allclose(res.history.loss[i], ref.history.loss, rtol=2e-5)
+        assert res.rows[i]["finite"] is True
+    # a grid point whose reward is NaN (sqrt of a negative parameter) is reported, not hidden
+    bad = sweep(mdp, demos, horizon=T, reward_model=reward_fn, params={**start, "c": jnp.asarray(-1.0)},
+                optimizer=opt, steps=STEPS)
+    assert bad.rows[0]["finite"] is False
+    with pytest.raises(ValueError, match="needs initial params="):
+        sweep(mdp, demos, horizon=T, reward_model=reward_fn, steps=STEPS)
+    with pytest.raises(ValueError, match="with optimizer= give one value"):
+        sweep(mdp, demos, horizon=T, optimizer=opt, learning_rate=[0.1, 0.2], steps=STEPS)
+    with pytest.raises(ValueError, match="GradientTransformation"):
+        sweep(mdp, demos, horizon=T, optimizer=optax.adam, steps=STEPS)
