@@ -8,7 +8,9 @@
 2. ``maxent_jax.fit`` with ``method="ziebart2008"`` (the thesis' algorithm) and ``"causal"``,
    linear reward on the features ("red", "distance"); the weights are printed beside the thesis'
    (6.25, -138.11). The ziebart2008 likelihood is not concave on this stochastic MDP, so each fit
-   starts from several points (the thesis' 0.2, 0.2 among them) and keeps the best.
+   runs ``fit(..., restarts=4)`` around (1, -1) (starts 1..3 add ``2 · N(0, 1)`` noise) and keeps
+   the best: from the thesis' start (0.2, 0.2), and from 4 restarts around it (key 0), every start
+   ends in the wrong-sign basin (mean log-likelihood -148.21, spread 0.001).
 3. Three agents per learned reward, each a deterministic stationary policy:
    ``lookahead`` (the thesis' section 5.2 rule: pick the action whose expected next-state reward
    is largest), ``planner`` (the optimal policy of the learned reward by value iteration over the
@@ -37,7 +39,9 @@ from maxent_jax.envs import intersection as ix
 
 METHODS = ("ziebart2008", "causal")
 AGENTS = ("lookahead", "planner", "sampled")
-DEFAULT_STARTS = ((0.2, 0.2), (1.0, -1.0))
+START = (1.0, -1.0)
+RESTARTS = 4
+RESTART_SCALE = 2.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -62,23 +66,41 @@ def demonstrations(env: ix.Intersection, *, num: int = 199, horizon: int = 400, 
 
 
 def learn(env: ix.Intersection, demos, *, method: str, horizon: int, steps: int = 300,
-          learning_rate: float = 0.1, starts: Optional[Sequence[Sequence[float]]] = None) -> dict:
+          learning_rate: float = 0.1, starts: Optional[Sequence[Sequence[float]]] = None,
+          restarts: int = RESTARTS, seed: int = 0) -> dict:
     """Fit a linear reward with ``maxent_jax.fit`` from several starts; keep the best likelihood.
 
+    By default one ``fit(..., restarts=restarts, restart_scale=2, key=PRNGKey(seed))`` around
+    ``START`` (1, -1) (0 for further features); with ``starts`` one fit from each.
     Returns a dict: ``weights`` (best, NumPy ``[K]``), ``log_likelihood`` (mean per
     demonstration), ``starts`` (a list of ``(start, weights, log_likelihood)`` for every start),
-    ``seconds``.
+    ``spread`` (max - min of the starts' final objectives), ``seconds``.
     """
+    import warnings
+
+    import jax
     import jax.numpy as jnp
 
     import maxent_jax as mj
 
     mdp = env.to_mdp()
     K = len(env.feature_names)
-    if starts is None:
-        starts = [tuple(s) + (0.0,) * (K - len(s)) for s in DEFAULT_STARTS]
     tried = []
     t0 = time.perf_counter()
+    if starts is None:
+        start = jnp.asarray(START + (0.0,) * (K - len(START)), jnp.float32)
+        with warnings.catch_warnings():  # the starts disagree (two basins): reported as spread
+            warnings.simplefilter("ignore", mj.RestartsWarning)
+            res = mj.fit(mdp, demos, horizon=horizon, method=method, params=start,
+                         learning_rate=learning_rate, steps=steps, restarts=int(restarts),
+                         restart_scale=RESTART_SCALE, key=jax.random.PRNGKey(seed))
+        R = res.restarts
+        for k in range(int(restarts)):
+            tried.append((np.asarray(R.starts[k], np.float64).tolist(),
+                          np.asarray(R.params[k], np.float64).tolist(), float(R.log_likelihood[k])))
+        best = tried[int(R.best)]
+        return {"method": method, "weights": np.asarray(best[1]), "log_likelihood": best[2],
+                "starts": tried, "spread": float(R.spread), "seconds": time.perf_counter() - t0}
     for start in starts:
         start = np.asarray(start, dtype=np.float64)
         if start.shape != (K,):
@@ -89,8 +111,9 @@ def learn(env: ix.Intersection, demos, *, method: str, horizon: int, steps: int 
         ll = float(mj.log_likelihood(mdp, jnp.asarray(env.features @ w), demos, horizon=horizon, method=method))
         tried.append((start.tolist(), w.tolist(), ll))
     best = max(tried, key=lambda t: t[2])
+    lls = [t[2] for t in tried]
     return {"method": method, "weights": np.asarray(best[1]), "log_likelihood": best[2],
-            "starts": tried, "seconds": time.perf_counter() - t0}
+            "starts": tried, "spread": max(lls) - min(lls), "seconds": time.perf_counter() - t0}
 
 
 # --------------------------------------------------------------------------------------------
