@@ -1,5 +1,6 @@
 """maxent-jax: differentiable Maximum Entropy and Maximum Causal Entropy IRL in JAX."""
 
+from maxent_jax._inference import standard_errors
 from maxent_jax.demonstrations import Demonstrations
 from maxent_jax.likelihood import log_likelihood, trajectory_log_probs
 from maxent_jax.mdp import SparseMDP, TabularMDP
@@ -55,6 +56,7 @@ __all__ = [
     "policy_evaluation",
     "sample_demonstrations",
     "soft_value_iteration",
+    "standard_errors",
     "state_action_visitation",
     "state_visitation",
     "trajectory_log_probs",
