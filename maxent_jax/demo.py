@@ -4,7 +4,9 @@
 
 A hidden linear reward over four interpretable features generates soft-optimal demonstrations;
 ``fit`` recovers the weights by maximum causal entropy IRL and the script prints the true and the
-recovered weights, the log-likelihoods and the expected value difference.
+recovered weights with their standard errors (``standard_errors``: the inverse observed
+information of the demonstrations' log-likelihood), the log-likelihoods and the expected value
+difference.
 """
 
 from __future__ import annotations
@@ -63,16 +65,23 @@ def main(argv=None) -> dict:
     ll_true = float(mj.log_likelihood(mdp, r_true, demos, **opts))
     ll_fit = float(mj.log_likelihood(mdp, result.reward, demos, **opts))
     evd = float(mj.expected_value_difference(mdp, r_true, result.reward, horizon=args.horizon))
+    try:  # the inverse observed information of the 200 trajectories' total log-likelihood
+        se = np.asarray(mj.standard_errors(mdp, demos, result.params, **opts))
+        se_note = ""
+    except ValueError as err:  # ziebart2008 on slippery grids is not concave; singular designs
+        se, se_note = np.full(len(FEATURE_NAMES), np.nan), f"(no standard errors: {err})"
     print(f"gridworld {args.size}x{args.size}, slip {args.slip}, {args.demos} demonstrations, "
           f"T = {args.horizon}, method {args.method}; fit: {args.steps} Adam steps in {seconds:.2f} s (compilation included)")
-    print(f"{'feature':>12} {'true':>8} {'learned':>8}")
-    for name, t, l in zip(FEATURE_NAMES, np.asarray(theta_true), np.asarray(result.params)):
-        print(f"{name:>12} {t:8.3f} {l:8.3f}")
+    print(f"{'feature':>12} {'true':>8} {'learned':>8} {'s.e.':>7}")
+    for name, t, l, e in zip(FEATURE_NAMES, np.asarray(theta_true), np.asarray(result.params), se):
+        print(f"{name:>12} {t:8.3f} {l:8.3f} {e:7.3f}")
+    if se_note:
+        print(se_note)
     print(f"mean log-likelihood of the demonstrations: true reward {ll_true:.4f}, learned {ll_fit:.4f}")
     print(f"expected value difference (true reward, hard-optimal policies): {evd:.4f}")
     print(f"final feature-expectation gap: {float(result.history.feature_gap[-1]):.4f}")
-    return dict(theta_true=np.asarray(theta_true), theta=np.asarray(result.params), ll_true=ll_true,
-                ll_fit=ll_fit, evd=evd)
+    return dict(theta_true=np.asarray(theta_true), theta=np.asarray(result.params), se=se,
+                ll_true=ll_true, ll_fit=ll_fit, evd=evd)
 
 
 if __name__ == "__main__":

@@ -176,6 +176,16 @@ def test_learned_weights_signs_and_likelihood(small_fits):
         e[k] = 1e-3
         g = (numpy_causal_loglik(env, w + e, demos, HORIZON) - numpy_causal_loglik(env, w - e, demos, HORIZON)) / 2e-3
         assert abs(g) < 0.05, (k, g)
+    # Standard errors: the inverse of minus the central-difference Hessian of the NumPy total
+    # log-likelihood (N times the mean; step 1e-2, truncation ~1e-4 relative; the library's
+    # Hessian is float32 over N·T = 14400 steps, so 1e-2).
+    N, h = demos.num_trajectories, 1e-2
+    f = lambda x: N * numpy_causal_loglik(env, x, demos, HORIZON)  # noqa: E731
+    E = np.eye(2) * h
+    H = np.array([[(f(w + E[i] + E[j]) - f(w + E[i] - E[j]) - f(w - E[i] + E[j]) + f(w - E[i] - E[j]))
+                   / (4 * h * h) for j in range(2)] for i in range(2)])
+    se = fits["causal"]["standard_errors"]
+    np.testing.assert_allclose(se, np.sqrt(np.diag(np.linalg.inv(-H))), rtol=1e-2)
 
 
 @pytest.mark.parametrize("config", [SMALL, SMALL_UNSEEN])

@@ -6,8 +6,8 @@
    by default recorded as in the thesis' data, where every red light was seen from the first
    state in which it could be seen (``--brake-from first_view``).
 2. ``maxent_jax.fit`` with ``method="ziebart2008"`` (the thesis' algorithm) and ``"causal"``,
-   linear reward on the features ("red", "distance"); the weights are printed beside the thesis'
-   (6.25, -138.11). The ziebart2008 likelihood is not concave on this stochastic MDP, so each fit
+   linear reward on the features ("red", "distance"); the weights are printed, ± their standard
+   errors (``maxent_jax.standard_errors``), beside the thesis' (6.25, -138.11). The ziebart2008 likelihood is not concave on this stochastic MDP, so each fit
    starts from several points (the thesis' 0.2, 0.2 among them) and keeps the best.
 3. Three agents per learned reward, each a deterministic stationary policy:
    ``lookahead`` (the thesis' section 5.2 rule: pick the action whose expected next-state reward
@@ -65,9 +65,11 @@ def learn(env: ix.Intersection, demos, *, method: str, horizon: int, steps: int 
           learning_rate: float = 0.1, starts: Optional[Sequence[Sequence[float]]] = None) -> dict:
     """Fit a linear reward with ``maxent_jax.fit`` from several starts; keep the best likelihood.
 
-    Returns a dict: ``weights`` (best, NumPy ``[K]``), ``log_likelihood`` (mean per
-    demonstration), ``starts`` (a list of ``(start, weights, log_likelihood)`` for every start),
-    ``seconds``.
+    Returns a dict: ``weights`` (best, NumPy ``[K]``), ``standard_errors`` (``[K]``, from
+    ``maxent_jax.standard_errors`` at the best weights; None where the observed information is
+    singular or not positive definite, with the reason in ``standard_errors_note``),
+    ``log_likelihood`` (mean per demonstration), ``starts`` (a list of ``(start, weights,
+    log_likelihood)`` for every start), ``seconds``.
     """
     import jax.numpy as jnp
 
@@ -89,8 +91,16 @@ def learn(env: ix.Intersection, demos, *, method: str, horizon: int, steps: int 
         ll = float(mj.log_likelihood(mdp, jnp.asarray(env.features @ w), demos, horizon=horizon, method=method))
         tried.append((start.tolist(), w.tolist(), ll))
     best = max(tried, key=lambda t: t[2])
-    return {"method": method, "weights": np.asarray(best[1]), "log_likelihood": best[2],
-            "starts": tried, "seconds": time.perf_counter() - t0}
+    try:  # the inverse observed information of the demonstrations' total log-likelihood
+        # checkpoint_every=None: S·A·T is small here, and storing every step compiles faster
+        se = np.asarray(mj.standard_errors(mdp, demos, jnp.asarray(best[1]), horizon=horizon,
+                                           method=method, checkpoint_every=None), dtype=np.float64)
+        se_note = None
+    except ValueError as err:  # ziebart2008 is not concave here: the best start may be no maximum
+        se, se_note = None, str(err)
+    return {"method": method, "weights": np.asarray(best[1]), "standard_errors": se,
+            "standard_errors_note": se_note, "log_likelihood": best[2], "starts": tried,
+            "seconds": time.perf_counter() - t0}
 
 
 # --------------------------------------------------------------------------------------------
@@ -193,7 +203,11 @@ def run(*, scenario_1: ix.IntersectionConfig = ix.SCENARIO_1,
         fit = learn(env1, demos, method=method, horizon=horizon, steps=steps, learning_rate=learning_rate,
                     starts=starts)
         w = fit["weights"]
-        result["learned"][method] = {"weights": w.tolist(), "log_likelihood": fit["log_likelihood"],
+        se = fit["standard_errors"]
+        result["learned"][method] = {"weights": w.tolist(),
+                                     "standard_errors": None if se is None else se.tolist(),
+                                     "standard_errors_note": fit["standard_errors_note"],
+                                     "log_likelihood": fit["log_likelihood"],
                                      "starts": fit["starts"], "seconds": fit["seconds"]}
         for k, env in ((1, env1), (2, env2)):
             for name, pol in agents(env, w, method=method, horizon=horizon).items():
@@ -211,9 +225,13 @@ def format_result(result: dict) -> str:
              f"features: {', '.join(result['features'])}; thesis weights (red, distance): "
              f"{result['thesis_weights']}"]
     for method, r in result["learned"].items():
-        w = ", ".join(f"{x:.3f}" for x in r["weights"])
+        se = r.get("standard_errors") or [None] * len(r["weights"])
+        w = ", ".join(f"{x:.3f}" + ("" if e is None else f" ± {e:.3f}")
+                      for x, e in zip(r["weights"], se))
         lines.append(f"{method:12s} weights ({w})  log-likelihood {r['log_likelihood']:.3f}  "
                      f"[{len(r['starts'])} starts, {r['seconds']:.1f} s]")
+        if r.get("standard_errors_note"):
+            lines.append(f"{'':12s} no standard errors: {r['standard_errors_note']}")
     for k, table in result["scenarios"].items():
         lines.append(f"\nscenario {k}: {'agent':24s} violation  arrival_s  stops  stopped_s  behaviour")
         for name, row in table.items():
