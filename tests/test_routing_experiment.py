@@ -39,6 +39,9 @@ def test_pipeline_on_small_city(tmp_path):
     saved = json.loads(out.read_text())
     assert saved["table"]["MaxEnt"]["match"] == pytest.approx(table["MaxEnt"]["match"])
     assert set(saved["maxent_costs_seconds"]) == set(saved["feature_names"]) - {"time"}
+    se = saved["maxent_costs_seconds_se"]
+    assert set(se) == set(saved["maxent_costs_seconds"])
+    assert all(math.isfinite(v) and v > 0 for v in se.values())
     assert all(0.0 <= a <= 1.0 for a in saved["destination"]["maxent"])
 
 

@@ -48,6 +48,31 @@ def test_costs_in_seconds_roundtrip(net):
         f.weights({"colour": 1.0})
 
 
+def test_seconds_standard_errors_are_the_delta_method(net):
+    """Against Var c_k = g^T Σ g with g the central-difference gradient of costs_in_seconds."""
+    f = F.route_features(net)
+    w = f.weights({"time": 60.0, "turn:left": 7.0, "road:local": 30.0, "signal": 11.0})
+    rng = np.random.default_rng(0)
+    L = rng.normal(size=(w.size, w.size))
+    cov = 0.1 * L @ L.T
+    se = F.seconds_standard_errors(w, cov, f)
+    assert set(se) == set(F.costs_in_seconds(w, f))
+    h = 1e-6
+    names = list(se)
+
+    def seconds(x):
+        out = F.costs_in_seconds(x, f)
+        return np.array([out[n][0] for n in names])
+
+    jac = np.stack([(seconds(w + h * e) - seconds(w - h * e)) / (2 * h) for e in np.eye(w.size)], 1)
+    want = np.sqrt(np.einsum("nk,kl,nl->n", jac, cov, jac))
+    np.testing.assert_allclose([se[n] for n in names], want, rtol=1e-6)
+    with pytest.raises(ValueError, match="covariance"):
+        F.seconds_standard_errors(w, cov[:-1], f)
+    with pytest.raises(ValueError, match="time weight"):
+        F.seconds_standard_errors(-w, cov, f)
+
+
 def test_identical_columns_warn_where_costs_are_reported():
     # every left turn and only left turns have a light: the two costs are not identifiable
     segs = [dict(id=i, length=100.0 + 10 * i, speed=10.0, start=s, end=e) for i, (s, e) in

@@ -6,7 +6,9 @@
 Rows: time-based, Max Margin, Action, Action (costs), MaxEnt; columns: % of demonstrated route
 distance matched by the model's most likely route, % of routes with > 90% match, mean
 log-probability of the held-out demonstrated routes. Also prints the learned costs in seconds
-per feature and destination-prediction accuracy against the fraction of the route observed;
+per feature ± their standard errors (the inverse observed information of the training trips,
+``maxent_jax.routing.maxent.maxent_covariance``, through the ratio to the time cost by the delta
+method) and destination-prediction accuracy against the fraction of the route observed;
 ``--img-dir`` writes the map and the destination plot as PNGs.
 
 ``--rhip-horizons 1 2 5 10 20 inf`` also fits MaxEnt++ (``inf``: boundary="shortest_path") and
@@ -252,7 +254,7 @@ def run(args) -> dict:
     from maxent_jax.routing import destination as D
     from maxent_jax.routing import maxent as M
     from maxent_jax.routing import metrics
-    from maxent_jax.routing.features import costs_in_seconds
+    from maxent_jax.routing.features import costs_in_seconds, seconds_standard_errors
 
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
     if args.rhip_horizons:
@@ -313,6 +315,10 @@ def run(args) -> dict:
              M.maxent_log_probs(me.theta, feats, net, test, horizon=horizon))
 
     learned = costs_in_seconds(me.theta, feats)
+    t = time.perf_counter()
+    cov = M.maxent_covariance(me.theta, feats, net, train, horizon=me.horizon, l2=args.l2)
+    learned_se = seconds_standard_errors(me.theta, cov, feats)
+    timings["standard_errors_s"] = time.perf_counter() - t
     true = None
     if drivers is not None:
         mean_w = drivers.weights.mean(0)
@@ -325,7 +331,8 @@ def run(args) -> dict:
 
     result.update({
         "horizon_train": me.horizon, "table": rows,
-        "maxent_costs_seconds": learned, "true_mean_costs_seconds": true,
+        "maxent_costs_seconds": learned, "maxent_costs_seconds_se": learned_se,
+        "maxent_theta_se": np.sqrt(np.diag(cov)).tolist(), "true_mean_costs_seconds": true,
         "destination": dest, "maxent_theta": me.theta.tolist(),
         "maxent_evaluations": int(me.log_prob.size),
     })
@@ -366,11 +373,13 @@ def main(argv=None) -> dict:
     if "table" in res:
         print(format_table(res["table"]))
     if "table" in res and not args.quiet:
-        print("\nLearned MaxEnt costs (seconds; true population mean in brackets):")
+        print("\nLearned MaxEnt costs (seconds ± standard error; true population mean in "
+              "brackets):")
         for name, (sec, unit) in res["maxent_costs_seconds"].items():
             tr = res["true_mean_costs_seconds"]
             extra = "" if tr is None else f"  [{tr[name][0]:8.1f}]"
-            print(f"  {name:14s} {sec:8.1f} {unit}{extra}")
+            se = res["maxent_costs_seconds_se"][name]
+            print(f"  {name:14s} {sec:8.1f} ± {se:6.1f} {unit:4s}{extra}")
         d = res["destination"]
         print("\nDestination prediction (top-1 accuracy vs % of route observed):")
         print("  observed  " + " ".join(f"{100 * f:6.0f}%" for f in d["fractions"]))

@@ -27,13 +27,19 @@ from maxent_jax.routing.drivers import (
     trips_from_matched,
     validate_trips,
 )
-from maxent_jax.routing.features import RouteFeatures, costs_in_seconds, route_features
+from maxent_jax.routing.features import (
+    RouteFeatures,
+    costs_in_seconds,
+    route_features,
+    seconds_standard_errors,
+)
 from maxent_jax.routing.maxent import (
     MaxEntRoutes,
     best_routes,
     choose_horizon,
     fit_maxent,
     make_batch,
+    maxent_covariance,
     maxent_log_probs,
     route_mdp,
 )
@@ -67,6 +73,7 @@ __all__ = [
     "make_batch",
     "make_city",
     "make_trips",
+    "maxent_covariance",
     "maxent_log_probs",
     "popular_destinations",
     "route_features",
@@ -74,6 +81,7 @@ __all__ = [
     "route_matches",
     "route_mdp",
     "save_trips",
+    "seconds_standard_errors",
     "simulate_drivers",
     "simulate_trips",
     "summarize",

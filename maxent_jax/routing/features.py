@@ -12,7 +12,8 @@ present class as the reference, because each group sums to the segment length):
 - ``road:<class>`` [km], ``speed:<bin>`` [km], ``lanes:<n>`` [km];
 - ``turn:left``, ``turn:right``, ``turn:U-turn`` [count], ``signal`` [count].
 
-Learned weights become seconds with :func:`costs_in_seconds` (cost per unit / cost per second).
+Learned weights become seconds with :func:`costs_in_seconds` (cost per unit / cost per second),
+their standard errors with :func:`seconds_standard_errors` (the delta method on the ratio).
 """
 
 from __future__ import annotations
@@ -186,4 +187,34 @@ def costs_in_seconds(weights, feats: RouteFeatures) -> dict:
         if name == "time":
             continue
         out[name] = (float(w[k] / per_second), "s/km" if unit == "km" else "s")
+    return out
+
+
+def seconds_standard_errors(weights, covariance, feats: RouteFeatures) -> dict:
+    """Standard errors of :func:`costs_in_seconds`: ``{name: s.e. in its seconds per unit}``.
+
+    ``covariance`` `[K, K]`: the covariance of ``weights`` (e.g.
+    :func:`maxent_jax.routing.maxent.maxent_covariance`). Each cost in seconds is the ratio
+    ``c_k = 60 · w_k / w_time``, so its uncertainty comes from both weights: by the delta method
+    ``Var c_k = g_k^T Σ g_k`` with ``g_k = ∂c_k/∂w`` (``60 / w_time`` on ``w_k``,
+    ``-60 · w_k / w_time²`` on ``w_time``).
+    """
+    w = np.asarray(weights, np.float64)
+    cov = np.asarray(covariance, np.float64)
+    K = feats.num_features
+    if w.shape != (K,) or cov.shape != (K, K):
+        raise ValueError(f"seconds_standard_errors: weights {w.shape} and covariance {cov.shape} "
+                         f"must be ({K},) and ({K}, {K}) for features {feats.names}")
+    t = feats.index("time")
+    if not w[t] > 0:
+        raise ValueError(f"seconds_standard_errors: the time weight is {w[t]:.4g}; it must be "
+                         "positive to express costs in seconds")
+    out = {}
+    for k, name in enumerate(feats.names):
+        if k == t:
+            continue
+        g = np.zeros(K)
+        g[k] = 60.0 / w[t]
+        g[t] = -60.0 * w[k] / w[t] ** 2
+        out[name] = float(np.sqrt(max(g @ cov @ g, 0.0)))
     return out

@@ -31,7 +31,7 @@ from .features import RouteFeatures, route_mdp
 from .network import RoadNetwork
 
 __all__ = ["MaxEntRoutes", "best_routes", "choose_horizon", "fit_maxent", "make_batch",
-           "maxent_log_probs", "route_mdp"]
+           "maxent_covariance", "maxent_log_probs", "route_mdp"]
 
 
 def choose_horizon(trips: Trips, *, slack: float = 0.25, minimum: int = 4) -> int:
@@ -232,6 +232,36 @@ def maxent_log_probs(theta, feats: RouteFeatures, net: RoadNetwork, trips: Trips
     return np.asarray(trajectory_log_probs(mdp, reward, demos, horizon=T, method="ziebart2008",
                                            boundary=boundary, receding=receding,
                                            **core_options))
+
+
+def maxent_covariance(theta, feats: RouteFeatures, net: RoadNetwork, trips: Trips, *,
+                      horizon: int | None = None, l2: float = 1e-3, boundary: str = "goal",
+                      receding: bool = False, **core_options) -> np.ndarray:
+    """`[K, K]` covariance of the fitted costs ``theta``: the inverse observed information.
+
+    ``maxent_jax._inference.covariance`` (the matrix behind :func:`maxent_jax.standard_errors`)
+    of the trips' total log-probability with the penalty ``fit_maxent`` used (``l2``: the
+    information includes N·l2·I, so columns that are identical on the network, whose split the
+    data leave open, get the prior's spread instead of an error). Computed in float64, so that
+    the directions only the penalty determines (eigenvalue N·l2: 1.3e-3 of the largest on the
+    8x8 city of tests/test_routing_experiment.py, and smaller with a smaller l2) stay far above
+    the singularity cut (100·K·eps: 1.5e-4 in float32 for K = 13, 3e-13 in float64).
+    ``horizon``, ``boundary``, ``receding``: those of the fit.
+    """
+    from maxent_jax import _inference
+
+    with jax.enable_x64(True):
+        demos, T = make_batch(trips, net, feats, horizon=horizon, receding=receding)
+        mdp = route_mdp(feats, dtype=jnp.float64)
+        cov, _, _ = _inference.covariance(
+            mdp, demos, jnp.asarray(theta, jnp.float64), horizon=T, method="ziebart2008",
+            boundary=boundary, receding=receding, reward_model=_costs_reward, l2=float(l2),
+            **core_options)
+    return cov
+
+
+def _costs_reward(theta, features):  # one function object, so repeated calls hit jit's cache
+    return costs_to_reward(theta, features)
 
 
 # ---------------------------------------------------------------------- planning
