@@ -73,8 +73,8 @@ def main(argv=None) -> dict:
     print(f"gridworld {args.size}x{args.size}, slip {args.slip}, {args.demos} demonstrations, "
           f"T = {args.horizon}, method {args.method}; fit: {args.steps} Adam steps in {seconds:.2f} s (compilation included)")
     print(f"{'feature':>12} {'true':>8} {'learned':>8} {'s.e.':>7}")
-    for name, t, l, e in zip(FEATURE_NAMES, np.asarray(theta_true), np.asarray(result.params), se):
-        print(f"{name:>12} {t:8.3f} {l:8.3f} {e:7.3f}")
+    for name, t, w, e in zip(FEATURE_NAMES, np.asarray(theta_true), np.asarray(result.params), se):
+        print(f"{name:>12} {t:8.3f} {w:8.3f} {e:7.3f}")
     if se_note:
         print(se_note)
     print(f"mean log-likelihood of the demonstrations: true reward {ll_true:.4f}, learned {ll_fit:.4f}")

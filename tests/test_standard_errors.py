@@ -90,7 +90,8 @@ def _goal_case():
                 paths.append(([s, nxt], [a]))
                 goals.append(nxt)
     demos = mj.Demonstrations([p[0] for p in paths], [p[1] for p in paths], goals=goals)
-    return mdp, demos, jnp.array([0.7, 0.4, 1.1]), dict(boundary="goal", goal_batch_size=None, checkpoint_every=None)
+    opts = dict(boundary="goal", goal_batch_size=None, checkpoint_every=None)
+    return mdp, demos, jnp.array([0.7, 0.4, 1.1]), opts
 
 
 CASES = {"dense": _dense_case, "sparse": _sparse_case, "goals": _goal_case}
