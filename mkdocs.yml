@@ -86,6 +86,7 @@ nav:
       - Conventions (core contract): api.md
       - Coming from imitation: imitation.md
       - Researchers' workflow: workflow.md
+      - "Hyperparameter gradients, standard errors": hyperparameters.md
       - Several devices: sharding.md
       - Route modelling: routing.md
       - "Driving: intersection, objectworld": driving.md
