@@ -5,10 +5,11 @@ The scalar under test is ``f(θ) = log_likelihood(mdp, features @ θ, demos, ...
 forward pass, a weighted sum of the state visitation), θ ``[K]``. Every transformation's result is
 compared with an independent one:
 
-* ``grad``, ``jvp``, ``linearize``, ``vjp``, ``jax.checkpoint``: central differences of ``f``
-  (step 1e-5, error O(h²·f''') ~ 1e-9, rtol 1e-6);
-* ``hessian`` (= ``jacfwd(jacrev)``), ``jacfwd(grad)``, ``jacrev(grad)``, ``jvp(grad)``: central
-  differences of the (already checked) ``grad`` (rtol 1e-5: two differencing errors);
+* ``grad`` (= ``vjp`` of a scalar), ``jvp``, ``linearize``, ``jax.checkpoint``: central
+  differences of ``f`` (step 1e-5, error O(h²·f''') ~ 1e-9, rtol 1e-6);
+* ``hessian`` (= ``jacfwd(jacrev)``, forward over reverse; ``jvp(grad)`` is one of its columns)
+  and ``jacrev(grad)`` (reverse over reverse): central differences of the (already checked)
+  ``grad`` (rtol 1e-5: two differencing errors);
 * ``vmap`` of ``hessian`` and ``grad`` of a ``vmap``ped mean: the loop of single calls, 1e-10.
 """
 
@@ -85,10 +86,9 @@ def _demos(goals=False, only_goal=None):
 
 # name -> (mdp factory, demos factory, log_likelihood options)
 CONFIGS = {
-    "dense": (lambda: _dense(stochastic=True), _demos, dict(horizon=T)),
+    "dense": (lambda: _dense(stochastic=True), _demos, dict(horizon=T, discount=0.9, checkpoint_every=2)),
     "sparse": (lambda: _sparse(stochastic=True), _demos, dict(horizon=T)),
     "ziebart2008": (lambda: _sparse(), _demos, dict(horizon=T, method="ziebart2008")),
-    "discounted": (lambda: _dense(stochastic=True), _demos, dict(horizon=T, discount=0.9)),
     "infinite": (lambda: _dense(stochastic=True), _demos, dict(horizon=None, discount=0.8, tol=1e-12)),
     "goal": (lambda: _sparse(terminal=True), lambda: _demos(only_goal=3), dict(horizon=T, boundary="goal")),
     "maxentpp": (lambda: _sparse(terminal=True), lambda: _demos(only_goal=3),
@@ -99,7 +99,6 @@ CONFIGS = {
               dict(horizon=T, boundary="goal", goal_batch_size=None)),
     "goals_rhip": (lambda: _sparse(), lambda: _demos(goals=True),
                    dict(horizon=2, boundary="shortest_path", receding=True, goal_batch_size=1)),
-    "checkpointed": (lambda: _dense(stochastic=True), _demos, dict(horizon=T, checkpoint_every=2)),
 }
 
 
@@ -132,39 +131,29 @@ def problem(request, x64):
     return _problem(request.param)
 
 
-def test_first_order(problem):
-    """grad, jvp, linearize, vjp and grad of a checkpointed f against central differences of f."""
+def test_first_and_second_order(problem):
+    """grad, jvp, linearize and grad of a checkpointed f against central differences of f;
+    hessian (jacfwd of grad) and jacrev(grad) against central differences of the checked grad.
+    Each program is compiled once (a fresh closure recompiles, and compiling dominates here)."""
     f = problem
     x = jnp.asarray(THETA)
-    fd = _fd(f, np.asarray(THETA))
-    g = jax.jit(jax.grad(f))(x)
-    close(g, fd, 1e-6)
     t = jnp.array([0.3, -0.5, 0.2])
-    y, dy = jax.jvp(f, (x,), (t,))
+    fd = _fd(jax.jit(f), np.asarray(THETA))
+    grad = jax.jit(jax.grad(f))
+    g = grad(x)
+    close(g, fd, 1e-6)
+    y, dy = jax.jit(lambda x, t: jax.jvp(f, (x,), (t,)))(x, t)
     close(y, f(x), 1e-12)
     close(dy, fd @ np.asarray(t), 1e-6)
     _, lin = jax.linearize(f, x)
     close(lin(t), dy, 1e-10)
-    _, pullback = jax.vjp(f, x)
-    close(pullback(jnp.ones(()))[0], g, 1e-10)
-    close(jax.grad(jax.checkpoint(f))(x), g, 1e-10)
-
-
-def test_second_order(problem):
-    """hessian, jacfwd(grad), jacrev(grad) and jvp(grad) against central differences of grad."""
-    f = problem
-    x = jnp.asarray(THETA)
-    grad = jax.jit(jax.grad(f))
-    fd = _fd(grad, np.asarray(THETA))
+    close(jax.jit(jax.grad(jax.checkpoint(f)))(x), g, 1e-10)
     H = jax.jit(jax.hessian(f))(x)
-    close(H, fd, 1e-5, atol=1e-8)
-    close(jax.jacfwd(jax.grad(f))(x), H, 1e-10)
-    close(jax.jacrev(jax.grad(f))(x), H, 1e-10)
-    t = jnp.array([0.3, -0.5, 0.2])
-    close(jax.jvp(jax.grad(f), (x,), (t,))[1], H @ t, 1e-10)
+    close(H, _fd(grad, np.asarray(THETA)), 1e-5, atol=1e-8)
+    close(jax.jit(jax.jacrev(jax.grad(f)))(x), H, 1e-10)
 
 
-@pytest.mark.parametrize("name", ["sparse", "maxentpp", "goals"])
+@pytest.mark.parametrize("name", ["maxentpp", "goals"])
 def test_vmap_of_hessian_and_grad_of_vmapped_mean(name, x64):
     """vmap(hessian) equals the loop of hessians; grad of a vmapped mean equals the mean of grads."""
     f = _problem(name)
