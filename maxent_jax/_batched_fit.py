@@ -37,15 +37,14 @@ def covers(*, kind, groups, horizon, gradient, optimizer, ll_opts) -> bool:
             and not isinstance(optimizer, optax.GradientTransformationExtraArgs))
 
 
-def objective(mdp, demos, discount, l2, scale, *, apply_fn, horizon, method, boundary, max_iterations, every):
+def objective(mdp, demos, emp, discount, l2, scale, *, apply_fn, horizon, method, boundary, max_iterations,
+              every):
     """``P -> (loss [K], grads, feature_gap [K])`` for parameters ``P`` with a leading ``[K]``: the
-    per-element ``train._objective`` (likelihood gradient) of K fits at once. ``l2`` and
-    ``scale`` (a reward multiplier, 1 / temperature in sweeps) are scalars or ``[K]``."""
-    from maxent_jax.train import _empirical_sa  # train imports this module
-
+    per-element ``train._objective`` (likelihood gradient) of K fits at once. ``emp``: the
+    demonstrations' discounted state-action counts ``[S, A]`` (``train._empirical_sa``); ``l2``
+    and ``scale`` (a reward multiplier, 1 / temperature in sweeps) are scalars or ``[K]``."""
     S = mdp.num_states
     d0 = demos.initial_distribution(S)
-    emp = _empirical_sa(mdp, demos, horizon, discount)
     f = None if mdp.features is None else mdp.state_action_features
     w = discount ** jnp.arange(horizon)
 
@@ -90,13 +89,13 @@ def _all_finite(tree) -> Array:
 
 @functools.partial(jax.jit, static_argnames=("apply_fn", "optimizer", "horizon", "method", "boundary",
                                              "num_steps", "max_iterations", "every"))
-def run(params, opt_state, mdp, demos, learning_rate, l2, discount, scale, *, apply_fn, optimizer, horizon,
+def run(params, opt_state, mdp, demos, emp, learning_rate, l2, discount, scale, *, apply_fn, optimizer, horizon,
         method, boundary, num_steps, max_iterations, every):
-    """``num_steps`` steps of K fits: ``(params, opt_state, History)`` with ``[K]`` / ``[K, steps]``
-    leaves, as ``jax.vmap`` of ``train._run`` gives them. ``learning_rate`` scalar or ``[K]``."""
-    from maxent_jax.train import History
-
-    obj = objective(mdp, demos, discount, l2, scale, apply_fn=apply_fn, horizon=horizon, method=method,
+    """``num_steps`` steps of K fits: ``(params, opt_state, (loss, grad_norm, feature_gap,
+    finite))`` with ``[K]`` / ``[K, steps]`` leaves (``train.History``'s fields), as ``jax.vmap``
+    of ``train._run`` gives them. ``learning_rate`` scalar or ``[K]``; ``emp`` as in
+    :func:`objective`."""
+    obj = objective(mdp, demos, emp, discount, l2, scale, apply_fn=apply_fn, horizon=horizon, method=method,
                     boundary=boundary, max_iterations=max_iterations, every=every)
     K = jax.tree_util.tree_leaves(params)[0].shape[0]
     lr = jnp.broadcast_to(learning_rate, (K,))
@@ -114,7 +113,7 @@ def run(params, opt_state, mdp, demos, learning_rate, l2, discount, scale, *, ap
         return (P_new, state), (loss, jax.vmap(optax.tree.norm)(grads), gap, finite)
 
     (params, opt_state), hist = jax.lax.scan(step, (params, opt_state), None, length=num_steps)
-    return params, opt_state, History(*(h.T for h in hist))
+    return params, opt_state, tuple(h.T for h in hist)
 
 
 def every_of(horizon: int, ll_opts) -> int:

@@ -32,7 +32,7 @@ from maxent_jax import _validation as V
 from maxent_jax.demonstrations import Demonstrations
 from maxent_jax.likelihood import log_probs
 from maxent_jax.planning import reward_to_sa, warn_unconverged
-from maxent_jax.rewards import RewardModel, _linear_apply, _linear_bias_apply
+from maxent_jax.rewards import RewardModel, _linear_apply, _linear_bias_apply, _linear_bias_inert_apply
 from maxent_jax.train import _setup
 
 Array = jax.Array
@@ -82,7 +82,7 @@ def _feature_columns(apply_fn, indices, num_params) -> Optional[str]:
     """For the linear reward models, the feature columns the flat ``indices`` weight."""
     if apply_fn is _linear_apply:
         cols = list(indices)
-    elif apply_fn is _linear_bias_apply:
+    elif apply_fn in (_linear_bias_apply, _linear_bias_inert_apply):  # fit's _setup may swap in the inert one
         cols = [i for i in indices if i < num_params - 1]
         if len(cols) < len(indices):
             return (f"feature columns {', '.join(map(str, cols))} and the bias" if cols
@@ -222,8 +222,9 @@ def standard_errors(
       mdp, demos, params: the MDP, the :class:`Demonstrations` the parameters were fitted to
         (with ``goals``: each trajectory conditioned on its own destination), and the
         parameters (e.g. ``fit(...).params``).
-      horizon, method, boundary, discount, reward_model, l2, tol, max_iterations, receding,
-        goal_batch_size, checkpoint_every, mesh: as in :func:`loss_and_grad` / :func:`fit`.
+      horizon, method, boundary, discount, reward_model, l2: as in :func:`loss_and_grad` and
+        :func:`fit`; so are ``tol``, ``max_iterations``, ``receding``, ``goal_batch_size``,
+        ``checkpoint_every`` and ``mesh``.
       rcond: eigenvalues of the information within ``rcond`` times the largest of 0 count as
         singular (default ``100 · P · eps`` of the parameters' dtype).
 

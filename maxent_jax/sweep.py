@@ -411,10 +411,12 @@ def _compiled(reward_model, many: bool, horizon, method: str, boundary: str, gra
             m, d, _, _ = env
             m = mj.train._checked_features(m)
             d = _prepare(m, d, horizon)
-            return _batched_fit.run(params, opt_state, m, d, lr, l2_, jnp.asarray(discount, lr.dtype), 1.0 / temp,
-                                    apply_fn=reward_model.apply, optimizer=optimizer, horizon=horizon, method=method,
-                                    boundary=boundary, num_steps=chunk, max_iterations=10_000,
-                                    every=segment_length(horizon, "auto"))
+            g = jnp.asarray(discount, lr.dtype)
+            params, opt_state, hist = _batched_fit.run(
+                params, opt_state, m, d, mj.train._empirical_sa(m, d, horizon, g), lr, l2_, g, 1.0 / temp,
+                apply_fn=reward_model.apply, optimizer=optimizer, horizon=horizon, method=method, boundary=boundary,
+                num_steps=chunk, max_iterations=10_000, every=segment_length(horizon, "auto"))
+            return params, opt_state, mj.History(*hist)
 
     if mesh is None:
         def vm(fn, in_axes):

@@ -384,8 +384,10 @@ def _run_restarts(params, opt_state, mdp, demos, learning_rate, l2, discount, gr
     loop where it covers the configuration (one shared MDP and demonstrations), else a vmap."""
     opts = _batched_options(static) if groups is None else None
     if opts is not None:
-        return _batched_fit.run(params, opt_state, mdp, demos, learning_rate, l2, discount, 1.0,
-                                optimizer=static["optimizer"], num_steps=static["num_steps"], **opts)
+        params, opt_state, hist = _batched_fit.run(
+            params, opt_state, mdp, demos, _empirical_sa(mdp, demos, static["horizon"], discount), learning_rate,
+            l2, discount, 1.0, optimizer=static["optimizer"], num_steps=static["num_steps"], **opts)
+        return params, opt_state, History(*hist)
     return jax.vmap(lambda p, s: _run(p, s, mdp, demos, learning_rate, l2, discount, groups,
                                       **static))(params, opt_state)
 
@@ -395,7 +397,8 @@ def _final_losses(params, mdp, demos, l2, discount, groups=None, **static):
     """The objective (``History.loss``'s definition) at each of the ``[K]`` parameter sets: ``[K]``."""
     opts = _batched_options(static) if groups is None else None
     if opts is not None:
-        return _batched_fit.objective(mdp, demos, discount, l2, 1.0, **opts)(params)[0]
+        emp = _empirical_sa(mdp, demos, static["horizon"], discount)
+        return _batched_fit.objective(mdp, demos, emp, discount, l2, 1.0, **opts)(params)[0]
     return jax.vmap(lambda p: _objective(mdp, demos, discount, l2, groups, **static)(p)[0])(params)
 
 

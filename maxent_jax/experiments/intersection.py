@@ -103,9 +103,10 @@ def learn(env: ix.Intersection, demos, *, method: str, horizon: int, steps: int 
             tried.append((np.asarray(R.starts[k], np.float64).tolist(),
                           np.asarray(R.params[k], np.float64).tolist(), float(R.log_likelihood[k])))
         best = tried[int(R.best)]
-        return {"method": method, "weights": np.asarray(best[1]), "log_likelihood": best[2],
-                "starts": tried, "spread": float(R.spread), "seconds": time.perf_counter() - t0}
-    for start in starts:
+        spread = float(R.spread)
+    else:
+        spread = None
+    for start in starts or ():
         start = np.asarray(start, dtype=np.float64)
         if start.shape != (K,):
             raise ValueError(f"learn: each start must have {K} weights ({env.feature_names}), got {start.shape}")
@@ -114,8 +115,10 @@ def learn(env: ix.Intersection, demos, *, method: str, horizon: int, steps: int 
         w = np.asarray(res.params, dtype=np.float64)
         ll = float(mj.log_likelihood(mdp, jnp.asarray(env.features @ w), demos, horizon=horizon, method=method))
         tried.append((start.tolist(), w.tolist(), ll))
-    best = max(tried, key=lambda t: t[2])
-    lls = [t[2] for t in tried]
+    if spread is None:
+        best = max(tried, key=lambda t: t[2])
+        lls = [t[2] for t in tried]
+        spread = max(lls) - min(lls)
     try:  # the inverse observed information of the demonstrations' total log-likelihood
         # checkpoint_every=None: S·A·T is small here, and storing every step compiles faster
         se = np.asarray(mj.standard_errors(mdp, demos, jnp.asarray(best[1]), horizon=horizon,
@@ -125,7 +128,7 @@ def learn(env: ix.Intersection, demos, *, method: str, horizon: int, steps: int 
         se, se_note = None, str(err)
     return {"method": method, "weights": np.asarray(best[1]), "standard_errors": se,
             "standard_errors_note": se_note, "log_likelihood": best[2], "starts": tried,
-            "spread": max(lls) - min(lls), "seconds": time.perf_counter() - t0}
+            "spread": spread, "seconds": time.perf_counter() - t0}
 
 
 # --------------------------------------------------------------------------------------------
