@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from maxent_jax import _validation as V
+from maxent_jax._push import push_rows, take_rows
 from maxent_jax._pytree import pytree_dataclass
 
 Array = jax.Array
@@ -127,12 +128,12 @@ class _SparsePlanes(Planes):
     def expected_next(self, v):
         succ, prob = self.successors, self.probabilities
         if succ.shape[0] > _UNROLL:
-            return jnp.sum(prob * v[succ], axis=0)
+            return jnp.sum(prob * take_rows(v, succ), axis=0)
         planes = []
         for a in range(succ.shape[1]):
-            out = prob[0, a] * v[succ[0, a]]
+            out = prob[0, a] * take_rows(v, succ[0, a])
             for b in range(1, succ.shape[0]):
-                out = out + prob[b, a] * v[succ[b, a]]
+                out = out + prob[b, a] * take_rows(v, succ[b, a])
             planes.append(out)
         return jnp.stack(planes)
 
@@ -140,18 +141,14 @@ class _SparsePlanes(Planes):
         succ, p = self.successors, self.probabilities
         log_p = jnp.where(p > 0, jnp.log(jnp.where(p > 0, p, 1.0)), V.NEG)
         if succ.shape[0] > _UNROLL:
-            return logsumexp_planes(log_p + log_z[succ])
-        terms = [log_p[b] + log_z[succ[b]] for b in range(succ.shape[0])]
+            return logsumexp_planes(log_p + take_rows(log_z, succ))
+        terms = [log_p[b] + take_rows(log_z, succ[b]) for b in range(succ.shape[0])]
         return terms[0] if len(terms) == 1 else logsumexp_list(terms)
 
     def push_forward(self, d_as):
-        succ, prob = self.successors, self.probabilities
-        out = jnp.zeros(self.num_states, d_as.dtype)
-        if succ.shape[0] > _UNROLL:
-            return out.at[succ.reshape(-1)].add((prob * d_as).reshape(-1))
-        for b in range(succ.shape[0]):
-            out = out.at[succ[b].reshape(-1)].add((prob[b] * d_as).reshape(-1))
-        return out
+        # A primitive with its own batching rule (maxent_jax/_push.py): under jax.vmap, JAX's
+        # scatter rule would scatter M·N scalar updates one at a time (12x slower than a loop).
+        return push_rows(d_as, self.probabilities, self.successors)
 
 
 class _MDPBase:
