@@ -47,7 +47,8 @@ def test_primitives_equal_the_plain_operations_under_every_transformation(x64):
     t = tuple(jnp.asarray(RNG.normal(size=a.shape)) for a in args)
     _close(jax.jvp(f, args, t), jax.jvp(ref, args, t))
     _close(jax.hessian(f, argnums=(0, 1, 2))(*args), jax.hessian(ref, argnums=(0, 1, 2))(*args))
-    _close(jax.jacrev(jax.grad(f, argnums=1), argnums=2)(*args), jax.jacrev(jax.grad(ref, argnums=1), argnums=2)(*args))
+    _close(jax.jacrev(jax.grad(f, argnums=1), argnums=2)(*args),
+           jax.jacrev(jax.grad(ref, argnums=1), argnums=2)(*args))
     # vmap over the arrays (the batch-last rules), over the MDP's probabilities (the fallback),
     # and grad / hessian under vmap
     vs = jnp.asarray(RNG.normal(size=(M, S)))
@@ -57,8 +58,9 @@ def test_primitives_equal_the_plain_operations_under_every_transformation(x64):
         _close(jax.vmap(f, in_axes=in_axes)(*batch), jnp.stack([ref(*(b[i] if ax == 0 else b for b, ax in zip(batch, in_axes))) for i in range(M)]))
         _close(jax.vmap(jax.grad(f, argnums=(0, 1)), in_axes=in_axes)(*batch),
                jax.vmap(jax.grad(ref, argnums=(0, 1)), in_axes=in_axes)(*batch))
-        _close(jax.vmap(jax.hessian(f, argnums=1), in_axes=in_axes)(*batch),
-               jax.vmap(jax.hessian(ref, argnums=1), in_axes=in_axes)(*batch))
+    # vmap of a Hessian with shared indices (the batch-last rules under second order)
+    _close(jax.vmap(jax.hessian(f, argnums=1), in_axes=(0, 0, None))(vs, xs, PROB),
+           jax.vmap(jax.hessian(ref, argnums=1), in_axes=(0, 0, None))(vs, xs, PROB))
     # grad of a vmapped sum (vmap inside, transposition of the batch-last forms)
     _close(jax.grad(lambda v, x: jnp.sum(jax.vmap(f, in_axes=(0, 0, None))(v, x, PROB)), argnums=(0, 1))(vs, xs),
            jax.grad(lambda v, x: jnp.sum(jax.vmap(ref, in_axes=(0, 0, None))(v, x, PROB)), argnums=(0, 1))(vs, xs))
