@@ -23,11 +23,9 @@ import jax
 import jax.numpy as jnp
 
 from maxent_jax import _validation as V
-from maxent_jax.mdp import _UNROLL, SparseMDP, TabularMDP, _DensePlanes, _SparsePlanes, logsumexp_list
+from maxent_jax.mdp import _UNROLL, TabularMDP, _DensePlanes, _SparsePlanes, logsumexp_list
 
 Array = jax.Array
-tree_map = jax.tree_util.tree_map
-tree_leaves = jax.tree_util.tree_leaves
 
 
 # --------------------------------------------------------------------------------------------
@@ -122,14 +120,6 @@ def outermost(x: Array) -> Array:
 
 # --------------------------------------------------------------------------------------------
 # Many MDPs: one block-diagonal MDP, or the plain kernel vectorised.
-
-
-def stacks_dynamics(mdp, flags) -> bool:
-    """Whether a batch of sparse MDPs has its own dynamics per element (``successors`` or
-    ``probabilities`` batched): the case :func:`block_diagonal` serves. A batch that shares the
-    dynamics and varies only ``terminal`` (a vmap over goals), the mask or the start stays
-    vectorised: a block-diagonal copy would repeat the shared successors M times."""
-    return isinstance(mdp, SparseMDP) and bool(flags.successors or flags.probabilities)
 
 
 def merge_states(x, batched: bool, axis_size: int):

@@ -88,17 +88,19 @@ def _discounts(discount, M: int, dtype) -> Array:
     return d
 
 
+def _boundaries(mdp, r_sa, discount, *, boundary, max_iterations, stacked) -> Array:
+    """V_T ``[M, S]`` per batch element: a reward-free constant, or MaxEnt++'s best-path solve."""
+    def one(m, r, g):
+        return _plan.goal_boundary(m, r, g, boundary, None, max_iterations=max_iterations)[1]
+
+    return jax.vmap(one, in_axes=(0 if stacked else None, 0, 0))(mdp, r_sa, discount)
+
+
 @functools.partial(jax.jit, static_argnames=("horizon", "method", "boundary", "max_iterations", "stacked"))
 def _soft_batch(mdp, r_sa, discount, *, horizon, method, boundary, max_iterations, stacked):
-    def boundary_of(m, r, g):
-        return _plan.goal_boundary(m, r, g, boundary, None, max_iterations=max_iterations)
-
+    v_T = _boundaries(mdp, r_sa, discount, boundary=boundary, max_iterations=max_iterations, stacked=stacked)
     if not stacked:
-        # The boundary (a reward-free constant, or MaxEnt++'s best-path solve per element).
-        mdp, _ = _plan.with_goal(mdp, None)
-        v_T = jax.vmap(lambda r, g: boundary_of(mdp, r, g)[1])(r_sa, discount)
         return _plan._soft_finite_batched(mdp, r_sa, discount, v_T, horizon=horizon, method=method)
-    v_T = jax.vmap(lambda m, r, g: boundary_of(m, r, g)[1])(mdp, r_sa, discount)
     if isinstance(mdp, SparseMDP):
         xs = (mdp, r_sa, discount, v_T)
         return _plan._soft_finite_stacked(r_sa.shape[0], (_flags(mdp), True, True, True), xs,
@@ -194,15 +196,11 @@ def state_action_visitation(mdp, policies, *, initial=None, stacked: bool = Fals
                                              "stacked", "demos_stacked"))
 def _log_probs_batch(mdp, r_sa, discount, demos, *, horizon, method, boundary, every, max_iterations, stacked,
                      demos_stacked):
-    def boundary_of(m, r, g):
-        return _plan.goal_boundary(m, r, g, boundary, None, max_iterations=max_iterations)[1]
-
     opts = dict(horizon=horizon, method=method, every=every)
+    v_T = _boundaries(mdp, r_sa, discount, boundary=boundary, max_iterations=max_iterations, stacked=stacked)
     if not stacked:
-        v_T = jax.vmap(lambda r, g: boundary_of(mdp, r, g))(r_sa, discount)
         return _lik._finite_log_probs_batched(mdp, r_sa, discount, v_T, demos.states, demos.actions,
                                               demos.step_mask, demos_batched=demos_stacked, **opts)
-    v_T = jax.vmap(boundary_of)(mdp, r_sa, discount)
     xs = (mdp, r_sa, discount, v_T, demos.states, demos.actions, demos.step_mask)
     if isinstance(mdp, SparseMDP):
         flags = (_flags(mdp), True, True, True) + (demos_stacked,) * 3
