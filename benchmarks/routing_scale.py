@@ -3,12 +3,17 @@ with the core engine: ``SparseMDP`` + ``log_likelihood`` with per-trajectory goa
 
     python3 benchmarks/routing_scale.py                      # 300k segments, 8 destinations
     python3 benchmarks/routing_scale.py --segments 20000 --checkpoint-every none
+    python3 benchmarks/routing_scale.py --closed              # the MDP closed over by the jit
+    python3 benchmarks/routing_scale.py --segments 20000 --goal-batch-size 8
 
 The route model is the one of ``maxent_jax.routing`` (``route_mdp``, ``make_batch``:
 ``method="ziebart2008"``, ``boundary="goal"``, B = 1, one trip per destination). Reports network
 build, features, trip simulation, the first gradient step (compile + run) and the steady-state
-step: wall time and process CPU time (all threads; wall time depends on how many cores are free),
-and the process's peak resident memory (``ru_maxrss``) after each stage.
+step, then the same for the forward pass alone (the log-likelihood without its gradient): wall
+time and process CPU time (all threads; wall time depends on how many cores are free), and the
+process's peak resident memory (``ru_maxrss``) after the gradient steps. Last, the issue's "exp
+bound" (destinations x T x transitions x 4 passes x 3 transcendental ops, at the cost of one
+``jnp.exp`` per element measured in the same process) and its fraction of the gradient step.
 """
 
 import argparse
@@ -47,6 +52,8 @@ def main(argv=None):
                    help='log_likelihood(checkpoint_every=): "auto" (sqrt T), an int, or none')
     p.add_argument("--repeats", type=int, default=2, help="timed calls after the first")
     p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument("--closed", action="store_true",
+                   help="close the jitted step over the MDP (its arrays become XLA constants)")
     args = p.parse_args(argv)
     rows = []
     t = time.perf_counter()
@@ -74,30 +81,61 @@ def main(argv=None):
     theta = jnp.asarray(maxent.initial_costs(f))
     rows.append(("peak RSS before the first step [GiB]", peak_gib()))
 
-    @jax.jit
-    def step(theta, mdp):  # the MDP as an argument: as a constant XLA would fold over it
-        def objective(th):
-            reward = -jnp.einsum("sak,k->sa", mdp.features, th)
-            return mj.log_likelihood(mdp, reward, demos, horizon=T, method="ziebart2008",
-                                     boundary="goal", goal_batch_size=args.goal_batch_size,
-                                     checkpoint_every=args.checkpoint_every)
-        return jax.value_and_grad(objective)(theta)
+    def objective(th, mdp):
+        reward = -jnp.einsum("sak,k->sa", mdp.features, th)
+        return mj.log_likelihood(mdp, reward, demos, horizon=T, method="ziebart2008",
+                                 boundary="goal", goal_batch_size=args.goal_batch_size,
+                                 checkpoint_every=args.checkpoint_every)
 
-    t, c = time.perf_counter(), time.process_time()
-    out = jax.block_until_ready(step(theta, mdp))
-    rows.append(("first gradient step (compile + run), wall [s]", time.perf_counter() - t))
-    rows.append(("first gradient step (compile + run), process CPU [s]", time.process_time() - c))
-    times, cpu = [], []
-    for _ in range(args.repeats):
+    # The MDP as an argument (what fit and routing.objective_fn do), or closed over (--closed:
+    # its arrays are then XLA constants, which the engine keeps out of constant folding).
+    if args.closed:
+        step = jax.jit(lambda th: jax.value_and_grad(objective)(th, mdp))
+        forward = jax.jit(lambda th: objective(th, mdp))
+        call_args = (theta,)
+    else:
+        step = jax.jit(jax.value_and_grad(objective))
+        forward = jax.jit(objective)
+        call_args = (theta, mdp)
+
+    def timed(fn, label):
         t, c = time.perf_counter(), time.process_time()
-        out = jax.block_until_ready(step(theta, mdp))
-        times.append(time.perf_counter() - t)
-        cpu.append(time.process_time() - c)
-    rows.append((f"gradient step, wall (median of {args.repeats}) [s]", float(np.median(times))))
-    rows.append((f"gradient step, process CPU time (median of {args.repeats}) [s]",
-                 float(np.median(cpu))))
+        out = jax.block_until_ready(fn(*call_args))
+        rows.append((f"first {label} (compile + run), wall [s]", time.perf_counter() - t))
+        rows.append((f"first {label} (compile + run), process CPU [s]", time.process_time() - c))
+        times, cpu = [], []
+        for _ in range(args.repeats):
+            t, c = time.perf_counter(), time.process_time()
+            out = jax.block_until_ready(fn(*call_args))
+            times.append(time.perf_counter() - t)
+            cpu.append(time.process_time() - c)
+        rows.append((f"{label}, wall (median of {args.repeats}) [s]", float(np.median(times))))
+        rows.append((f"{label}, process CPU time (median of {args.repeats}) [s]", float(np.median(cpu))))
+        return out, float(np.median(cpu))
+
+    out, grad_cpu = timed(step, "gradient step")
     rows.append(("peak RSS of the process [GiB]", peak_gib()))
-    print(f"mean log-prob {float(out[0]):.3f}, |grad| {np.linalg.norm(out[1]):.4f}", flush=True)
+    _, fwd_cpu = timed(forward, "forward pass (log-likelihood only)")
+    # The exp bound of the issue: per destination and step, one exp per (state, action) entry
+    # in each of ~4 passes (backward, its rematerialisation, reverse mode, the forward flow of
+    # reverse mode), ~3 transcendental ops each; the exp's cost is measured here, in process.
+    # Eight exps fused per element loaded (2^22 elements), so that memory traffic and the call's
+    # fixed overhead do not count: the exp's own cost.
+    x = jnp.asarray(np.random.default_rng(0).normal(size=2 ** 22), jnp.float32)
+    exps = jax.jit(lambda x: sum(jnp.exp(x * (1.0 + 0.01 * i)) for i in range(8)))
+    jax.block_until_ready(exps(x))
+    ts = []
+    for _ in range(20):
+        t = time.perf_counter()
+        jax.block_until_ready(exps(x))
+        ts.append(time.perf_counter() - t)
+    ns_per_exp = float(np.median(ts)) / (8 * x.size) * 1e9
+    bound = G * T * net.num_transitions * 4 * 3 * ns_per_exp * 1e-9
+    rows.append(("one exp (8 fused per element) [ns]", ns_per_exp))
+    rows.append(("exp bound: G x T x transitions x 4 passes x 3 ops [s]", bound))
+    rows.append(("exp bound / gradient step CPU time", bound / grad_cpu))
+    rows.append(("forward pass / gradient step (CPU)", fwd_cpu / grad_cpu))
+    print(f"mean log-prob {float(out[0]):.6f}, |grad| {np.linalg.norm(out[1]):.6f}", flush=True)
     print(f"\n| stage ({net.num_segments} segments, {net.num_transitions} transitions, "
           f"{G} destinations, T = {T}) | value |")
     print("| --- | ---: |")

@@ -35,11 +35,14 @@ def check_goals(goal, num_states: int, name: str = "goal"):
     return jnp.asarray(g, jnp.int32)
 
 
-# Goals per vmapped chunk for goal_batch_size="auto". On XLA:CPU the vmapped backward pass of
-# the current engine costs ~2.5x per goal what one unbatched pass costs (its gathers gain a batch
-# dimension; 20,000-segment city, benchmarks/routing_scale.py: 0.90 s CPU for 8 goals one at a
-# time, 2.58 s vmapped 8 at a time; 300k city: 21.4 s vs 59.4 s), so CPU runs goals one at a
-# time. Accelerators batch 8: a guess, not measured (no accelerator was available to time it).
+# Goals per chunk for goal_batch_size="auto". A chunk of several goals runs as one pass on
+# batch-innermost planes (likelihood._finite_log_probs_goals: one row of G values per successor
+# gather). On XLA:CPU that pass still costs more per goal than one goal at a time: 20,000-segment
+# city, 8 goals, gradient step (benchmarks/routing_scale.py --segments 20000): 1.4-1.5 s one goal
+# at a time, 3.3 s in one chunk of 8 (4.5 s with the earlier jax.vmap of the per-goal pass),
+# because XLA fuses the max over actions into the exp of every (action, state, goal) entry in
+# the reverse pass and recomputes it there. So CPU runs goals one at a time. Accelerators take
+# chunks of 8: a guess, not measured (no accelerator was lent to time it).
 AUTO_BATCH = {"cpu": 1}
 AUTO_BATCH_OTHER = 8
 

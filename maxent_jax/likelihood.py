@@ -11,7 +11,7 @@ rematerialised in segments of ~√T steps (an outer scan over segments whose bod
 ``jax.checkpoint``-ed inner scan): reverse mode stores one value vector ``[S]`` per segment and
 the residuals of one segment at a time, for one extra backward pass of compute.
 ``checkpoint_every=None`` stores everything (fastest when it fits). With per-trajectory goals
-the goals are processed ``goal_batch_size`` at a time (a ``lax.map`` over vmapped chunks), which
+the goals are processed ``goal_batch_size`` at a time (a ``lax.map`` over chunks), which
 bounds the memory that grows with the number of destinations.
 """
 
@@ -26,6 +26,7 @@ import jax.numpy as jnp
 
 from maxent_jax import _batching
 from maxent_jax import _goals
+from maxent_jax import _validation as V
 from maxent_jax.demonstrations import Demonstrations
 from maxent_jax.planning import (
     _soft_infinite,
@@ -167,6 +168,54 @@ def _finite_log_probs_batched(mdp, r_sa, discount, v_T, states, actions, step_ma
     return lp.sum(0).T
 
 
+def goal_planes(mdp, goals: Array):
+    """Batch-innermost planes (:func:`maxent_jax._batching.batch_planes`) for the destinations
+    ``goals`` int ``[G]`` on one MDP: column g has ``goals[g]`` added to the terminal states (as
+    :func:`~maxent_jax.planning.with_goal` does for one goal), so ``terminal`` / ``dead_end`` are
+    ``[S, G]``; the masks stay shared (``[A, S, 1]``)."""
+    ops = _batching.batch_planes(mdp)
+    is_goal = jnp.arange(mdp.num_states)[:, None] == goals[None, :]
+    has_action = mdp.mask.any(-1)[:, None]
+    ops.terminal = mdp.terminal_mask[:, None] | is_goal
+    ops.dead_end = ~has_action & ~ops.terminal
+    return ops, is_goal
+
+
+def _finite_log_probs_goals(mdp, r_sa, discount, goals, v_T, states, actions, step_mask, *, horizon, method,
+                            every):
+    """:func:`_one_goal_log_probs` (finite horizon, not receding) for G destinations at once:
+    ``goals`` ``[G]``, ``v_T`` ``[G, S]`` their boundaries, ``states`` ``[G, M, T + 1]``,
+    ``actions`` / ``step_mask`` ``[G, M, T]`` the trajectories of each; returns ``[G, M]``.
+
+    One pass on batch-innermost planes (values ``[S, G]``, planes ``[A, S, G]``): each successor
+    gather fetches a contiguous row of G values and the MDP's arrays (successors, masks, the
+    shared reward) are read once per step for all G goals, where a ``jax.vmap`` of the per-goal
+    pass keeps the goal axis first and re-lays it out around every gather.
+    """
+    ops, _ = goal_planes(mdp, goals)
+    xs = (jnp.transpose(states[:, :, :horizon], (2, 1, 0)), jnp.transpose(actions, (2, 1, 0)),
+          jnp.transpose(step_mask, (2, 1, 0)))
+    lp = _log_probs_scan(ops, r_sa.T[..., None], _batching.innermost(v_T), discount, xs, horizon=horizon,
+                         method=method, every=every, log_policy_at=_batching.each_column(log_policy_at))
+    return lp.sum(0).T
+
+
+def _map_goal_chunks(fn, xs, batch_size: int):
+    """``fn`` over ``[chunk]``-leading slices of the pytree ``xs`` (leading ``[G]``), chunks of
+    ``batch_size`` (the last one padded by repeating goal 0, its outputs dropped), as a
+    ``lax.map`` over chunks: ``[G, ...]`` outputs."""
+    G = jax.tree_util.tree_leaves(xs)[0].shape[0]
+    n = -(-G // batch_size)
+    pad = n * batch_size - G
+    padded = jax.tree_util.tree_map(
+        lambda x: jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])]) if pad else x, xs)
+    chunks = jax.tree_util.tree_map(lambda x: x.reshape((n, batch_size) + x.shape[1:]), padded)
+    out = fn(jax.tree_util.tree_map(lambda x: x[0], chunks)) if n == 1 else jax.lax.map(fn, chunks)
+    if n == 1:
+        out = jax.tree_util.tree_map(lambda y: y[None], out)
+    return jax.tree_util.tree_map(lambda y: y.reshape((n * batch_size,) + y.shape[2:])[:G], out)
+
+
 def _finite_log_probs_stacked(axis_size, in_batched, xs, *, horizon, method, every):
     """:func:`_finite_log_probs_plain` for a stack of sparse dynamics, on its block-diagonal MDP
     (``maxent_jax._batching.block_diagonal``; trajectory n of element m becomes trajectory
@@ -223,6 +272,24 @@ def log_probs(mdp, r_sa, discount, demos: Demonstrations, groups, *, horizon, me
         # jacrev of grad) reach its while_loop. [G, S] values cost little next to the passes.
         v_T = jax.vmap(lambda g: goal_boundary(mdp, r_sa, discount, boundary, g,
                                                max_iterations=max_iterations)[1])(groups.goals)
+
+    if horizon is not None and not receding and mesh is None and goal_batch_size != 1:
+        # Several goals per pass: one batch-innermost pass per chunk of goals.
+        if v_T is None:
+            is_goal = groups.goals[:, None] == jnp.arange(mdp.num_states)
+            v_T = (jnp.zeros(is_goal.shape, r_sa.dtype) if boundary == "fixed"
+                   else jnp.where(is_goal, 0.0, V.NEG).astype(r_sa.dtype))
+        every = segment_length(horizon, checkpoint_every)
+
+        def chunk(x):
+            goals, members, valid, v_goal = x
+            return _finite_log_probs_goals(mdp, r_sa, discount, goals, v_goal, demos.states[members],
+                                           demos.actions[members], demos.step_mask[members] & valid[..., None],
+                                           horizon=horizon, method=method, every=every)
+
+        G = groups.goals.shape[0]
+        lp = _map_goal_chunks(chunk, (*groups, v_T), G if goal_batch_size is None else goal_batch_size)
+        return _goals.scatter_to_trajectories(groups, lp, demos.num_trajectories), jnp.array(True)
 
     def per_goal(x):
         goal, members, valid, v_goal = x
@@ -343,10 +410,11 @@ def log_likelihood(
         first-step policy π^(H) of the H-step backup from ``boundary`` (meant for
         ``"shortest_path"``: H = 1 is a softmax over the next move followed by the best path, H
         -> ∞ is MaxEnt++). Trajectories may be longer than H.
-      goal_batch_size: distinct goals processed at a time (vmapped; a ``lax.map`` over chunks):
-        the memory that grows with the number of destinations is that of this many passes.
-        None: all at once; ``"auto"``: 1 on CPU (where today a vmapped pass costs ~2.5x per goal
-        what a single one does), 8 on accelerators (not measured).
+      goal_batch_size: distinct goals processed at a time (a ``lax.map`` over chunks; a chunk of
+        several goals is one pass on batch-innermost planes, values ``[S, G]``): the memory that
+        grows with the number of destinations is that of this many passes. None: all at once;
+        ``"auto"``: 1 on CPU (where a chunk of 8 costs ~2.3x per goal what one goal at a time
+        does; see ``maxent_jax/_goals.py``), 8 on accelerators (not measured).
       checkpoint_every: rematerialisation of the backward scan for reverse mode: ``"auto"``
         (segments of ⌈√T⌉ steps: memory O(√T·S·A) per goal instead of O(T·S·A), for one more
         backward pass of compute), an int (segment length), or None (store every step).

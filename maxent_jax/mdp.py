@@ -61,6 +61,18 @@ def logsumexp_planes(x: Array) -> Array:
     return m + jnp.log(jnp.sum(jnp.exp(x - m), axis=0))
 
 
+def opaque(*arrays):
+    """``arrays`` unchanged, behind an ``optimization_barrier``: XLA computes what derives from
+    them at run time.
+
+    Why: when a caller's ``jit`` closes over an MDP its arrays are constants, and XLA's constant
+    folding then evaluates the masks, dead ends and log-probabilities derived from them in its
+    HLO interpreter while compiling: 3.4 s for one ``reduce_or`` over the 301,790 states of the
+    300k city (``benchmarks/routing_scale.py --closed``), against microseconds at run time.
+    """
+    return jax.lax.optimization_barrier(arrays)
+
+
 class Planes:
     """An MDP's linear maps on action planes ``[A, S]`` (built by ``mdp.planes()``).
 
@@ -74,10 +86,10 @@ class Planes:
     def __init__(self, mdp):
         self.num_states = mdp.num_states
         self.num_actions = mdp.num_actions
-        self.mask = mdp.mask.T
+        mask, self.terminal = opaque(mdp.mask.T, mdp.terminal_mask)
+        self.mask = mask
         has_action = self.mask.any(0)
         self.policy_mask = jnp.where(has_action[None], self.mask, True)
-        self.terminal = mdp.terminal_mask
         self.dead_end = ~has_action & ~self.terminal
 
     def expected_next(self, v: Array) -> Array:  # [S] -> [A, S]
@@ -93,7 +105,7 @@ class Planes:
 class _DensePlanes(Planes):
     def __init__(self, mdp, forward_copy: bool = False):
         super().__init__(mdp)
-        self.transitions = mdp.transitions
+        (self.transitions,) = opaque(mdp.transitions)
         # push_forward is a vector-matrix product on P, which XLA:CPU runs at ~60 % of the
         # matrix-vector speed of expected_next; with forward_copy it becomes a matrix-vector
         # product on a transposed copy [S', A·S] made once (twice the memory while it lives).
@@ -122,8 +134,9 @@ class _SparsePlanes(Planes):
     # contiguous [S] vector, combined with elementwise ops; larger B falls back to reductions.
     def __init__(self, mdp):
         super().__init__(mdp)
-        self.successors = jnp.transpose(mdp.successors, (2, 1, 0))  # [B, A, S]
-        self.probabilities = jnp.transpose(mdp.probabilities, (2, 1, 0))
+        succ, prob = opaque(mdp.successors, mdp.probabilities)
+        self.successors = jnp.transpose(succ, (2, 1, 0))  # [B, A, S]
+        self.probabilities = jnp.transpose(prob, (2, 1, 0))
 
     def expected_next(self, v):
         succ, prob = self.successors, self.probabilities
