@@ -3,6 +3,18 @@
 from __future__ import annotations
 
 import contextlib
+import os
+
+# The suite's time is mostly XLA compiling many small programs once each (~75-80% of a heavy
+# test's wall time; measured with jax.monitoring's backend_compile_duration), not running them.
+# LLVM's optimisation level 0 roughly halves backend compile time on these tests at no cost in
+# run time that matters at these sizes. It only changes LLVM's code generation: XLA's own HLO
+# passes still run, and fast-math stays off, so results are the same IEEE arithmetic. Set before
+# jax creates its CPU backend (it reads XLA_FLAGS then); a user's own XLA_FLAGS are kept, and
+# subprocesses and notebook kernels started by tests inherit os.environ.
+_O0 = "--xla_backend_optimization_level"
+if _O0 not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_O0}=0").strip()
 
 import jax
 import numpy as np
