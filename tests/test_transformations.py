@@ -134,44 +134,66 @@ def problem(request, x64):
 def test_first_and_second_order(problem):
     """grad, jvp, linearize and grad of a checkpointed f against central differences of f;
     hessian (jacfwd of grad) and jacrev(grad) against central differences of the checked grad.
-    Each program is compiled once (a fresh closure recompiles, and compiling dominates here)."""
+    Compiling dominates here, so every transformation, and f and grad at the differencing points
+    (lax.map: one copy of each in the program), is in one jitted program: one compile."""
     f = problem
     x = jnp.asarray(THETA)
     t = jnp.array([0.3, -0.5, 0.2])
-    fd = _fd(jax.jit(f), np.asarray(THETA))
-    grad = jax.jit(jax.grad(f))
-    g = grad(x)
-    close(g, fd, 1e-6)
-    y, dy = jax.jit(lambda x, t: jax.jvp(f, (x,), (t,)))(x, t)
-    close(y, f(x), 1e-12)
-    close(dy, fd @ np.asarray(t), 1e-6)
-    _, lin = jax.linearize(f, x)
-    close(lin(t), dy, 1e-10)
-    close(jax.jit(jax.grad(jax.checkpoint(f)))(x), g, 1e-10)
-    H = jax.jit(jax.hessian(f))(x)
-    close(H, _fd(grad, np.asarray(THETA)), 1e-5, atol=1e-8)
-    close(jax.jit(jax.jacrev(jax.grad(f)))(x), H, 1e-10)
+    h = 1e-5
+    points = jnp.concatenate([x + h * jnp.eye(3), x - h * jnp.eye(3)])  # [2K, K]
+
+    @jax.jit
+    def everything(x, t):
+        y, dy = jax.jvp(f, (x,), (t,))
+        _, lin = jax.linearize(f, x)
+        return dict(f_at=jax.lax.map(f, points), grad_at=jax.lax.map(jax.grad(f), points),
+                    f=f(x), g=jax.grad(f)(x), y=y, dy=dy, lin=lin(t),
+                    ckpt=jax.grad(jax.checkpoint(f))(x), H=jax.hessian(f)(x),
+                    J=jax.jacrev(jax.grad(f))(x))
+
+    r = everything(x, t)
+    fd = (r["f_at"][:3] - r["f_at"][3:]) / (2 * h)               # [K]
+    fd_grad = ((r["grad_at"][:3] - r["grad_at"][3:]) / (2 * h)).T  # [K, K], column k: d grad / dθ_k
+    close(r["g"], fd, 1e-6)
+    close(r["y"], r["f"], 1e-12)
+    close(r["dy"], fd @ np.asarray(t), 1e-6)
+    close(r["lin"], r["dy"], 1e-10)
+    close(r["ckpt"], r["g"], 1e-10)
+    close(r["H"], fd_grad, 1e-5, atol=1e-8)
+    close(r["J"], r["H"], 1e-10)
+
+
+def _fd_in_one_program(fun, x, h=1e-5):
+    """Central differences of ``fun`` at ``x`` [K] as a traced expression, to go inside a jitted
+    program with the transformations it checks (one compile): ``[..., K]``. ``lax.map``: one
+    copy of ``fun`` in the program for all 2K points."""
+    K = x.shape[0]
+    vals = jax.lax.map(fun, jnp.concatenate([x + h * jnp.eye(K), x - h * jnp.eye(K)]))
+    return jnp.moveaxis((vals[:K] - vals[K:]) / (2 * h), 0, -1)
 
 
 @pytest.mark.parametrize("name", ["maxentpp", "goals"])
 def test_vmap_of_hessian_and_grad_of_vmapped_mean(name, x64):
-    """vmap(hessian) equals the loop of hessians; grad of a vmapped mean equals the mean of grads."""
+    """vmap(hessian) equals the loop of hessians; grad of a vmapped mean equals the mean of grads.
+    The loop is lax.map (a sequential scan: no batching rule involved); all in one program."""
     f = _problem(name)
     xs = jnp.asarray(THETA) * jnp.array([[1.0], [0.5], [1.5]])
-    H = jax.jit(jax.vmap(jax.hessian(f)))(xs)
-    hess = jax.jit(jax.hessian(f))
-    for i in range(xs.shape[0]):
-        close(H[i], hess(xs[i]), 1e-10, atol=1e-12)
-    g = jax.grad(lambda xs: jnp.mean(jax.vmap(f)(xs)))(xs)
-    grad = jax.jit(jax.grad(f))
-    for i in range(xs.shape[0]):
-        close(g[i], grad(xs[i]) / xs.shape[0], 1e-10, atol=1e-12)
+
+    @jax.jit
+    def both(xs):
+        return dict(H=jax.vmap(jax.hessian(f))(xs), H_loop=jax.lax.map(jax.hessian(f), xs),
+                    g=jax.grad(lambda xs: jnp.mean(jax.vmap(f)(xs)))(xs),
+                    g_loop=jax.lax.map(jax.grad(f), xs) / xs.shape[0])
+
+    r = both(xs)
+    close(r["H"], r["H_loop"], 1e-10, atol=1e-12)
+    close(r["g"], r["g_loop"], 1e-10, atol=1e-12)
 
 
 @pytest.mark.parametrize("kind", ["dense", "sparse"])
 def test_planning_and_visitation_compose(kind, x64):
     """soft_value_iteration -> state_visitation / state_action_visitation: jvp and hessian of a
-    weighted visitation against differences; vmap of its jvp against the loop."""
+    weighted visitation against differences; vmap of its jvp against the loop (lax.map)."""
     mdp = _dense(stochastic=True) if kind == "dense" else _sparse(stochastic=True)
     w = jnp.asarray(np.random.default_rng(0).normal(size=(T + 1, S)))
 
@@ -183,13 +205,19 @@ def test_planning_and_visitation_compose(kind, x64):
 
     x = jnp.asarray(THETA)
     t = jnp.array([0.3, -0.5, 0.2])
-    fd = _fd(f, np.asarray(THETA))
-    close(jax.jvp(f, (x,), (t,))[1], fd @ np.asarray(t), 1e-6)
-    close(jax.hessian(f)(x), _fd(jax.jit(jax.grad(f)), np.asarray(THETA)), 1e-5, atol=1e-8)
     xs = x * jnp.array([[1.0], [0.5]])
-    tangents = jax.vmap(lambda y: jax.jvp(f, (y,), (t,))[1])(xs)
-    for i in range(2):
-        close(tangents[i], jax.jvp(f, (xs[i],), (t,))[1], 1e-10, atol=1e-12)
+    jvp = lambda y: jax.jvp(f, (y,), (t,))[1]  # noqa: E731
+
+    @jax.jit
+    def everything(x):
+        return dict(fd=_fd_in_one_program(f, x), fd_grad=_fd_in_one_program(jax.grad(f), x),
+                    dy=jvp(x), H=jax.hessian(f)(x), tangents=jax.vmap(jvp)(xs),
+                    tangents_loop=jax.lax.map(jvp, xs))
+
+    r = everything(x)
+    close(r["dy"], r["fd"] @ np.asarray(t), 1e-6)
+    close(r["H"], r["fd_grad"], 1e-5, atol=1e-8)
+    close(r["tangents"], r["tangents_loop"], 1e-10, atol=1e-12)
 
 
 def test_discounted_occupancy_composes(x64):
@@ -201,4 +229,5 @@ def test_discounted_occupancy_composes(x64):
         return jnp.sum(mj.discounted_state_action_occupancy(mdp, sv.policy, discount=0.8)[:, 1])
 
     x = jnp.asarray(THETA)
-    close(jax.hessian(f)(x), _fd(jax.jit(jax.grad(f)), np.asarray(THETA)), 1e-5, atol=1e-8)
+    r = jax.jit(lambda x: (jax.hessian(f)(x), _fd_in_one_program(jax.grad(f), x)))(x)
+    close(r[0], r[1], 1e-5, atol=1e-8)
