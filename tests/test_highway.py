@@ -238,16 +238,3 @@ def test_experiment_main_end_to_end(tmp_path):
     assert set(res["results"]) == {"expert", "learned", "idle"}
     for r in res["results"].values():
         assert r["episodes"] == 2 and 0 <= r["crashed"] <= 1
-
-
-@pytest.mark.slow
-def test_notebook_executes():
-    import nbclient
-    import nbformat
-
-    nb = nbformat.read(ROOT / "notebooks" / "highway.ipynb", as_version=4)
-    nbclient.NotebookClient(nb, timeout=180, kernel_name="python3",
-                            resources={"metadata": {"path": str(ROOT / "notebooks")}}).execute()
-    images = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
-              if "image/png" in o.get("data", {})]
-    assert len(images) >= 2

@@ -14,6 +14,8 @@ import pytest
 REPO = pathlib.Path(__file__).resolve().parent.parent
 NOTEBOOKS = sorted((REPO / "notebooks").glob("*.ipynb"))
 DOC_PAGES = [REPO / "docs" / "imitation.md"]
+# notebooks whose point is their figures: at least this many PNG outputs
+MIN_IMAGES = {"highway.ipynb": 2}
 
 
 def test_the_quickstart_notebook_exists():
@@ -38,6 +40,8 @@ def test_notebook_runs_top_to_bottom(path, monkeypatch):
     for cell in code_cells:
         for out in cell.get("outputs", []):
             assert out.get("output_type") != "error", f"{path.name}: {out.get('ename')}"
+    images = [o for c in code_cells for o in c.get("outputs", []) if "image/png" in o.get("data", {})]
+    assert len(images) >= MIN_IMAGES.get(path.name, 0), f"{path.name}: {len(images)} figures"
 
 
 def _python_blocks(text: str):

@@ -56,16 +56,6 @@ def test_trips_file_is_validated_before_fitting(tmp_path):
         routes.main(["--map", "city", "--city-size", "6", "--trips-file", str(bad), "--quiet"])
 
 
-@pytest.mark.slow
-def test_notebook_executes():
-    nbformat = pytest.importorskip("nbformat")
-    from nbclient import NotebookClient
-
-    nb = nbformat.read(ROOT / "notebooks" / "routes.ipynb", as_version=4)
-    NotebookClient(nb, timeout=240, kernel_name="python3",
-                   resources={"metadata": {"path": str(ROOT / "notebooks")}}).execute()
-
-
 def test_rhip_sweep_rows_on_a_tiny_city(tmp_path):
     out = tmp_path / "rhip.json"
     res = routes.main(["--map", "city", "--city-size", "4", "--trips", "12", "--destinations",
