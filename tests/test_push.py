@@ -36,31 +36,45 @@ def _pair(v, x, prob, use_primitives):
 
 
 def test_primitives_equal_the_plain_operations_under_every_transformation(x64):
-    global PROB
-    PROB = jnp.asarray(_PROB)
-    X, V_ = jnp.asarray(_X), jnp.asarray(_V)
-    f = lambda *a: _pair(*a, True)  # noqa: E731
-    ref = lambda *a: _pair(*a, False)  # noqa: E731
+    """Each transformation of the primitive path next to the same transformation of the plain
+    path. Compiling dominates (eagerly, every op of every derivative compiles on its own), so both
+    paths of all the checks are in one jitted program, built per side."""
+    X, V_, PROB = jnp.asarray(_X), jnp.asarray(_V), jnp.asarray(_PROB)
     args = (V_, X, PROB)
-    _close(jax.jit(f)(*args), ref(*args))
-    _close(jax.grad(f, argnums=(0, 1, 2))(*args), jax.grad(ref, argnums=(0, 1, 2))(*args))
     t = tuple(jnp.asarray(RNG.normal(size=a.shape)) for a in args)
-    _close(jax.jvp(f, args, t), jax.jvp(ref, args, t))
-    _close(jax.hessian(f, argnums=(0, 1, 2))(*args), jax.hessian(ref, argnums=(0, 1, 2))(*args))
-    _close(jax.jacrev(jax.grad(f, argnums=1), argnums=2)(*args),
-           jax.jacrev(jax.grad(ref, argnums=1), argnums=2)(*args))
-    # vmap over the arrays (the batch-last rules), over the MDP's probabilities (the fallback),
-    # and grad / hessian under vmap
     vs = jnp.asarray(RNG.normal(size=(M, S)))
     xs = jnp.asarray(RNG.random((M, A, S)))
     ps = jnp.stack([PROB * (1 + 0.1 * i) for i in range(M)])
-    for in_axes, batch in (((0, 0, None), (vs, xs, PROB)), ((None, None, 0), (V_, X, ps)), ((0, 0, 0), (vs, xs, ps))):
-        _close(jax.vmap(f, in_axes=in_axes)(*batch), jnp.stack([ref(*(b[i] if ax == 0 else b for b, ax in zip(batch, in_axes))) for i in range(M)]))
-        _close(jax.vmap(jax.grad(f, argnums=(0, 1)), in_axes=in_axes)(*batch),
-               jax.vmap(jax.grad(ref, argnums=(0, 1)), in_axes=in_axes)(*batch))
-    # vmap of a Hessian with shared indices (the batch-last rules under second order)
-    _close(jax.vmap(jax.hessian(f, argnums=1), in_axes=(0, 0, None))(vs, xs, PROB),
-           jax.vmap(jax.hessian(ref, argnums=1), in_axes=(0, 0, None))(vs, xs, PROB))
-    # grad of a vmapped sum (vmap inside, transposition of the batch-last forms)
-    _close(jax.grad(lambda v, x: jnp.sum(jax.vmap(f, in_axes=(0, 0, None))(v, x, PROB)), argnums=(0, 1))(vs, xs),
-           jax.grad(lambda v, x: jnp.sum(jax.vmap(ref, in_axes=(0, 0, None))(v, x, PROB)), argnums=(0, 1))(vs, xs))
+
+    def checks(use_primitives, args, t, vs, xs, ps):
+        V_, X, PROB = args
+        f = lambda *a: _pair(*a, use_primitives)  # noqa: E731
+        out = dict(
+            value=f(*args), grad=jax.grad(f, argnums=(0, 1, 2))(*args), jvp=jax.jvp(f, args, t),
+            hessian=jax.hessian(f, argnums=(0, 1, 2))(*args),
+            jacrev_grad=jax.jacrev(jax.grad(f, argnums=1), argnums=2)(*args),
+            # vmap of a Hessian with shared indices (the batch-last rules under second order)
+            vmap_hessian=jax.vmap(jax.hessian(f, argnums=1), in_axes=(0, 0, None))(vs, xs, PROB),
+            # grad of a vmapped sum (vmap inside, transposition of the batch-last forms)
+            grad_of_vmap=jax.grad(lambda v, x: jnp.sum(jax.vmap(f, in_axes=(0, 0, None))(v, x, PROB)),
+                                  argnums=(0, 1))(vs, xs))
+        # vmap over the arrays (the batch-last rules), over the MDP's probabilities (the
+        # fallback), and grad under vmap; the plain side is a loop of single calls
+        for in_axes, batch in (((0, 0, None), (vs, xs, PROB)), ((None, None, 0), (V_, X, ps)),
+                               ((0, 0, 0), (vs, xs, ps))):
+            key = "".join("b" if ax == 0 else "s" for ax in in_axes)
+            if use_primitives:
+                out["vmap_" + key] = jax.vmap(f, in_axes=in_axes)(*batch)
+            else:
+                out["vmap_" + key] = jnp.stack([f(*(b[i] if ax == 0 else b for b, ax in zip(batch, in_axes)))
+                                                for i in range(M)])
+            out["vmap_grad_" + key] = jax.vmap(jax.grad(f, argnums=(0, 1)), in_axes=in_axes)(*batch)
+        return out
+
+    _close(_pair(*args, True), _pair(*args, False))  # eagerly too: the primitives' impl rules
+    run = jax.jit(checks, static_argnums=0)  # arrays as arguments: no constant folding
+    got = run(True, args, t, vs, xs, ps)
+    want = run(False, args, t, vs, xs, ps)
+    assert sorted(got) == sorted(want)
+    for k in want:
+        _close(got[k], want[k])
