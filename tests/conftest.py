@@ -6,15 +6,17 @@ import contextlib
 import os
 
 # The suite's time is mostly XLA compiling many small programs once each (~75-80% of a heavy
-# test's wall time; measured with jax.monitoring's backend_compile_duration), not running them.
-# LLVM's optimisation level 0 roughly halves backend compile time on these tests at no cost in
-# run time that matters at these sizes. It only changes LLVM's code generation: XLA's own HLO
-# passes still run, and fast-math stays off, so results are the same IEEE arithmetic. Set before
-# jax creates its CPU backend (it reads XLA_FLAGS then); a user's own XLA_FLAGS are kept, and
-# subprocesses and notebook kernels started by tests inherit os.environ.
-_O0 = "--xla_backend_optimization_level"
-if _O0 not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_O0}=0").strip()
+# test's wall time; jax.monitoring's backend_compile_duration), not running them. LLVM's
+# optimisation level 1 (XLA's default is 3) compiles ~10-15% faster and, measured here, runs as
+# fast and gives bit-identical float32 results to the default. Level 0 compiles ~30% faster but
+# ran a 200-step fit at H = 250 5x slower, made the notebooks 10-50% slower, and changed float32
+# results in the last digits (likely no FMA contraction at -O0): the suite would no longer test the
+# arithmetic users get. XLA's HLO passes run at any level. Set before jax creates its CPU
+# backend (it reads XLA_FLAGS then); a user's own level is kept; subprocesses and notebook
+# kernels started by tests inherit os.environ.
+_LEVEL = "--xla_backend_optimization_level"
+if _LEVEL not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_LEVEL}=1").strip()
 
 import jax
 import numpy as np
