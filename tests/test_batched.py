@@ -198,9 +198,11 @@ def test_restarts_and_sweeps_take_the_batched_loop_and_equal_separate_fits(monke
     traced.clear()
     out = sweep(mdp, demos, horizon=T, learning_rate=[0.05, 0.1], temperature=[1.0, 2.0], steps=4)
     assert traced, "sweep did not run the batched loop"
+    models = {}  # one model (a static argument of fit's compiled loop) per temperature: a
+    # fresh closure per row would compile the same loop again for each learning rate
     for b, row in enumerate(out.rows):
-        model = mj.RewardModel(mj.linear_reward().init,
-                               lambda p, f, t=row["temperature"]: mj.linear_reward().apply(p, f) / t)
+        model = models.setdefault(row["temperature"], mj.RewardModel(
+            mj.linear_reward().init, lambda p, f, t=row["temperature"]: mj.linear_reward().apply(p, f) / t))
         one = mj.fit(mdp, demos, horizon=T, steps=4, learning_rate=row["learning_rate"], reward_model=model,
                      params=mj.linear_reward().init(jax.random.PRNGKey(row["seed"]), mdp.features))
         _close(out.params[b], one.params)
