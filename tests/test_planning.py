@@ -153,18 +153,27 @@ def test_stability_float32_large_rewards_long_horizon_masks():
     S, A, T = 40, 4, 1000
     arrays = random_dense(rng, S, A, num_successors=3, masked=True, terminal=True)
     reward = jnp.asarray(rng.normal(size=(S, A)) * 1e3, jnp.float32)
-    for mdp in (make_dense(arrays), make_sparse(arrays)):
-        for method in ("causal", "ziebart2008"):
-            for boundary in ("fixed", "goal"):
-                sv = mj.soft_value_iteration(mdp, reward, horizon=T, method=method, boundary=boundary)
-                assert sv.v.dtype == jnp.float32
-                assert np.all(np.isfinite(sv.v)) and np.all(np.isfinite(sv.q)) and np.all(np.isfinite(sv.policy))
-                np.testing.assert_allclose(sv.policy.sum(-1), 1.0, atol=1e-5)
-                assert np.all(np.asarray(sv.policy)[:, ~np.asarray(mdp.mask)] == 0)
-                D = mj.state_visitation(mdp, sv.policy)
-                assert np.all(np.isfinite(D))
-                if boundary == "fixed":
-                    np.testing.assert_allclose(D.sum(-1), 1.0, atol=1e-4)
+    configs = [(kind, method, boundary) for kind in ("dense", "sparse")
+               for method in ("causal", "ziebart2008") for boundary in ("fixed", "goal")]
+
+    @jax.jit  # all eight configurations in one program: one compile, not sixteen
+    def run(mdps, reward):
+        out = []
+        for kind, method, boundary in configs:
+            sv = mj.soft_value_iteration(mdps[kind], reward, horizon=T, method=method, boundary=boundary)
+            out.append((sv, mj.state_visitation(mdps[kind], sv.policy)))
+        return out
+
+    mdps = {"dense": make_dense(arrays), "sparse": make_sparse(arrays)}
+    for (kind, method, boundary), (sv, D) in zip(configs, run(mdps, reward)):
+        mdp = mdps[kind]
+        assert sv.v.dtype == jnp.float32
+        assert np.all(np.isfinite(sv.v)) and np.all(np.isfinite(sv.q)) and np.all(np.isfinite(sv.policy))
+        np.testing.assert_allclose(sv.policy.sum(-1), 1.0, atol=1e-5)
+        assert np.all(np.asarray(sv.policy)[:, ~np.asarray(mdp.mask)] == 0)
+        assert np.all(np.isfinite(D))
+        if boundary == "fixed":
+            np.testing.assert_allclose(D.sum(-1), 1.0, atol=1e-4)
     mdp = make_sparse(arrays)
     demos = mj.sample_demonstrations(jax.random.PRNGKey(0), mdp,
                                      mj.soft_value_iteration(mdp, reward, horizon=T).policy, num_trajectories=8)
