@@ -1,7 +1,8 @@
 """Every notebook in notebooks/ runs top to bottom (nbclient), so none of them rots.
 
 Each notebook executes in a fresh python3 kernel whose working directory is notebooks/, with the
-repository on PYTHONPATH (so a checkout works without installation) and matplotlib on Agg. The
+repository on PYTHONPATH (so a checkout works without installation) and matplotlib on the
+inline backend (headless, as a reader's kernel: figures become PNG outputs, which are counted). The
 python code blocks of docs/imitation.md run too, in one namespace, in the order they appear.
 """
 
@@ -29,7 +30,8 @@ def test_notebook_runs_top_to_bottom(path, monkeypatch):
     from nbclient import NotebookClient
 
     monkeypatch.setenv("PYTHONPATH", str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    monkeypatch.setenv("MPLBACKEND", "Agg")
+    # not Agg: under Agg plt.show() renders nothing, and MIN_IMAGES checks the figures exist
+    monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
     monkeypatch.setenv("JAX_PLATFORMS", os.environ.get("JAX_PLATFORMS", "cpu"))
     nb = nbformat.read(path, as_version=4)
     client = NotebookClient(nb, timeout=600, kernel_name="python3",
