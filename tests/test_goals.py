@@ -192,12 +192,16 @@ def test_indexing_and_padding_carry_goals():
 
 def test_rematerialised_equals_stored(x64):
     d = demos()
-    for kw in (dict(boundary="goal"), dict(boundary="shortest_path", receding=True)):
-        f = lambda r, every: mj.log_likelihood(sparse(), r, d, horizon=7, method="ziebart2008",  # noqa: E731
-                                               checkpoint_every=every, **kw)
-        vg = jax.jit(jax.value_and_grad(f), static_argnums=1)
-        ref_v, ref_g = vg(jnp.asarray(R), None)
-        v, g = vg(jnp.asarray(R), 3)  # 2 segments of 3 steps + a tail of 1 (receding: 2 + 0)
+    cases = (dict(boundary="goal"), dict(boundary="shortest_path", receding=True))
+
+    @jax.jit  # both boundaries, stored and rematerialised: one program, one compile
+    def all_cases(r):
+        return [[jax.value_and_grad(lambda r: mj.log_likelihood(
+                    sparse(), r, d, horizon=7, method="ziebart2008", checkpoint_every=every, **kw))(r)
+                 for every in (None, 3)]  # 3: 2 segments of 3 steps + a tail of 1 (receding: 2 + 0)
+                for kw in cases]
+
+    for (ref_v, ref_g), (v, g) in all_cases(jnp.asarray(R)):
         np.testing.assert_allclose(v, ref_v, rtol=1e-10)
         np.testing.assert_allclose(g, ref_g, rtol=1e-10, atol=1e-12)
         assert np.abs(np.asarray(ref_g)).max() > 1e-3
