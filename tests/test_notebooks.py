@@ -1,7 +1,8 @@
 """Every notebook in notebooks/ runs top to bottom (nbclient), so none of them rots.
 
 Each notebook executes in a fresh python3 kernel whose working directory is notebooks/, with the
-repository on PYTHONPATH (so a checkout works without installation) and matplotlib on Agg. The
+repository on PYTHONPATH (so a checkout works without installation) and matplotlib on the
+inline backend (headless, as a reader's kernel: figures become PNG outputs, which are counted). The
 python code blocks of docs/imitation.md run too, in one namespace, in the order they appear.
 """
 
@@ -14,6 +15,8 @@ import pytest
 REPO = pathlib.Path(__file__).resolve().parent.parent
 NOTEBOOKS = sorted((REPO / "notebooks").glob("*.ipynb"))
 DOC_PAGES = [REPO / "docs" / "imitation.md"]
+# notebooks whose point is their figures: at least this many PNG outputs
+MIN_IMAGES = {"highway.ipynb": 2}
 
 
 def test_the_quickstart_notebook_exists():
@@ -27,7 +30,8 @@ def test_notebook_runs_top_to_bottom(path, monkeypatch):
     from nbclient import NotebookClient
 
     monkeypatch.setenv("PYTHONPATH", str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    monkeypatch.setenv("MPLBACKEND", "Agg")
+    # not Agg: under Agg plt.show() renders nothing, and MIN_IMAGES checks the figures exist
+    monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
     monkeypatch.setenv("JAX_PLATFORMS", os.environ.get("JAX_PLATFORMS", "cpu"))
     nb = nbformat.read(path, as_version=4)
     client = NotebookClient(nb, timeout=600, kernel_name="python3",
@@ -38,6 +42,8 @@ def test_notebook_runs_top_to_bottom(path, monkeypatch):
     for cell in code_cells:
         for out in cell.get("outputs", []):
             assert out.get("output_type") != "error", f"{path.name}: {out.get('ename')}"
+    images = [o for c in code_cells for o in c.get("outputs", []) if "image/png" in o.get("data", {})]
+    assert len(images) >= MIN_IMAGES.get(path.name, 0), f"{path.name}: {len(images)} figures"
 
 
 def _python_blocks(text: str):
