@@ -38,8 +38,9 @@ def check_goals(goal, num_states: int, name: str = "goal"):
 # Goals per chunk for goal_batch_size="auto". A chunk of several goals runs as one pass on
 # batch-innermost planes (likelihood._finite_log_probs_goals: one row of G values per successor
 # gather). On XLA:CPU that pass still costs more per goal than one goal at a time: 20,000-segment
-# city, 8 goals, gradient step (benchmarks/routing_scale.py --segments 20000): 1.4-1.5 s one goal
-# at a time, 3.3 s in one chunk of 8 (4.5 s with the earlier jax.vmap of the per-goal pass),
+# city, 8 goals, gradient step (benchmarks/routing_scale.py --segments 20000 [--goal-batch-size 8],
+# CPU, loaded machine): 1.99 s one goal at a time, 4.97 s in one chunk of 8 (4.46 s with the
+# earlier jax.vmap of the per-goal pass),
 # because XLA fuses the max over actions into the exp of every (action, state, goal) entry in
 # the reverse pass and recomputes it there. So CPU runs goals one at a time. Accelerators take
 # chunks of 8: a guess, not measured (no accelerator was lent to time it).

@@ -26,7 +26,6 @@ import jax.numpy as jnp
 
 from maxent_jax import _batching
 from maxent_jax import _goals
-from maxent_jax import _validation as V
 from maxent_jax.demonstrations import Demonstrations
 from maxent_jax.planning import (
     _soft_infinite,
@@ -178,7 +177,7 @@ def goal_planes(mdp, goals: Array):
     has_action = mdp.mask.any(-1)[:, None]
     ops.terminal = mdp.terminal_mask[:, None] | is_goal
     ops.dead_end = ~has_action & ~ops.terminal
-    return ops, is_goal
+    return ops
 
 
 def _finite_log_probs_goals(mdp, r_sa, discount, goals, v_T, states, actions, step_mask, *, horizon, method,
@@ -192,7 +191,7 @@ def _finite_log_probs_goals(mdp, r_sa, discount, goals, v_T, states, actions, st
     shared reward) are read once per step for all G goals, where a ``jax.vmap`` of the per-goal
     pass keeps the goal axis first and re-lays it out around every gather.
     """
-    ops, _ = goal_planes(mdp, goals)
+    ops = goal_planes(mdp, goals)
     xs = (jnp.transpose(states[:, :, :horizon], (2, 1, 0)), jnp.transpose(actions, (2, 1, 0)),
           jnp.transpose(step_mask, (2, 1, 0)))
     lp = _log_probs_scan(ops, r_sa.T[..., None], _batching.innermost(v_T), discount, xs, horizon=horizon,
@@ -276,9 +275,7 @@ def log_probs(mdp, r_sa, discount, demos: Demonstrations, groups, *, horizon, me
     if horizon is not None and not receding and mesh is None and goal_batch_size != 1:
         # Several goals per pass: one batch-innermost pass per chunk of goals.
         if v_T is None:
-            is_goal = groups.goals[:, None] == jnp.arange(mdp.num_states)
-            v_T = (jnp.zeros(is_goal.shape, r_sa.dtype) if boundary == "fixed"
-                   else jnp.where(is_goal, 0.0, V.NEG).astype(r_sa.dtype))
+            v_T = jax.vmap(lambda g: goal_boundary(mdp, r_sa, discount, boundary, g)[1])(groups.goals)
         every = segment_length(horizon, checkpoint_every)
 
         def chunk(x):
@@ -413,7 +410,7 @@ def log_likelihood(
       goal_batch_size: distinct goals processed at a time (a ``lax.map`` over chunks; a chunk of
         several goals is one pass on batch-innermost planes, values ``[S, G]``): the memory that
         grows with the number of destinations is that of this many passes. None: all at once;
-        ``"auto"``: 1 on CPU (where a chunk of 8 costs ~2.3x per goal what one goal at a time
+        ``"auto"``: 1 on CPU (where a chunk of 8 costs ~2.5x per goal what one goal at a time
         does; see ``maxent_jax/_goals.py``), 8 on accelerators (not measured).
       checkpoint_every: rematerialisation of the backward scan for reverse mode: ``"auto"``
         (segments of ⌈√T⌉ steps: memory O(√T·S·A) per goal instead of O(T·S·A), for one more
