@@ -5,18 +5,31 @@ from __future__ import annotations
 import contextlib
 import os
 
-# The suite's time is mostly XLA compiling many small programs once each (~75-80% of a heavy
-# test's wall time; jax.monitoring's backend_compile_duration), not running them. LLVM's
-# optimisation level 1 (XLA's default is 3) compiles ~10-15% faster and, measured here, runs as
-# fast and gives bit-identical float32 results to the default. Level 0 compiles ~30% faster but
-# ran a 200-step fit at H = 250 5x slower, made the notebooks 10-50% slower, and changed float32
-# results in the last digits (likely no FMA contraction at -O0): the suite would no longer test the
-# arithmetic users get. XLA's HLO passes run at any level. Set before jax creates its CPU
-# backend (it reads XLA_FLAGS then); a user's own level is kept; subprocesses and notebook
-# kernels started by tests inherit os.environ.
-_LEVEL = "--xla_backend_optimization_level"
-if _LEVEL not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_LEVEL}=1").strip()
+# The suite's time is mostly XLA compiling many small programs once each (~75% of a heavy test's
+# wall time; jax.monitoring's backend_compile_duration), not running them. Two XLA:CPU options
+# cut that without changing what is computed:
+# * --xla_cpu_use_fusion_emitters=false: XLA:CPU's older loop emitters instead of its MLIR fusion
+#   emitters. Measured (4 compile-heavy tests, serial): 80 s -> 56 s, backend compile 57 s -> 35 s;
+#   a 200-step float32 fit at H = 250 runs as fast (0.89 vs 0.94 s), its gradient is bit-identical
+#   and its fitted weights differ in the 7th digit (float32 rounding of another loop order).
+# * --xla_backend_optimization_level=1 (XLA's default is 3): LLVM's level 1 compiles ~10-15%
+#   faster, runs as fast and gave bit-identical float32 results. Level 0 was rejected: a 200-step
+#   fit at H = 250 ran 5x slower and float32 results changed in the last digits.
+# The tests compare against references with tolerances derived from the computation, so they hold
+# under either emitter. Set before jax creates its CPU backend (it reads XLA_FLAGS then); a user's
+# own setting of either flag is kept; subprocesses and notebook kernels started by tests inherit
+# os.environ.
+# XLA aborts on a flag it does not know, and the fusion-emitter one is recent: it is set only
+# for jaxlib >= 0.7 (older builds keep their default emitters). Importing jaxlib.version
+# does not start a backend.
+from jaxlib.version import __version__ as _jaxlib_version
+
+_FLAGS = [("--xla_backend_optimization_level", "1")]
+if tuple(int(p) for p in _jaxlib_version.split(".")[:2]) >= (0, 7):
+    _FLAGS.append(("--xla_cpu_use_fusion_emitters", "false"))
+for _flag, _value in _FLAGS:
+    if _flag not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_flag}={_value}").strip()
 
 import jax
 import numpy as np
