@@ -16,6 +16,7 @@ everything else runs as ``jax.vmap`` of the single fit (:func:`covers`).
 from __future__ import annotations
 
 import functools
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -116,6 +117,6 @@ def run(params, opt_state, mdp, demos, emp, learning_rate, l2, discount, scale, 
     return params, opt_state, tuple(h.T for h in hist)
 
 
-def every_of(horizon: int, ll_opts) -> int:
-    """The rematerialisation segment the single fit would use."""
-    return L.segment_length(horizon, dict(ll_opts).get("checkpoint_every", "auto"))
+def every_of(horizon: int, ll_opts, mdp) -> Optional[int]:
+    """The rematerialisation segment the single fit on ``mdp`` would use."""
+    return L.segment_length(horizon, dict(ll_opts).get("checkpoint_every", "auto"), mdp)

@@ -243,7 +243,7 @@ def trajectory_log_probs(mdp, rewards, demos: Demonstrations, *, horizon: Option
             return jax.vmap(one)(mdp, r_sa, discount, demos)
         return jax.vmap(lambda m, r, g: _lik.trajectory_log_probs(m, r, demos, discount=g, **opts),
                         in_axes=(0 if stacked else None, 0, 0))(mdp, r_sa, discount)
-    every = _lik.segment_length(int(horizon), checkpoint_every)
+    every = _lik.segment_length(int(horizon), checkpoint_every, mdp1, batch=M)
     if demos_stacked:
         if V.is_concrete(demos.states):
             for m in range(M):

@@ -6,11 +6,12 @@ deterministic dynamics the gradient equals empirical minus expected feature coun
 2008); for stochastic dynamics it differs from them by a zero-mean term from the dynamics' noise
 (see ``tests/test_likelihood.py``).
 
-Memory of reverse mode: the backward scan's residuals are O(S·A) per step. By default the scan is
-rematerialised in segments of ~√T steps (an outer scan over segments whose body is a
-``jax.checkpoint``-ed inner scan): reverse mode stores one value vector ``[S]`` per segment and
-the residuals of one segment at a time, for one extra backward pass of compute.
-``checkpoint_every=None`` stores everything (fastest when it fits). With per-trajectory goals
+Memory of reverse mode: the backward scan's residuals are O(S·A) per step. By default
+(``checkpoint_every="auto"``) a pass whose residuals are small (T·S·A·K <= 2^20 elements, K
+successors per action) stores every step, and a larger one is rematerialised in segments of ~√T
+steps (an outer scan over segments whose body is a ``jax.checkpoint``-ed inner scan): reverse mode
+stores one value vector ``[S]`` per segment and the residuals of one segment at a time, for one
+extra backward pass of compute. ``checkpoint_every=None`` stores everything (fastest when it fits). With per-trajectory goals
 the goals are processed ``goal_batch_size`` at a time (a ``lax.map`` over chunks), which
 bounds the memory that grows with the number of destinations.
 """
@@ -42,11 +43,31 @@ from maxent_jax.planning import (
 Array = jax.Array
 
 
-def segment_length(horizon: int, checkpoint_every) -> Optional[int]:
-    """Steps per rematerialised segment: ``"auto"`` = ⌈√T⌉, an int, or None (no remat)."""
+# "auto" stores every step when a pass's per-step residuals, summed over the horizon, stay under
+# this many elements (T·S·A·K for K successors per action, dense K = 1: its backup is a matvec;
+# 2^20 float32 = 4 MiB per stored array). Below it, rematerialisation buys nothing worth its cost:
+# the checkpointed segments are an extra backward pass of compute and about twice the compiled
+# program (benchmarks/compile_times.py, a 25-state gridworld at T = 10: jax.grad of log_likelihood
+# compiles in 1.81 s rematerialised, 0.84 s stored; jax.hessian 2.69 s vs 1.36 s). Above it, segments of ⌈√T⌉ bound
+# memory by O(√T·S·A·K) (the 300k city: T·S·A·K ≈ 1.3e8, segments of 13 steps).
+AUTO_STORE_ELEMENTS = 1 << 20
+
+
+def step_elements(mdp) -> int:
+    """S·A·K: the size of one step's backup (K successors per action; 1 for a dense MDP)."""
+    k = mdp.num_successors if hasattr(mdp, "successors") else 1
+    return int(mdp.num_states) * int(mdp.num_actions) * int(k)
+
+
+def segment_length(horizon: int, checkpoint_every, mdp=None, *, batch: int = 1) -> Optional[int]:
+    """Steps per rematerialised segment: an int, None (no remat), or for ``"auto"`` None when
+    ``horizon·S·A·K·batch <= AUTO_STORE_ELEMENTS`` (``mdp`` given; ``batch``: goals or rewards in
+    one pass) and ⌈√T⌉ otherwise."""
     if checkpoint_every is None:
         return None
     if checkpoint_every == "auto":
+        if mdp is not None and horizon * step_elements(mdp) * batch <= AUTO_STORE_ELEMENTS:
+            return None
         return max(1, math.isqrt(max(horizon - 1, 0)) + 1)
     if isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, int) or checkpoint_every < 1:
         raise ValueError(f'checkpoint_every must be "auto", a positive int or None, got {checkpoint_every!r}')
@@ -258,7 +279,7 @@ def log_probs(mdp, r_sa, discount, demos: Demonstrations, groups, *, horizon, me
     else:
         one = functools.partial(_one_goal_log_probs, horizon=horizon, method=method,
                                 boundary=boundary, receding=receding,
-                                every=segment_length(horizon, checkpoint_every),
+                                every=segment_length(horizon, checkpoint_every, mdp),
                                 max_iterations=max_iterations)
     if groups is None:
         return one(mdp, r_sa, discount, None, demos.states, demos.actions, demos.step_mask)
@@ -276,7 +297,9 @@ def log_probs(mdp, r_sa, discount, demos: Demonstrations, groups, *, horizon, me
         # Several goals per pass: one batch-innermost pass per chunk of goals.
         if v_T is None:
             v_T = jax.vmap(lambda g: goal_boundary(mdp, r_sa, discount, boundary, g)[1])(groups.goals)
-        every = segment_length(horizon, checkpoint_every)
+        G = groups.goals.shape[0]
+        every = segment_length(horizon, checkpoint_every, mdp,
+                               batch=G if goal_batch_size is None else min(goal_batch_size, G))
 
         def chunk(x):
             goals, members, valid, v_goal = x
@@ -284,7 +307,6 @@ def log_probs(mdp, r_sa, discount, demos: Demonstrations, groups, *, horizon, me
                                            demos.actions[members], demos.step_mask[members] & valid[..., None],
                                            horizon=horizon, method=method, every=every)
 
-        G = groups.goals.shape[0]
         lp = _map_goal_chunks(chunk, (*groups, v_T), G if goal_batch_size is None else goal_batch_size)
         return _goals.scatter_to_trajectories(groups, lp, demos.num_trajectories), jnp.array(True)
 
@@ -413,8 +435,10 @@ def log_likelihood(
         ``"auto"``: 1 on CPU (where a chunk of 8 costs ~2.5x per goal what one goal at a time
         does; see ``maxent_jax/_goals.py``), 8 on accelerators (not measured).
       checkpoint_every: rematerialisation of the backward scan for reverse mode: ``"auto"``
-        (segments of ⌈√T⌉ steps: memory O(√T·S·A) per goal instead of O(T·S·A), for one more
-        backward pass of compute), an int (segment length), or None (store every step).
+        (store every step when T·S·A·K <= 2^20 elements, K successors per action, dense K = 1,
+        times the goals or rewards in one pass; else segments of ⌈√T⌉ steps: memory O(√T·S·A·K)
+        per pass instead of O(T·S·A·K), for one more backward pass of compute), an int (segment
+        length), or None (store every step).
       mesh: a one-axis ``jax.sharding.Mesh`` to split the distinct goals over (needs goals).
 
     Returns:

@@ -415,7 +415,7 @@ def _compiled(reward_model, many: bool, horizon, method: str, boundary: str, gra
             params, opt_state, hist = _batched_fit.run(
                 params, opt_state, m, d, mj.train._empirical_sa(m, d, horizon, g), lr, l2_, g, 1.0 / temp,
                 apply_fn=reward_model.apply, optimizer=optimizer, horizon=horizon, method=method, boundary=boundary,
-                num_steps=chunk, max_iterations=10_000, every=segment_length(horizon, "auto"))
+                num_steps=chunk, max_iterations=10_000, every=segment_length(horizon, "auto", m))
             return params, opt_state, mj.History(*hist)
 
     if mesh is None:

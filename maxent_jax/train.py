@@ -366,23 +366,23 @@ _STATIC = ("apply_fn", "horizon", "method", "boundary", "gradient", "kind", "tol
            "ll_opts")
 
 
-def _batched_options(static):
-    """The keyword arguments of the explicit-batch loop (``_batched_fit``) for ``static``, or
-    None where it does not cover the configuration."""
+def _batched_options(static, mdp):
+    """The keyword arguments of the explicit-batch loop (``_batched_fit``) for ``static`` on
+    ``mdp``, or None where it does not cover the configuration."""
     if not _batched_fit.covers(kind=static["kind"], groups=None, horizon=static["horizon"],
                                gradient=static["gradient"], optimizer=static.get("optimizer"),
                                ll_opts=static["ll_opts"]):
         return None
     return dict(apply_fn=static["apply_fn"], horizon=static["horizon"], method=static["method"],
                 boundary=static["boundary"], max_iterations=static["max_iterations"],
-                every=_batched_fit.every_of(static["horizon"], static["ll_opts"]))
+                every=_batched_fit.every_of(static["horizon"], static["ll_opts"], mdp))
 
 
 @functools.partial(jax.jit, static_argnames=("optimizer", "num_steps") + _STATIC)
 def _run_restarts(params, opt_state, mdp, demos, learning_rate, l2, discount, groups=None, **static):
     """:func:`_run` for a leading ``[K]`` axis of ``params`` and ``opt_state``: the explicit-batch
     loop where it covers the configuration (one shared MDP and demonstrations), else a vmap."""
-    opts = _batched_options(static) if groups is None else None
+    opts = _batched_options(static, mdp) if groups is None else None
     if opts is not None:
         params, opt_state, hist = _batched_fit.run(
             params, opt_state, mdp, demos, _empirical_sa(mdp, demos, static["horizon"], discount), learning_rate,
@@ -395,7 +395,7 @@ def _run_restarts(params, opt_state, mdp, demos, learning_rate, l2, discount, gr
 @functools.partial(jax.jit, static_argnames=_STATIC)
 def _final_losses(params, mdp, demos, l2, discount, groups=None, **static):
     """The objective (``History.loss``'s definition) at each of the ``[K]`` parameter sets: ``[K]``."""
-    opts = _batched_options(static) if groups is None else None
+    opts = _batched_options(static, mdp) if groups is None else None
     if opts is not None:
         emp = _empirical_sa(mdp, demos, static["horizon"], discount)
         return _batched_fit.objective(mdp, demos, emp, discount, l2, 1.0, **opts)(params)[0]

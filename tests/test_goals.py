@@ -6,6 +6,7 @@ vs whole, rematerialised vs stored) and the enumerations run in float64 (the ``x
 1e-10: the paths differ only in reduction order, ~1e-16 relative on any CPU."""
 
 import itertools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -205,6 +206,26 @@ def test_rematerialised_equals_stored(x64):
         np.testing.assert_allclose(v, ref_v, rtol=1e-10)
         np.testing.assert_allclose(g, ref_g, rtol=1e-10, atol=1e-12)
         assert np.abs(np.asarray(ref_g)).max() > 1e-3
+
+
+def test_auto_checkpointing_stores_small_passes_and_segments_large_ones():
+    """checkpoint_every="auto": every step stored while T·S·A·K·batch <= 2^20 elements, else
+    segments of ⌈√T⌉ steps (the rule in maxent_jax/likelihood.py, counted by hand here)."""
+    from maxent_jax.likelihood import AUTO_STORE_ELEMENTS, segment_length
+
+    assert AUTO_STORE_ELEMENTS == 2**20
+    small = sparse()  # S·A·K from the arrays' shapes
+    S, A, K = np.shape(small.successors)
+    assert segment_length(7, "auto", small) is None
+    T = AUTO_STORE_ELEMENTS // (S * A * K)  # the last horizon stored
+    assert segment_length(T, "auto", small) is None
+    assert segment_length(T + 1, "auto", small) == math.isqrt(T) + 1
+    assert segment_length(7, "auto", small, batch=AUTO_STORE_ELEMENTS // (7 * S * A * K) + 1) == 3
+    dense = mj.TabularMDP(np.full((4, 2, 4), 0.25), np.full(4, 0.25))  # K = 1: a matvec per step
+    assert segment_length(AUTO_STORE_ELEMENTS // 8, "auto", dense) is None
+    assert segment_length(AUTO_STORE_ELEMENTS // 8 + 1, "auto", dense) == 363
+    assert segment_length(100, "auto") == 10 and segment_length(100, 4, small) == 4
+    assert segment_length(100, None) is None
 
 
 def test_goal_gradient_matches_finite_differences(x64):
