@@ -185,7 +185,11 @@ def test_restarts_and_sweeps_take_the_batched_loop_and_equal_separate_fits(monke
     traced = []
     real = _batched_fit.objective
     monkeypatch.setattr(_batched_fit, "objective", lambda *a, **k: traced.append(1) or real(*a, **k))
-    jax.clear_caches()
+    # the batched loop is traced when fit's restart programs and sweep's chunk are built: drop
+    # just those from the caches (jax.clear_caches() would make this worker's later tests
+    # recompile everything)
+    mj.train._run_restarts.clear_cache()
+    mj.train._final_losses.clear_cache()
     _compiled.cache_clear()
     mdp = _mdp("sparse", "plain")
     demos = _demos(mdp, 4)
