@@ -61,8 +61,9 @@ def step_elements(mdp) -> int:
 
 def segment_length(horizon: int, checkpoint_every, mdp=None, *, batch: int = 1) -> Optional[int]:
     """Steps per rematerialised segment: an int, None (no remat), or for ``"auto"`` None when
-    ``horizon·S·A·K·batch <= AUTO_STORE_ELEMENTS`` (``mdp`` given; ``batch``: goals or rewards in
-    one pass) and ⌈√T⌉ otherwise."""
+    ``horizon·S·A·K·batch <= AUTO_STORE_ELEMENTS`` (``mdp`` given; ``batch``: the passes whose
+    residuals reverse mode keeps at once: the rewards of a batch, every goal of a map over
+    goals) and ⌈√T⌉ otherwise."""
     if checkpoint_every is None:
         return None
     if checkpoint_every == "auto":
@@ -279,7 +280,10 @@ def log_probs(mdp, r_sa, discount, demos: Demonstrations, groups, *, horizon, me
     else:
         one = functools.partial(_one_goal_log_probs, horizon=horizon, method=method,
                                 boundary=boundary, receding=receding,
-                                every=segment_length(horizon, checkpoint_every, mdp),
+                                # reverse mode of the map over goals keeps the residuals of
+                                # every goal, so all G count against the budget
+                                every=segment_length(horizon, checkpoint_every, mdp,
+                                                     batch=1 if groups is None else groups.goals.shape[0]),
                                 max_iterations=max_iterations)
     if groups is None:
         return one(mdp, r_sa, discount, None, demos.states, demos.actions, demos.step_mask)
@@ -298,8 +302,7 @@ def log_probs(mdp, r_sa, discount, demos: Demonstrations, groups, *, horizon, me
         if v_T is None:
             v_T = jax.vmap(lambda g: goal_boundary(mdp, r_sa, discount, boundary, g)[1])(groups.goals)
         G = groups.goals.shape[0]
-        every = segment_length(horizon, checkpoint_every, mdp,
-                               batch=G if goal_batch_size is None else min(goal_batch_size, G))
+        every = segment_length(horizon, checkpoint_every, mdp, batch=G)  # every chunk's residuals are kept
 
         def chunk(x):
             goals, members, valid, v_goal = x
@@ -436,7 +439,7 @@ def log_likelihood(
         does; see ``maxent_jax/_goals.py``), 8 on accelerators (not measured).
       checkpoint_every: rematerialisation of the backward scan for reverse mode: ``"auto"``
         (store every step when T·S·A·K <= 2^20 elements, K successors per action, dense K = 1,
-        times the goals or rewards in one pass; else segments of ⌈√T⌉ steps: memory O(√T·S·A·K)
+        times the number of distinct goals or of rewards in a batch; else segments of ⌈√T⌉ steps: memory O(√T·S·A·K)
         per pass instead of O(T·S·A·K), for one more backward pass of compute), an int (segment
         length), or None (store every step).
       mesh: a one-axis ``jax.sharding.Mesh`` to split the distinct goals over (needs goals).
