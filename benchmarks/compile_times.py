@@ -5,6 +5,9 @@ rematerialises a large one in segments of ⌈√T⌉ steps; this script times th
 ``jax.grad`` and ``jax.hessian`` of ``log_likelihood`` on the quickstart's 25-state gridworld with
 segments (``checkpoint_every=4``, what ⌈√T⌉ gives at T = 10) and stored (``None``, what "auto"
 now picks there), each compiled ``--repeats`` times (fresh jit objects) and the median reported.
+Then the run time of one gradient step at the storage budget's edge (a sparse S = 20000, A = 4,
+K = 2, T = 6 MDP: T·S·A·K = 960k <= 2^20, so "auto" stores), stored vs segments of 3, median of
+7 calls after compilation.
 
     python3 benchmarks/compile_times.py [--horizon 10] [--repeats 3]
 """
@@ -17,6 +20,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 import maxent_jax as mj
 from maxent_jax.envs import gridworld
@@ -48,6 +52,31 @@ def main(argv=None):
             row.append(statistics.median(times))
         print(f"{name:8s} segments of {every}: {row[0]:.2f} s   stored: {row[1]:.2f} s   "
               f"ratio {row[0] / row[1]:.2f}x")
+    edge_of_the_budget()
+
+
+def edge_of_the_budget():
+    rng = np.random.default_rng(0)
+    S, A, K, T = 20000, 4, 2, 6
+    mdp = mj.SparseMDP(rng.integers(S, size=(S, A, K)), rng.dirichlet(np.ones(K), size=(S, A)),
+                       np.full(S, 1 / S), features=rng.normal(size=(S, 3)).astype(np.float32))
+    r = jnp.asarray(mdp.features @ np.array([1.0, -0.5, 0.2], np.float32))
+    demos = mj.sample_demonstrations(jax.random.PRNGKey(0), mdp,
+                                     mj.soft_value_iteration(mdp, r, horizon=T).policy, num_trajectories=64)
+    picked = mj.likelihood.segment_length(T, "auto", mdp)
+    row = []
+    for ce in (None, 3):
+        g = jax.jit(jax.grad(lambda r, ce=ce: mj.log_likelihood(mdp, r, demos, horizon=T, checkpoint_every=ce)))
+        jax.block_until_ready(g(r))
+        times = []
+        for _ in range(7):
+            t = time.perf_counter()
+            jax.block_until_ready(g(r))
+            times.append(time.perf_counter() - t)
+        row.append(statistics.median(times))
+    print(f"gradient step, sparse S = {S}, A = {A}, K = {K}, T = {T} (T·S·A·K = {T * S * A * K}; "
+          f"auto picks {'stored' if picked is None else picked}): stored {1e3 * row[0]:.1f} ms, "
+          f"segments of 3 {1e3 * row[1]:.1f} ms")
 
 
 if __name__ == "__main__":
