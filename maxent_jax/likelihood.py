@@ -6,14 +6,14 @@ deterministic dynamics the gradient equals empirical minus expected feature coun
 2008); for stochastic dynamics it differs from them by a zero-mean term from the dynamics' noise
 (see ``tests/test_likelihood.py``).
 
-Memory of reverse mode: the backward scan's residuals are O(S·A) per step. By default
-(``checkpoint_every="auto"``) a pass whose residuals are small (T·S·A·K <= 2^20 elements, K
-successors per action) stores every step, and a larger one is rematerialised in segments of ~√T
-steps (an outer scan over segments whose body is a ``jax.checkpoint``-ed inner scan): reverse mode
-stores one value vector ``[S]`` per segment and the residuals of one segment at a time, for one
-extra backward pass of compute. ``checkpoint_every=None`` stores everything (fastest when it fits). With per-trajectory goals
-the goals are processed ``goal_batch_size`` at a time (a ``lax.map`` over chunks), which
-bounds the memory that grows with the number of destinations.
+Memory of reverse mode: the backward scan's residuals are O(S·A·K) per step (K successors per
+action). By default (``checkpoint_every="auto"``) small passes store every step (T·S·A·K times
+the number of goals or batched rewards <= 2^20 elements), and larger ones are rematerialised in
+segments of ~√T steps (an outer scan over segments whose body is a ``jax.checkpoint``-ed inner
+scan): reverse mode stores one value vector ``[S]`` per segment and the residuals of one segment
+at a time, for one extra backward pass of compute. ``checkpoint_every=None`` stores everything
+(fastest when it fits). With per-trajectory goals the goals are processed ``goal_batch_size`` at a
+time (a ``lax.map`` over chunks), which bounds the memory of the passes in flight.
 """
 
 from __future__ import annotations
