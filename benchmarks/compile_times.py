@@ -7,7 +7,7 @@ segments (``checkpoint_every=4``, what ⌈√T⌉ gives at T = 10) and stored (`
 now picks there), each compiled ``--repeats`` times (fresh jit objects) and the median reported.
 Then the run time of one gradient step at the storage budget's edge (a sparse S = 20000, A = 4,
 K = 2, T = 6 MDP: T·S·A·K = 960k <= 2^20, so "auto" stores), stored vs segments of 3, median of
-7 calls after compilation.
+7 calls after compilation, wall and CPU time.
 
     python3 benchmarks/compile_times.py [--horizon 10] [--repeats 3]
 """
@@ -21,6 +21,9 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+# benchmarks/batched.py's timer (a script's own folder is on sys.path)
+from batched import median_times
 
 import maxent_jax as mj
 from maxent_jax.envs import gridworld
@@ -67,16 +70,11 @@ def edge_of_the_budget():
     row = []
     for ce in (None, 3):
         g = jax.jit(jax.grad(lambda r, ce=ce: mj.log_likelihood(mdp, r, demos, horizon=T, checkpoint_every=ce)))
-        jax.block_until_ready(g(r))
-        times = []
-        for _ in range(7):
-            t = time.perf_counter()
-            jax.block_until_ready(g(r))
-            times.append(time.perf_counter() - t)
-        row.append(statistics.median(times))
+        row.append(median_times(g, (r,), 7))  # (wall, CPU) medians after a warm-up call
     print(f"gradient step, sparse S = {S}, A = {A}, K = {K}, T = {T} (T·S·A·K = {T * S * A * K}; "
-          f"auto picks {'stored' if picked is None else picked}): stored {1e3 * row[0]:.1f} ms, "
-          f"segments of 3 {1e3 * row[1]:.1f} ms")
+          f"auto picks {'stored' if picked is None else picked}), wall / CPU: stored "
+          f"{1e3 * row[0][0]:.1f} / {1e3 * row[0][1]:.1f} ms, segments of 3 "
+          f"{1e3 * row[1][0]:.1f} / {1e3 * row[1][1]:.1f} ms")
 
 
 if __name__ == "__main__":

@@ -24,6 +24,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+# benchmarks/batched.py's timer (a script's own folder is on sys.path)
+from batched import median_time
+
 import maxent_jax as mj
 from maxent_jax.routing import city, drivers, features, maxent
 
@@ -123,13 +126,7 @@ def main(argv=None):
     # fixed overhead do not count: the exp's own cost.
     x = jnp.asarray(np.random.default_rng(0).normal(size=2 ** 22), jnp.float32)
     exps = jax.jit(lambda x: sum(jnp.exp(x * (1.0 + 0.01 * i)) for i in range(8)))
-    jax.block_until_ready(exps(x))
-    ts = []
-    for _ in range(20):
-        t = time.perf_counter()
-        jax.block_until_ready(exps(x))
-        ts.append(time.perf_counter() - t)
-    ns_per_exp = float(np.median(ts)) / (8 * x.size) * 1e9
+    ns_per_exp = median_time(exps, (x,), 20) / (8 * x.size) * 1e9
     bound = G * T * net.num_transitions * 4 * 3 * ns_per_exp * 1e-9
     rows.append(("one exp (8 fused per element) [ns]", ns_per_exp))
     rows.append(("exp bound: G x T x transitions x 4 passes x 3 ops [s]", bound))
