@@ -12,19 +12,26 @@ import os
 #   emitters. Measured (4 compile-heavy tests, serial): 80 s -> 56 s, backend compile 57 s -> 35 s;
 #   a 200-step float32 fit at H = 250 runs as fast (0.89 vs 0.94 s), its gradient is bit-identical
 #   and its fitted weights differ in the 7th digit (float32 rounding of another loop order).
-# * --xla_backend_optimization_level=1 (XLA's default is 3): LLVM's level 1 compiles ~10-15%
-#   faster, runs as fast and gave bit-identical float32 results. Level 0 was rejected: a 200-step
-#   fit at H = 250 ran 5x slower and float32 results changed in the last digits.
+# * --xla_backend_optimization_level=0 (XLA's default is 3): LLVM does not optimise the emitted
+#   kernels. XLA's own HLO passes (fusion, simplification) still run; LLVM's inlining,
+#   vectorisation and optimising code generation do not (a perf profile of the heaviest test at
+#   level 1: LLVM 31% of the process's samples, XLA's HLO passes 10%, Python 36%).
+#   The full suite (pytest -n 2, this project's 2-core AMD machine): 565-579 s at level 1,
+#   443 s at level 0 everywhere, every test passing at both. The price: the kernels run up to
+#   10x slower (a 150-step highway fit: 1.7 s -> 18 s), so the few tests whose time is running,
+#   not compiling, are marked ``llvm_optimized`` and compile at level 1 (see ``llvm_level``).
 # The tests compare against references with tolerances derived from the computation, so they hold
-# under either emitter. Set before jax creates its CPU backend (it reads XLA_FLAGS then); a user's
-# own setting of either flag is kept; subprocesses and notebook kernels started by tests inherit
-# os.environ.
+# under any of these settings; tests/test_default_compiler.py checks the engine once under XLA's
+# own defaults (level 3, fusion emitters), the code a user's process runs. Set before jax creates
+# its CPU backend (it reads XLA_FLAGS then); a user's own setting of either flag is kept;
+# subprocesses and notebook kernels started by tests inherit os.environ.
 # XLA aborts on a flag it does not know, and the fusion-emitter one is recent: it is set only
 # for jaxlib >= 0.7 (older builds keep their default emitters). Importing jaxlib.version
 # does not start a backend.
 from jaxlib.version import __version__ as _jaxlib_version
 
-_FLAGS = [("--xla_backend_optimization_level", "1")]
+SUITE_LLVM_LEVEL = 0
+_FLAGS = [("--xla_backend_optimization_level", str(SUITE_LLVM_LEVEL))]
 if tuple(int(p) for p in _jaxlib_version.split(".")[:2]) >= (0, 7):
     _FLAGS.append(("--xla_cpu_use_fusion_emitters", "false"))
 for _flag, _value in _FLAGS:
@@ -36,6 +43,51 @@ import numpy as np
 import pytest
 
 import maxent_jax as mj
+
+
+@contextlib.contextmanager
+def llvm_level(level: int):
+    """Programs compiled inside the block get XLA's LLVM optimisation level ``level`` instead of
+    the suite's ``SUITE_LLVM_LEVEL``: for tests whose time is running compiled code (long fits,
+    large batches), where level 0's unoptimised kernels would cost more than they save.
+
+    XLA_FLAGS is read once per process, so this sets the level per compilation, on the compile
+    options jax builds for each program (``jax._src.compiler.get_compile_options``; the public
+    ``jax.jit(..., compiler_options=)`` reaches only the caller's own jit, not the library's).
+    A program compiled before the block is reused as it is. Where a jax version lacks that
+    function, or its options another field, the block changes nothing: the tests then run
+    slower, never differently.
+    """
+    from jax._src import compiler
+
+    original = getattr(compiler, "get_compile_options", None)
+    if original is None:
+        yield
+        return
+
+    def with_level(*args, **kwargs):
+        options = original(*args, **kwargs)
+        try:
+            options.executable_build_options.debug_options.xla_backend_optimization_level = level
+        except AttributeError:
+            pass
+        return options
+
+    compiler.get_compile_options = with_level
+    try:
+        yield
+    finally:
+        compiler.get_compile_options = original
+
+
+@pytest.fixture(autouse=True)
+def _llvm_optimized(request):
+    """Tests marked ``llvm_optimized`` compile at LLVM level 1 (see ``llvm_level``)."""
+    if request.node.get_closest_marker("llvm_optimized") is None:
+        yield
+    else:
+        with llvm_level(1):
+            yield
 
 
 @pytest.fixture

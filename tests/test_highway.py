@@ -169,6 +169,7 @@ def test_batch_gradient_matches_finite_differences(x64):
     np.testing.assert_allclose(float(z), float(f(t)), rtol=1e-10)
 
 
+@pytest.mark.llvm_optimized  # 150 MDPs x 150 Adam steps: running, not compiling, dominates
 def test_fit_weights_recovers_planted_weights():
     rng = np.random.default_rng(5)
     theta_star = np.array([-4.0, 1.0, 2.0, -1.0])

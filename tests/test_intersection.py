@@ -11,6 +11,7 @@ import os
 
 import numpy as np
 import pytest
+from conftest import llvm_level
 
 from maxent_jax.envs import intersection as ix
 from maxent_jax.experiments import intersection as exp
@@ -157,8 +158,9 @@ def numpy_causal_loglik(env, w, demos, horizon):
 def small_fits():
     env = ix.intersection(SMALL)
     demos, _ = exp.demonstrations(env, num=120, horizon=HORIZON, seed=3)
-    fits = {m: exp.learn(env, demos, method=m, horizon=HORIZON, steps=250, learning_rate=0.1)
-            for m in exp.METHODS}
+    with llvm_level(1):  # 250-step fits at this horizon: running, not compiling, dominates
+        fits = {m: exp.learn(env, demos, method=m, horizon=HORIZON, steps=250, learning_rate=0.1)
+                for m in exp.METHODS}
     return env, demos, fits
 
 

@@ -11,12 +11,17 @@ import pathlib
 import re
 
 import pytest
+from conftest import SUITE_LLVM_LEVEL
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
 NOTEBOOKS = sorted((REPO / "notebooks").glob("*.ipynb"))
 DOC_PAGES = [REPO / "docs" / "imitation.md"]
 # notebooks whose point is their figures: at least this many PNG outputs
 MIN_IMAGES = {"highway.ipynb": 2}
+# notebooks whose time is running long fits, not compiling: their kernels compile at LLVM level 1,
+# not the suite's level 0 (tests/conftest.py). Measured here, one notebook alone, CPU seconds:
+# intersection 45 at level 0 vs 28 at level 1, routes 32 vs 22.
+RUNTIME_BOUND = {"intersection.ipynb", "routes.ipynb"}
 
 
 def test_the_quickstart_notebook_exists():
@@ -33,6 +38,9 @@ def test_notebook_runs_top_to_bottom(path, monkeypatch):
     # not Agg: under Agg plt.show() renders nothing, and MIN_IMAGES checks the figures exist
     monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
     monkeypatch.setenv("JAX_PLATFORMS", os.environ.get("JAX_PLATFORMS", "cpu"))
+    if path.name in RUNTIME_BOUND:  # replaces the suite's own flag only: a user's level is kept
+        monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", "").replace(
+            f"--xla_backend_optimization_level={SUITE_LLVM_LEVEL}", "--xla_backend_optimization_level=1"))
     nb = nbformat.read(path, as_version=4)
     client = NotebookClient(nb, timeout=600, kernel_name="python3",
                             resources={"metadata": {"path": str(path.parent)}})

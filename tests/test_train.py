@@ -386,6 +386,7 @@ def test_restarts_agree_with_separate_fits_from_the_same_starts(x64, tiny64):
 
 
 @pytest.mark.slow
+@pytest.mark.llvm_optimized  # 100 + 4 x 100 steps at H = 400: running dominates
 def test_restarts_find_the_right_optimum_of_a_non_concave_objective():
     """ziebart2008 on the stochastic intersection (a 50 m route, 30 demonstrations): from zeros
     Adam stops at a wrong-sign local optimum (w_red < 0: red lights attract, mean log-likelihood
