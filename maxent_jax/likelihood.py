@@ -48,8 +48,9 @@ Array = jax.Array
 # 2^20 float32 = 4 MiB per stored array). Below it, rematerialisation buys nothing worth its cost:
 # the checkpointed segments are an extra backward pass of compute and about twice the compiled
 # program (benchmarks/compile_times.py, a 25-state gridworld at T = 10: jax.grad of log_likelihood
-# compiles in 1.81 s rematerialised, 0.84 s stored; jax.hessian 2.69 s vs 1.36 s). Above it, segments of ⌈√T⌉ bound
-# memory by O(√T·S·A·K) (the 300k city: T·S·A·K ≈ 1.3e8, segments of 13 steps).
+# compiles in 1.81 s rematerialised, 0.84 s stored; jax.hessian 2.69 s vs 1.36 s). Above it,
+# segments of ⌈√T⌉ bound memory by O(√T·S·A·K) (the 300k city: T·S·A·K ≈ 1.3e8, segments of 13
+# steps).
 AUTO_STORE_ELEMENTS = 1 << 20
 
 
@@ -439,9 +440,9 @@ def log_likelihood(
         does; see ``maxent_jax/_goals.py``), 8 on accelerators (not measured).
       checkpoint_every: rematerialisation of the backward scan for reverse mode: ``"auto"``
         (store every step when T·S·A·K <= 2^20 elements, K successors per action, dense K = 1,
-        times the number of distinct goals or of rewards in a batch; else segments of ⌈√T⌉ steps: memory O(√T·S·A·K)
-        per pass instead of O(T·S·A·K), for one more backward pass of compute), an int (segment
-        length), or None (store every step).
+        times the number of distinct goals or of rewards in a batch; else segments of ⌈√T⌉
+        steps: memory O(√T·S·A·K) per pass instead of O(T·S·A·K), for one more backward pass of
+        compute), an int (segment length), or None (store every step).
       mesh: a one-axis ``jax.sharding.Mesh`` to split the distinct goals over (needs goals).
 
     Returns:

@@ -223,7 +223,7 @@ def test_auto_checkpointing_stores_small_passes_and_segments_large_ones():
     assert segment_length(7, "auto", small, batch=AUTO_STORE_ELEMENTS // (7 * S * A * K) + 1) == 3
     dense = mj.TabularMDP(np.full((4, 2, 4), 0.25), np.full(4, 0.25))  # K = 1: a matvec per step
     assert segment_length(AUTO_STORE_ELEMENTS // 8, "auto", dense) is None
-    assert segment_length(AUTO_STORE_ELEMENTS // 8 + 1, "auto", dense) == 363
+    assert segment_length(AUTO_STORE_ELEMENTS // 8 + 1, "auto", dense) == math.isqrt(AUTO_STORE_ELEMENTS // 8) + 1
     assert segment_length(100, "auto") == 10 and segment_length(100, 4, small) == 4
     assert segment_length(100, None) is None
 
