@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from maxent_jax import _validation as V
-from maxent_jax.mdp import _UNROLL, TabularMDP, _DensePlanes, _SparsePlanes, logsumexp_list
+from maxent_jax.mdp import _UNROLL, Planes, TabularMDP, _DensePlanes, _SparsePlanes, logsumexp_list
 
 Array = jax.Array
 
@@ -45,6 +45,12 @@ class _SparseBatchPlanes(_SparsePlanes):
     def __init__(self, mdp):
         super().__init__(mdp)
         _add_batch_axis(self)
+
+    # continuations(): _SparsePlanes' per-action form, on rows of M values
+    _take = staticmethod(lambda v, idx: v[idx])
+
+    def _column(self, x):
+        return x[..., None]
 
     def expected_next(self, v):  # [S, M] -> [A, S, M]
         succ, prob = self.successors, self.probabilities
@@ -92,6 +98,8 @@ class _DenseBatchPlanes(_DensePlanes):
 
     def expected_next(self, v):
         return jnp.einsum("sat,tm->asm", self.transitions, v)
+
+    continuation_at = Planes.continuation_at  # the plain planes' version takes [S] values
 
     def log_expected_next(self, log_z):
         # No matrix form: log Σ_t P exp(z_t) per batch column, as the plain planes compute it.

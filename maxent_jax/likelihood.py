@@ -30,10 +30,13 @@ from maxent_jax import _goals
 from maxent_jax.demonstrations import Demonstrations
 from maxent_jax.planning import (
     _soft_infinite,
+    backup_inputs,
     check_goal_boundary,
     check_options,
     goal_boundary,
     log_policy_at,
+    log_policy_at as planning_log_policy_at,
+    log_policy_from_next,
     reward_to_sa,
     soft_backup,
     warn_unconverged,
@@ -133,29 +136,45 @@ def _one_goal_log_probs(mdp, r_sa, discount, goal, states, actions, step_mask, v
     if receding:
         ops = mdp.planes()
         r_as = r_sa.T
+        inputs = backup_inputs(ops, r_as, discount, method)
 
         def backup(v_next, _):
-            return soft_backup(ops, r_as, v_next, discount, method, v_T).v, None
+            return soft_backup(ops, r_as, v_next, discount, method, v_T, inputs=inputs).v, None
 
         v_1, _ = reverse_scan(backup, v_T, None, length=horizon - 1, every=every)
-        b = soft_backup(ops, r_as, v_1, discount, method, v_T)
         s, a = states[:, :-1], actions
-        lp = log_policy_at(ops, b, s.reshape(-1), a.reshape(-1)).reshape(s.shape)
+        b = soft_backup(ops, r_as, v_1, discount, method, v_T, inputs=inputs)
+        s, a = s.reshape(-1), a.reshape(-1)
+        lp = (log_policy_from_next(ops, inputs, v_1, discount, s, a, method) if ops.per_action
+              else log_policy_at(ops, b, s, a)).reshape(states[:, :-1].shape)
         return jnp.where(step_mask, lp, 0.0).sum(-1), jnp.array(True)
     lp = _finite_log_probs_plain(mdp, r_sa, discount, v_T, states, actions, step_mask, horizon=horizon,
                                  method=method, every=every)
     return lp, jnp.array(True)
 
 
-def _log_probs_scan(ops, r_as, v_T, discount, xs, *, horizon, method, every, log_policy_at=log_policy_at):
+def _log_probs_scan(ops, r_as, v_T, discount, xs, *, horizon, method, every, log_policy_at=None):
     """log π_t(a_t|s_t) of every step ``[T, N, ...]``, gathered inside the backward scan over
     ``xs = (s_t, a_t, mask_t)``, each ``[T, N, ...]``, rematerialised in segments of ``every``
-    steps (:func:`reverse_scan`). Layout-generic: plain or batch planes."""
+    steps (:func:`reverse_scan`). Layout-generic: plain or batch planes.
+
+    ``log_policy_at=None``: states ``[N]`` (shared by a batch), scored from V_{t+1} at those
+    states (:func:`~maxent_jax.planning.log_policy_from_next`) for MDPs whose backups run per
+    action, else from the step's backup (:func:`~maxent_jax.planning.log_policy_at`). Else
+    ``log_policy_at(ops, backup, s, a)`` (batch planes with per-element states,
+    ``_batching.each_column``)."""
+    inputs = backup_inputs(ops, r_as, discount, method)
 
     def step(v_next, x):
         s_t, a_t, m_t = x
-        b = soft_backup(ops, r_as, v_next, discount, method, v_T)
-        return b.v, jnp.where(m_t, log_policy_at(ops, b, s_t, a_t), 0.0)
+        b = soft_backup(ops, r_as, v_next, discount, method, v_T, inputs=inputs)
+        if log_policy_at is None and ops.per_action:
+            lp = log_policy_from_next(ops, inputs, v_next, discount, s_t, a_t, method)
+        elif log_policy_at is None:
+            lp = planning_log_policy_at(ops, b, s_t, a_t)
+        else:
+            lp = log_policy_at(ops, b, s_t, a_t)
+        return b.v, jnp.where(m_t, lp, 0.0)
 
     return reverse_scan(step, v_T, xs, length=horizon, every=every)[1]
 
@@ -184,7 +203,7 @@ def _finite_log_probs_batched(mdp, r_sa, discount, v_T, states, actions, step_ma
         at = _batching.each_column(log_policy_at)
     else:
         xs = (states[:, :horizon].T, actions.T, step_mask.T[..., None])
-        at = log_policy_at
+        at = None  # the shared states scored as the plain pass scores them
     lp = _log_probs_scan(_batching.batch_planes(mdp), r_as, v_T, discount, xs, horizon=horizon, method=method,
                          every=every, log_policy_at=at)
     return lp.sum(0).T
@@ -436,7 +455,7 @@ def log_likelihood(
       goal_batch_size: distinct goals processed at a time (a ``lax.map`` over chunks; a chunk of
         several goals is one pass on batch-innermost planes, values ``[S, G]``): the memory that
         grows with the number of destinations is that of this many passes. None: all at once;
-        ``"auto"``: 1 on CPU (where a chunk of 8 costs ~2.5x per goal what one goal at a time
+        ``"auto"``: 1 on CPU (where a chunk of 8 costs ~1.4x per goal what one goal at a time
         does; see ``maxent_jax/_goals.py``), 8 on accelerators (not measured).
       checkpoint_every: rematerialisation of the backward scan for reverse mode: ``"auto"``
         (store every step when T·S·A·K <= 2^20 elements, K successors per action, dense K = 1,

@@ -33,6 +33,11 @@ Array = jax.Array
 
 _ROW_ATOL = 1e-4  # float32 rows of thousands of entries sum to 1 within ~1e-6; be lenient
 _UNROLL = 16  # short trailing axes (successors, actions) up to this size are unrolled
+# Backups run per action (one array [S] each) from this many state-action pairs on, on stacked
+# [A, S] planes below it. Per action is what fuses at scale (the 300,000-segment city's gradient
+# step: 3.1 -> 1.9 s per destination, benchmarks/README.md, round 3); on small MDPs the run
+# time is fixed costs and the A-fold program compiles ~25 % slower (benchmarks/compile_times.py).
+PER_ACTION_MIN_ELEMENTS = 1 << 16
 
 
 def _max_and_sum_exp(terms):
@@ -91,6 +96,7 @@ class Planes:
         has_action = self.mask.any(0)
         self.policy_mask = jnp.where(has_action[None], self.mask, True)
         self.dead_end = ~has_action & ~self.terminal
+        self.per_action = self.num_states * self.num_actions >= PER_ACTION_MIN_ELEMENTS
 
     def expected_next(self, v: Array) -> Array:  # [S] -> [A, S]
         raise NotImplementedError
@@ -100,6 +106,32 @@ class Planes:
 
     def push_forward(self, d_as: Array) -> Array:  # [A, S] -> [S]
         raise NotImplementedError
+
+    # The soft backup's view of the maps. ``per_action`` (large MDPs): one array per action
+    # instead of stacked planes; XLA:CPU then fuses a whole backup step into one loop over states
+    # (the stacked [A, S] form made it materialise the planes and recompute the max over actions
+    # in the reverse pass, and the reward's cotangent became pads of a stacked plane;
+    # benchmarks/README.md, round 3). Small MDPs keep the planes: a smaller program to compile.
+
+    def continuation_offsets(self, method: str):
+        """The part of each action's continuation that does not depend on the values (A arrays
+        ``[S]``, folded into the reward once, outside a backward scan), or None."""
+        del method
+        return None
+
+    def continuation_planes(self, v: Array, method: str) -> Array:
+        """The continuation of a backup from ``v`` (``causal``: E[v(s')]; ``ziebart2008``:
+        log E[exp v(s')]) minus :meth:`continuation_offsets`, as planes ``[A, S]``."""
+        return self.expected_next(v) if method == "causal" else self.log_expected_next(v)
+
+    def continuations(self, v: Array, method: str) -> list:
+        """:meth:`continuation_planes` as A arrays, one per action."""
+        x = self.continuation_planes(v, method)
+        return [x[a] for a in range(self.num_actions)]
+
+    def continuation_at(self, v: Array, s: Array, a: Array, method: str) -> Array:
+        """:meth:`continuations` of action ``a[n]`` at state ``s[n]`` only (int ``[N]``): ``[N]``."""
+        return self.continuation_planes(v, method)[a, s]
 
 
 class _DensePlanes(Planes):
@@ -119,6 +151,13 @@ class _DensePlanes(Planes):
         P = self.transitions
         log_p = jnp.where(P > 0, jnp.log(jnp.where(P > 0, P, 1.0)), V.NEG)
         return jax.nn.logsumexp(log_p + log_z, axis=-1).T
+
+    def continuation_at(self, v, s, a, method):
+        P = self.transitions[s, a]  # [N, S]
+        if method == "causal":
+            return P @ v
+        log_p = jnp.where(P > 0, jnp.log(jnp.where(P > 0, P, 1.0)), V.NEG)
+        return jax.nn.logsumexp(log_p + v, axis=-1)
 
     def push_forward(self, d_as):
         if self.transposed is not None:
@@ -162,6 +201,53 @@ class _SparsePlanes(Planes):
         # A primitive with its own batching rule (maxent_jax/_push.py): under jax.vmap, JAX's
         # scatter rule would scatter M·N scalar updates one at a time (12x slower than a loop).
         return push_rows(d_as, self.probabilities, self.successors)
+
+    # Per-action continuations (see Planes). With one successor per action the log-space
+    # continuation is log P + v(s'): log P is an offset, added to the reward once.
+    _take = staticmethod(take_rows)
+
+    def _column(self, x: Array) -> Array:
+        """A per-state array ``[S]`` (or ``[N]``) shaped to broadcast against the values."""
+        return x
+
+    def _log_probabilities(self, p: Array) -> Array:
+        return jnp.where(p > 0, jnp.log(jnp.where(p > 0, p, 1.0)), V.NEG)
+
+    def continuation_offsets(self, method):
+        if method == "causal" or self.successors.shape[0] != 1:
+            return None
+        log_p = self._log_probabilities(self.probabilities[0])
+        return [self._column(log_p[a]) for a in range(self.num_actions)]
+
+    def _continuation(self, v, succ, p, method, take):
+        # one action's successor slots: succ, p [B, N] (N = S in a backup, the demonstrated
+        # states in continuation_at)
+        if method == "causal":
+            x = self._column(p[0]) * take(v, succ[0])
+            for b in range(1, succ.shape[0]):
+                x = x + self._column(p[b]) * take(v, succ[b])
+            return x
+        if succ.shape[0] == 1:
+            return take(v, succ[0])  # log P is in continuation_offsets
+        log_p = self._log_probabilities(p)
+        return logsumexp_list([self._column(log_p[b]) + take(v, succ[b]) for b in range(succ.shape[0])])
+
+    def continuations(self, v, method):
+        if self.successors.shape[0] > _UNROLL:
+            return super().continuations(v, method)
+        return [self._continuation(v, self.successors[:, a], self.probabilities[:, a], method, self._take)
+                for a in range(self.num_actions)]
+
+    def continuation_planes(self, v, method):
+        if self.successors.shape[0] > _UNROLL:
+            return super().continuation_planes(v, method)
+        return jnp.stack(self.continuations(v, method))
+
+    def continuation_at(self, v, s, a, method):
+        if self.successors.shape[0] > _UNROLL:
+            return super().continuation_at(v, s, a, method)
+        return self._continuation(v, self.successors[:, a, s], self.probabilities[:, a, s], method,
+                                  lambda v, i: v[i])
 
 
 class _MDPBase:

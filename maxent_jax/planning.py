@@ -131,18 +131,6 @@ def reward_to_sa(mdp, reward) -> Array:
 # One backup.
 
 
-def _reduce_planes(x: Array, op) -> Array:
-    """``op``-reduce action planes ``[A, S]`` over the leading axis as A - 1 elementwise ops.
-
-    Not ``jnp.max(x, 0)`` / ``jnp.sum(x, 0)``: XLA:CPU hands those reduces to a library kernel that
-    took 6 ms per call at S = 100,000 (16 ns per element; see benchmarks/README.md).
-    """
-    out = x[0]
-    for a in range(1, x.shape[0]):
-        out = op(out, x[a])
-    return out
-
-
 class Backup(NamedTuple):
     """One soft Bellman backup on action planes: ``q``, ``policy``, ``log_policy`` ``[A, S]``;
     ``v``, ``q_max`` (max of q over the policy's actions) and ``log_total`` (log Σ_a exp(q - q_max))
@@ -156,32 +144,98 @@ class Backup(NamedTuple):
     log_total: Array
 
 
-def soft_backup(ops, r_as: Array, v_next: Array, discount, method: str, v_terminal=0.0) -> Backup:
+class BackupInputs(NamedTuple):
+    """The part of a soft backup that is the same at every step: ``reward``, the reward plus the
+    discounted constant part of the continuation (log P for one successor per action), NEG at
+    impossible actions; per action (A arrays ``[S]``) when ``ops.per_action``, else planes
+    ``[A, S]``."""
+
+    reward: object
+
+
+def backup_inputs(ops, r_as: Array, discount, method: str) -> BackupInputs:
+    """:class:`BackupInputs` of the reward ``r_as`` ``[A, S]``: computed once, outside a backward
+    scan, so that the masks and log-probabilities are not read again at every step."""
+    offsets = ops.continuation_offsets(method)
+    if offsets is not None:
+        r_as = r_as + discount * jnp.stack(offsets)
+    reward = jnp.where(ops.mask, r_as, V.NEG).astype(r_as.dtype)
+    if ops.per_action:
+        return BackupInputs([reward[a] for a in range(ops.num_actions)])
+    return BackupInputs(reward)
+
+
+def _q_values(reward, cont, discount):
+    """Q = reward + discount · continuation, NEG where impossible: at masked actions (reward
+    NEG) and where the action leads only to impossible values (Q <= IMPOSSIBLE). Per action
+    (lists) or on planes (arrays)."""
+    if not isinstance(reward, list):
+        q = reward + discount * cont
+        return jnp.where(q > V.IMPOSSIBLE, q, V.NEG)
+    out = []
+    for r, c in zip(reward, cont):
+        q = r + discount * c
+        out.append(jnp.where(q > V.IMPOSSIBLE, q, V.NEG))
+    return out
+
+
+def _max_and_log_total(xs):
+    """``(m, exp(x - m), Σ_a exp(x_a - m))`` over the actions of ``xs`` (a list of per-action
+    arrays, or planes ``[A, ...]``), m = max_a x_a held out of the gradient (finite: every
+    state keeps one policy action, NEG at worst).
+
+    The reductions over actions are A - 1 elementwise ops, not ``jnp.max(x, 0)`` /
+    ``jnp.sum(x, 0)``: XLA:CPU hands those to a library kernel that took 6 ms per call at
+    S = 100,000 (16 ns per element; see benchmarks/README.md)."""
+    rows = xs if isinstance(xs, list) else [xs[a] for a in range(xs.shape[0])]
+    m = rows[0]
+    for x in rows[1:]:
+        m = jnp.maximum(m, x)
+    m = jax.lax.stop_gradient(m)
+    if isinstance(xs, list):
+        es = [jnp.exp(x - m) for x in xs]
+        e_rows = es
+    else:
+        es = jnp.exp(xs - m)
+        e_rows = [es[a] for a in range(xs.shape[0])]
+    total = e_rows[0]
+    for e in e_rows[1:]:
+        total = total + e
+    return m, es, total
+
+
+def soft_backup(ops, r_as: Array, v_next: Array, discount, method: str, v_terminal=0.0,
+                inputs: Optional[BackupInputs] = None) -> Backup:
     """One step of the soft Bellman recursion from V_{t+1} ``[S]``, on action planes
-    (``ops = mdp.planes()``, ``r_as`` = the reward ``[A, S]``).
+    (``ops = mdp.planes()``, ``r_as`` = the reward ``[A, S]``; ``inputs``: its
+    :func:`backup_inputs`, computed here when not given).
 
     V = logsumexp of Q over the valid actions (``v_terminal``, a scalar or ``[S]``, at terminal
     states: they absorb and keep their boundary value); π = softmax of Q over them, uniform at
     terminal states, 0 (log: NEG) on masked actions and at dead ends. V and π share one exp per
-    (s, a); under jit whatever the caller does not use is never computed.
+    (s, a); under jit whatever the caller does not use is never computed. The work is per action
+    (one array ``[S]`` each, see ``Planes.continuations``) when ``ops.per_action`` (large MDPs);
+    the planes ``[A, S]`` of Q and π are then stacked only for callers that use them.
     """
-    if method == "causal":
-        cont = ops.expected_next(v_next)
-    else:
-        cont = ops.log_expected_next(v_next)
-    q = r_as + discount * cont
-    q = jnp.where(ops.mask & (q > V.IMPOSSIBLE), q, V.NEG)
-    pmask = ops.policy_mask
+    if inputs is None:
+        inputs = backup_inputs(ops, r_as, discount, method)
     # Masked entries are -inf inside the softmax: every state keeps one policy action, so m is
     # finite (NEG at worst) and no NaN appears; states from which every action is impossible get
     # a uniform policy over their valid actions.
-    x = jnp.where(pmask, q, -jnp.inf)
-    m = jax.lax.stop_gradient(_reduce_planes(x, jnp.maximum))
-    e = jnp.exp(x - m)
-    total = _reduce_planes(e, jnp.add)
+    cont = ops.continuations(v_next, method) if ops.per_action else ops.continuation_planes(v_next, method)
+    q = _q_values(inputs.reward, cont, discount)
+    pmask = ops.policy_mask
+    if ops.per_action:
+        xs = [jnp.where(pmask[a], q_a, -jnp.inf) for a, q_a in enumerate(q)]
+    else:
+        xs = jnp.where(pmask, q, -jnp.inf)
+    m, es, total = _max_and_log_total(xs)
     log_total = jnp.log(total)
     v = jnp.where(ops.terminal, v_terminal, m + log_total)
+    x = jnp.stack(xs) if ops.per_action else xs
+    q = jnp.stack(q) if ops.per_action else q
     n_valid = pmask.sum(0).astype(q.dtype)
+    e = jnp.stack(es) if ops.per_action else es
     pi = jnp.where(ops.terminal, jnp.where(pmask, 1.0 / n_valid, 0.0), e / total)
     # (x - m) - log Σ: the log_softmax form keeps its precision when |q| is large in float32.
     log_pi = jnp.where(ops.terminal, -jnp.log(n_valid), (x - m) - log_total)
@@ -198,6 +252,36 @@ def log_policy_at(ops, b: Backup, s: Array, a: Array) -> Array:
     valid = ops.policy_mask[a, s] & ~ops.dead_end[s]
     n_valid = ops.policy_mask[:, s].sum(0).astype(b.q.dtype)
     lp = (jnp.where(valid, b.q[a, s], -jnp.inf) - b.q_max[s]) - b.log_total[s]
+    lp = jnp.where(ops.terminal[s], -jnp.log(n_valid), lp)
+    return jnp.where(valid, lp, V.NEG)
+
+
+def log_policy_from_next(ops, inputs: BackupInputs, v_next: Array, discount, s: Array, a: Array,
+                         method: str) -> Array:
+    """``log_policy_at(ops, soft_backup(...), s, a)``, the backup from ``v_next`` (with
+    ``inputs``, its :func:`backup_inputs`), computed at the N states ``s`` only: Q of all A
+    actions there from ``v_next``, then their log-softmax.
+
+    Why: a backward scan that scores the demonstrated (s, a) this way keeps nothing of a step
+    but V, and XLA:CPU runs the step as one loop over states (the likelihood uses it for
+    MDPs whose backups run per action; its program is larger to compile than
+    :func:`log_policy_at`'s, which small MDPs keep). Layout-generic: plain planes (``v_next``
+    ``[S]``; ``discount`` a scalar or ``[S]``, one per state) or batch planes with shared states
+    (``v_next`` ``[S, M]``, ``discount`` a scalar or ``[M]``; returns ``[N, M]``)."""
+    per_state = jnp.ndim(discount) == 1 and jnp.ndim(v_next) == 1
+    d = discount[s] if per_state else discount
+    A = ops.num_actions
+    reward = inputs.reward if isinstance(inputs.reward, list) else [inputs.reward[k] for k in range(A)]
+    q = _q_values([r[s] for r in reward],
+                  [ops.continuation_at(v_next, s, jnp.full(s.shape, k), method) for k in range(A)], d)
+    xs = [jnp.where(ops.policy_mask[k, s], q_k, -jnp.inf) for k, q_k in enumerate(q)]
+    m, _, total = _max_and_log_total(xs)
+    q_a = q[0]
+    for k in range(1, A):
+        q_a = jnp.where((a == k).reshape(a.shape + (1,) * (q_a.ndim - a.ndim)), q[k], q_a)
+    valid = ops.policy_mask[a, s] & ~ops.dead_end[s]
+    n_valid = ops.policy_mask[:, s].sum(0).astype(q_a.dtype)
+    lp = (jnp.where(valid, q_a, -jnp.inf) - m) - jnp.log(total)
     lp = jnp.where(ops.terminal[s], -jnp.log(n_valid), lp)
     return jnp.where(valid, lp, V.NEG)
 

@@ -71,6 +71,19 @@ def test_shared_mdp_equals_the_loop(kind, variant, method, boundary, x64):
         _close(grads[m], jax.grad(lambda r: mj.log_likelihood(mdp, r, demos, discount=g[m], **opts))(R[m]))
 
 
+@pytest.mark.parametrize("kind,variant,method,boundary", [CASES[2], CASES[3]])
+def test_shared_mdp_equals_the_loop_per_action(kind, variant, method, boundary, x64, monkeypatch):
+    """The same with the backups per action (what MDPs of >= 2^16 state-action pairs run, see
+    ``maxent_jax.mdp.PER_ACTION_MIN_ELEMENTS``): the batch's log-likelihood then scores its
+    shared demonstrations from V_{t+1} on [S, M] values (``planning.log_policy_from_next``)."""
+    from maxent_jax import mdp as mdp_module
+
+    jax.clear_caches()  # the layout is chosen while tracing
+    monkeypatch.setattr(mdp_module, "PER_ACTION_MIN_ELEMENTS", 0)
+    assert _mdp(kind, variant).planes().per_action
+    test_shared_mdp_equals_the_loop(kind, variant, method, boundary, None)
+
+
 def _goal_demos(mdp):
     """Demonstrations that end in a terminal state (for the goal boundaries), sampled from the
     goal-conditioned policy."""

@@ -255,6 +255,86 @@ def test_log_policy_at_gathers_the_backups_log_policy(x64, jit_mode, mdp_kind):
     assert np.all(np.isfinite(np.asarray(full)))
 
 
+def _backup_case(successors):
+    """7 states, 3 actions: masked actions, terminal states, a dead end (state 3: no valid
+    action, not terminal), one successor per action (deterministic) or up to three."""
+    rng = np.random.default_rng(12 + successors)
+    arrays = random_dense(rng, 7, 3, num_successors=successors, masked=True, terminal=True,
+                          deterministic=successors == 1)
+    arrays["action_mask"][3] = False
+    arrays["transitions"][3] = 0.0
+    arrays["terminal"][3] = False
+    r_as = jnp.asarray(rng.normal(size=(3, 7)))
+    v_next = jnp.asarray(rng.normal(size=7)).at[2].set(-1e30)  # an impossible successor value
+    return arrays, r_as, v_next
+
+
+@pytest.mark.parametrize("method", ["causal", "ziebart2008"])
+@pytest.mark.parametrize("successors", [1, 3])
+def test_per_action_backup_equals_the_planes_backup(x64, jit_mode, mdp_kind, method, successors, monkeypatch):
+    """soft_backup per action (large MDPs) equals it on stacked planes (small MDPs) in every output,
+    and log π from V_{t+1} at given states (planning.log_policy_from_next, what the likelihood's
+    scan scores per action) equals the full log-policy plane at every (s, a): masked actions, a
+    dead end, terminal states, an impossible successor value, one successor per action (log P
+    folded into the reward once) and several, scalar and per-state discounts."""
+    from maxent_jax import mdp as mdp_module
+    from maxent_jax import planning
+
+    arrays, r_as, v_next = _backup_case(successors)
+    mdp = mdp_kind(arrays)
+    s = jnp.repeat(jnp.arange(7), 3)
+    a = jnp.tile(jnp.arange(3), 7)
+    for discount in (jnp.asarray(0.9), jnp.linspace(0.5, 1.0, 7)):
+
+        def backup(m, d):
+            ops = m.planes()
+            b = planning.soft_backup(ops, r_as, v_next, d, method)
+            inputs = planning.backup_inputs(ops, r_as, d, method)
+            return b, planning.log_policy_from_next(ops, inputs, v_next, d, s, a, method)
+
+        per_action_flags, outs = [], []
+        for threshold in (1 << 30, 0):
+            monkeypatch.setattr(mdp_module, "PER_ACTION_MIN_ELEMENTS", threshold)
+            per_action_flags.append(mdp.planes().per_action)
+            b, chosen = jit_mode(lambda m, d: backup(m, d))(mdp, discount)  # a fresh trace each time
+            outs.append((b, chosen))
+            # The same arithmetic on N entries instead of [A, S] planes; float64 rounding only.
+            np.testing.assert_allclose(np.asarray(chosen), np.asarray(b.log_policy[a, s]), rtol=1e-12, atol=1e-12)
+            assert np.all(np.isfinite(np.asarray(b.log_policy)))
+            assert np.all(np.asarray(chosen)[~np.asarray(arrays["action_mask"])[s, a]] == -1e30)
+        assert per_action_flags == [False, True]
+        for planes, per_action in zip(outs[0][0], outs[1][0]):
+            np.testing.assert_allclose(np.asarray(per_action), np.asarray(planes), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("method", ["causal", "ziebart2008"])
+@pytest.mark.parametrize("successors", [1, 3])
+def test_per_action_continuations_equal_the_planes(x64, mdp_kind, method, successors):
+    """``Planes.continuations`` (one array per action, what soft_backup runs on per action) plus
+    ``continuation_offsets`` equal ``expected_next`` / ``log_expected_next``, for plain planes
+    (values [S]) and batch planes (values [S, M]); ``continuation_planes`` stacks them and
+    ``continuation_at`` equals them at given (state, action) pairs."""
+    from maxent_jax import _batching
+
+    arrays, _, v_next = _backup_case(successors)
+    mdp = mdp_kind(arrays)
+    vs = jnp.stack([v_next, 0.5 * v_next.at[2].set(0.3), -v_next.at[2].set(1.0)], axis=-1)  # [S, 3]
+    s = jnp.array([0, 3, 6, 6, 1])
+    for ops, v in ((mdp.planes(), v_next), (_batching.batch_planes(mdp), vs)):
+        planes = ops.expected_next(v) if method == "causal" else ops.log_expected_next(v)
+        offsets = ops.continuation_offsets(method)
+        if isinstance(mdp, mj.SparseMDP) and successors == 1 and method == "ziebart2008":
+            assert offsets is not None  # log P leaves the loop for one successor per action
+        conts = ops.continuations(v, method)
+        stacked = ops.continuation_planes(v, method)
+        for a in range(3):
+            c = conts[a] if offsets is None else conts[a] + offsets[a]
+            np.testing.assert_allclose(np.asarray(c), np.asarray(planes[a]), rtol=1e-12, atol=1e-12)
+            np.testing.assert_array_equal(np.asarray(stacked[a]), np.asarray(conts[a]))
+            at = ops.continuation_at(v, s, jnp.full(s.shape, a), method)
+            np.testing.assert_allclose(np.asarray(at), np.asarray(conts[a][s]), rtol=1e-12, atol=1e-12)
+
+
 # ----------------------------------------------------------------------------------------------
 # The infinite-horizon stopping rule: tol bounds the error of what is returned (issue 11, item 1).
 

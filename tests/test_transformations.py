@@ -126,9 +126,32 @@ def close(a, b, rtol, atol=1e-9):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=rtol, atol=atol)
 
 
-@pytest.fixture(params=sorted(CONFIGS))
+@pytest.fixture
+def per_action(monkeypatch):
+    """Backups per action (one array [S] each: what MDPs of >= 2^16 state-action pairs run, see
+    ``maxent_jax.mdp.PER_ACTION_MIN_ELEMENTS``) on these small MDPs, which otherwise run on
+    stacked planes. The jit caches are cleared first: the layout is chosen while tracing. (A
+    later test that hits a program traced here runs per action: the same values.)"""
+    from maxent_jax import mdp as mdp_module
+
+    jax.clear_caches()
+    monkeypatch.setattr(mdp_module, "PER_ACTION_MIN_ELEMENTS", 0)
+    yield
+
+
+# The per-action layout through every transformation, on the configurations whose code differs
+# in it: the log-space offset of one successor per action (ziebart2008), goal chunks on batch
+# planes (goals), the receding first-step policy (rhip). test_planning checks its backup against
+# the planes' for dense and sparse MDPs, both methods, one and several successors.
+PER_ACTION_CONFIGS = ["goals", "rhip", "ziebart2008"]
+
+
+@pytest.fixture(params=sorted(CONFIGS) + [f"{c}-per_action" for c in PER_ACTION_CONFIGS])
 def problem(request, x64):
-    return _problem(request.param)
+    name, _, layout = request.param.partition("-")
+    if layout:
+        request.getfixturevalue("per_action")
+    return _problem(name)
 
 
 def test_first_and_second_order(problem):
@@ -172,10 +195,13 @@ def _fd_in_one_program(fun, x, h=1e-5):
     return jnp.moveaxis((vals[:K] - vals[K:]) / (2 * h), 0, -1)
 
 
-@pytest.mark.parametrize("name", ["maxentpp", "goals"])
-def test_vmap_of_hessian_and_grad_of_vmapped_mean(name, x64):
+@pytest.mark.parametrize("name", ["maxentpp", "goals", "goals-per_action"])
+def test_vmap_of_hessian_and_grad_of_vmapped_mean(name, x64, request):
     """vmap(hessian) equals the loop of hessians; grad of a vmapped mean equals the mean of grads.
     The loop is lax.map (a sequential scan: no batching rule involved); all in one program."""
+    name, _, layout = name.partition("-")
+    if layout:
+        request.getfixturevalue("per_action")
     f = _problem(name)
     xs = jnp.asarray(THETA) * jnp.array([[1.0], [0.5], [1.5]])
 
