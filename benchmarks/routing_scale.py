@@ -5,6 +5,7 @@ with the core engine: ``SparseMDP`` + ``log_likelihood`` with per-trajectory goa
     python3 benchmarks/routing_scale.py --segments 20000 --checkpoint-every none
     python3 benchmarks/routing_scale.py --closed              # the MDP closed over by the jit
     python3 benchmarks/routing_scale.py --segments 20000 --goal-batch-size 8
+    python3 benchmarks/routing_scale.py --destinations 1 --profile 25   # XLA fusions of one step
 
 The route model is the one of ``maxent_jax.routing`` (``route_mdp``, ``make_batch``:
 ``method="ziebart2008"``, ``boundary="goal"``, B = 1, one trip per destination). Reports network
@@ -14,6 +15,8 @@ time and process CPU time (all threads; wall time depends on how many cores are 
 process's peak resident memory (``ru_maxrss``) after the gradient steps. Last, the issue's "exp
 bound" (destinations x T x transitions x 4 passes x 3 transcendental ops, at the cost of one
 ``jnp.exp`` per element measured in the same process) and its fraction of the gradient step.
+``--profile N``: then one more gradient step under ``jax.profiler``, and its N costliest events
+(XLA fusions, per step and per call; benchmarks/hotspots.py's trace summary).
 """
 
 import argparse
@@ -24,8 +27,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-# benchmarks/batched.py's timer (a script's own folder is on sys.path)
+# benchmarks/batched.py's timer and hotspots.py's trace summary (a script's own folder is on
+# sys.path)
 from batched import median_time
+from hotspots import trace_summary
 
 import maxent_jax as mj
 from maxent_jax.routing import city, drivers, features, maxent
@@ -57,6 +62,8 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument("--closed", action="store_true",
                    help="close the jitted step over the MDP (its arrays become XLA constants)")
+    p.add_argument("--profile", type=int, default=0, metavar="N",
+                   help="trace one more gradient step and list its N costliest XLA fusions")
     args = p.parse_args(argv)
     rows = []
     t = time.perf_counter()
@@ -140,6 +147,16 @@ def main(argv=None):
         print(f"| {name} | {v:.2f} |")
     print(f"\njax {jax.__version__}, backend {jax.default_backend()}, "
           f"devices {jax.device_count()}")
+    if args.profile:
+        print(f"\none gradient step under jax.profiler, its {args.profile} costliest events "
+              "(profiling slows the step down: compare them with each other)")
+        print("| event | ms per step | calls per step | ms per call |")
+        print("| --- | ---: | ---: | ---: |")
+        events = trace_summary(step, call_args, calls=1, top=args.profile + 20)
+        # the executor's own spans enclose the fusions: leave them out
+        events = [e for e in events if not e[0].startswith(("ThunkExecutor", "end:"))]
+        for name, us, n in events[:args.profile]:
+            print(f"| {name[:60]} | {us / 1e3:.1f} | {n} | {us / 1e3 / max(n, 1):.3f} |")
 
 
 if __name__ == "__main__":
