@@ -39,10 +39,8 @@ def check_goals(goal, num_states: int, name: str = "goal"):
 # batch-innermost planes (likelihood._finite_log_probs_goals: one row of G values per successor
 # gather). On XLA:CPU that pass still costs more per goal than one goal at a time: 20,000-segment
 # city, 8 goals, gradient step (benchmarks/routing_scale.py --segments 20000 [--goal-batch-size 8],
-# CPU, loaded machine): 1.99 s one goal at a time, 4.97 s in one chunk of 8 (4.46 s with the
-# earlier jax.vmap of the per-goal pass),
-# because XLA fuses the max over actions into the exp of every (action, state, goal) entry in
-# the reverse pass and recomputes it there. So CPU runs goals one at a time. Accelerators take
+# CPU time): 1.38 s one goal at a time, 1.90 s in one chunk of 8 (with stacked action planes,
+# before issue 19's per-action backups: 1.99 s and 4.97 s). So CPU runs goals one at a time. Accelerators take
 # chunks of 8: a guess, not measured (no accelerator was lent to time it).
 AUTO_BATCH = {"cpu": 1}
 AUTO_BATCH_OTHER = 8
