@@ -22,8 +22,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from maxent_jax import _validation as V
-from maxent_jax.mdp import _UNROLL, Planes, TabularMDP, _DensePlanes, _SparsePlanes, logsumexp_list
+from maxent_jax.mdp import _UNROLL, Planes, TabularMDP, _DensePlanes, _SparsePlanes
 
 Array = jax.Array
 
@@ -46,33 +45,11 @@ class _SparseBatchPlanes(_SparsePlanes):
         super().__init__(mdp)
         _add_batch_axis(self)
 
-    # continuations(): _SparsePlanes' per-action form, on rows of M values
+    # _SparsePlanes' maps and continuations on rows of M values: [S, M] -> [A, S, M]
     _take = staticmethod(lambda v, idx: v[idx])
 
     def _column(self, x):
         return x[..., None]
-
-    def expected_next(self, v):  # [S, M] -> [A, S, M]
-        succ, prob = self.successors, self.probabilities
-        if succ.shape[0] > _UNROLL:
-            return jnp.sum(prob[..., None] * v[succ], axis=0)
-        planes = []
-        for a in range(succ.shape[1]):
-            out = prob[0, a][:, None] * v[succ[0, a]]
-            for b in range(1, succ.shape[0]):
-                out = out + prob[b, a][:, None] * v[succ[b, a]]
-            planes.append(out)
-        return jnp.stack(planes)
-
-    def log_expected_next(self, log_z):  # [S, M] -> [A, S, M]
-        succ, p = self.successors, self.probabilities
-        log_p = jnp.where(p > 0, jnp.log(jnp.where(p > 0, p, 1.0)), V.NEG)[..., None]
-        if succ.shape[0] > _UNROLL:
-            from maxent_jax.mdp import logsumexp_planes
-
-            return logsumexp_planes(log_p + log_z[succ])
-        terms = [log_p[b] + log_z[succ[b]] for b in range(succ.shape[0])]
-        return terms[0] if len(terms) == 1 else logsumexp_list(terms)
 
     def push_forward(self, d_as):  # [A, S, M] -> [S, M]
         # A scatter-add of whole rows: M contiguous values per index (0.4 ns per value at S = 4096,

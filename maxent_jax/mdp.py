@@ -35,8 +35,9 @@ _ROW_ATOL = 1e-4  # float32 rows of thousands of entries sum to 1 within ~1e-6; 
 _UNROLL = 16  # short trailing axes (successors, actions) up to this size are unrolled
 # Backups run per action (one array [S] each) from this many state-action pairs on, on stacked
 # [A, S] planes below it. Per action is what fuses at scale (the 300,000-segment city's gradient
-# step: 3.1 -> 1.9 s per destination, benchmarks/README.md, round 3); on small MDPs the run
-# time is fixed costs and the A-fold program compiles ~25 % slower (benchmarks/compile_times.py).
+# step, one destination: 2.4-2.5 -> 1.7-1.8 s wall; benchmarks/README.md, round 3); on small MDPs
+# the run time is fixed costs and the per-action program compiles 1.3-1.8x slower
+# (benchmarks/compile_times.py). 2^16 lies between the sizes measured, not at a measured crossover.
 PER_ACTION_MIN_ELEMENTS = 1 << 16
 
 
@@ -51,6 +52,11 @@ def _max_and_sum_exp(terms):
     for x in terms[1:]:
         total = total + jnp.exp(x - m)
     return m, total
+
+
+def log_probabilities(p: Array) -> Array:
+    """log p, NEG where p = 0 (no NaN or -inf in values or gradients)."""
+    return jnp.where(p > 0, jnp.log(jnp.where(p > 0, p, 1.0)), V.NEG)
 
 
 def logsumexp_list(terms):
@@ -148,16 +154,13 @@ class _DensePlanes(Planes):
         return (self.transitions @ v).T
 
     def log_expected_next(self, log_z):
-        P = self.transitions
-        log_p = jnp.where(P > 0, jnp.log(jnp.where(P > 0, P, 1.0)), V.NEG)
-        return jax.nn.logsumexp(log_p + log_z, axis=-1).T
+        return jax.nn.logsumexp(log_probabilities(self.transitions) + log_z, axis=-1).T
 
     def continuation_at(self, v, s, a, method):
         P = self.transitions[s, a]  # [N, S]
         if method == "causal":
             return P @ v
-        log_p = jnp.where(P > 0, jnp.log(jnp.where(P > 0, P, 1.0)), V.NEG)
-        return jax.nn.logsumexp(log_p + v, axis=-1)
+        return jax.nn.logsumexp(log_probabilities(P) + v, axis=-1)
 
     def push_forward(self, d_as):
         if self.transposed is not None:
@@ -180,43 +183,35 @@ class _SparsePlanes(Planes):
     def expected_next(self, v):
         succ, prob = self.successors, self.probabilities
         if succ.shape[0] > _UNROLL:
-            return jnp.sum(prob * take_rows(v, succ), axis=0)
-        planes = []
-        for a in range(succ.shape[1]):
-            out = prob[0, a] * take_rows(v, succ[0, a])
-            for b in range(1, succ.shape[0]):
-                out = out + prob[b, a] * take_rows(v, succ[b, a])
-            planes.append(out)
-        return jnp.stack(planes)
+            return jnp.sum(self._column(prob) * self._take(v, succ), axis=0)
+        return self.continuation_planes(v, "causal")
 
     def log_expected_next(self, log_z):
         succ, p = self.successors, self.probabilities
-        log_p = jnp.where(p > 0, jnp.log(jnp.where(p > 0, p, 1.0)), V.NEG)
         if succ.shape[0] > _UNROLL:
-            return logsumexp_planes(log_p + take_rows(log_z, succ))
-        terms = [log_p[b] + take_rows(log_z, succ[b]) for b in range(succ.shape[0])]
-        return terms[0] if len(terms) == 1 else logsumexp_list(terms)
+            return logsumexp_planes(self._column(log_probabilities(p)) + self._take(log_z, succ))
+        x = self.continuation_planes(log_z, "ziebart2008")
+        offsets = self.continuation_offsets("ziebart2008")
+        return x if offsets is None else x + jnp.stack(offsets)
 
     def push_forward(self, d_as):
         # A primitive with its own batching rule (maxent_jax/_push.py): under jax.vmap, JAX's
         # scatter rule would scatter M·N scalar updates one at a time (12x slower than a loop).
         return push_rows(d_as, self.probabilities, self.successors)
 
-    # Per-action continuations (see Planes). With one successor per action the log-space
-    # continuation is log P + v(s'): log P is an offset, added to the reward once.
+    # Per-action continuations (see Planes), which the maps above are built from. With one
+    # successor per action the log-space continuation is log P + v(s'): log P is an offset,
+    # added to the reward once.
     _take = staticmethod(take_rows)
 
     def _column(self, x: Array) -> Array:
         """A per-state array ``[S]`` (or ``[N]``) shaped to broadcast against the values."""
         return x
 
-    def _log_probabilities(self, p: Array) -> Array:
-        return jnp.where(p > 0, jnp.log(jnp.where(p > 0, p, 1.0)), V.NEG)
-
     def continuation_offsets(self, method):
         if method == "causal" or self.successors.shape[0] != 1:
             return None
-        log_p = self._log_probabilities(self.probabilities[0])
+        log_p = log_probabilities(self.probabilities[0])
         return [self._column(log_p[a]) for a in range(self.num_actions)]
 
     def _continuation(self, v, succ, p, method, take):
@@ -229,7 +224,7 @@ class _SparsePlanes(Planes):
             return x
         if succ.shape[0] == 1:
             return take(v, succ[0])  # log P is in continuation_offsets
-        log_p = self._log_probabilities(p)
+        log_p = log_probabilities(p)
         return logsumexp_list([self._column(log_p[b]) + take(v, succ[b]) for b in range(succ.shape[0])])
 
     def continuations(self, v, method):
