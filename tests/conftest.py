@@ -39,6 +39,7 @@ for _flag, _value in _FLAGS:
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_flag}={_value}").strip()
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -148,6 +149,36 @@ def make_dense(arrays):
 
 def make_sparse(arrays):
     return mj.SparseMDP.from_dense(mj.TabularMDP(**arrays))
+
+
+def pad_to_per_action(mdp):
+    """``mdp`` (a SparseMDP) with unreachable states appended until it has S·A >=
+    ``maxent_jax.mdp.PER_ACTION_MIN_ELEMENTS``, the size from which the engine runs its backups
+    per action (one array [S] each) instead of on stacked planes. Each new state loops on
+    itself under every action, has zero features and zero initial probability, and no original
+    state leads to it: values, policies and log-likelihoods at the original states are those of
+    ``mdp``. The layout then follows from the shapes, as it does for a user's large MDP: no
+    monkeypatched threshold, no cleared jit caches (which would make the worker's later tests
+    recompile everything)."""
+    from maxent_jax import mdp as mdp_module
+
+    S, A = mdp.num_states, mdp.num_actions
+    S_big = -(-mdp_module.PER_ACTION_MIN_ELEMENTS // A)
+    extra = S_big - S
+    B = mdp.successors.shape[-1]
+    loops = np.broadcast_to(np.arange(S, S_big)[:, None, None], (extra, A, B))
+    prob = np.zeros((extra, A, B))
+    prob[..., 0] = 1.0
+
+    def cat(x, pad):
+        return None if x is None else jnp.concatenate([jnp.asarray(x), jnp.asarray(pad, jnp.asarray(x).dtype)])
+
+    features = None if mdp.features is None else cat(mdp.features, np.zeros((extra,) + mdp.features.shape[1:]))
+    big = mj.SparseMDP(cat(mdp.successors, loops), cat(mdp.probabilities, prob), cat(mdp.initial, np.zeros(extra)),
+                       action_mask=cat(mdp.mask, np.ones((extra, A), bool)), features=features,
+                       terminal=None if mdp.terminal is None else cat(mdp.terminal, np.zeros(extra, bool)))
+    assert big.planes().per_action and not mdp.planes().per_action
+    return big
 
 
 @pytest.fixture(params=["dense", "sparse"])

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import maxent_jax as mj
-from conftest import make_dense, make_sparse, random_dense
+from conftest import make_dense, make_sparse, pad_to_per_action, random_dense
 
 S, A, T, M = 5, 3, 4, 3
 TOL = dict(rtol=1e-10, atol=1e-12)
@@ -25,8 +25,8 @@ def _mdp(kind, variant, seed=0):
     return (make_dense if kind == "dense" else make_sparse)(arrays)
 
 
-def _rewards(seed=1):
-    return jnp.asarray(np.random.default_rng(seed).normal(size=(M, S, A)))
+def _rewards(seed=1, num_states=S):
+    return jnp.asarray(np.random.default_rng(seed).normal(size=(M, num_states, A)))
 
 
 def _close(a, b, tol=TOL):
@@ -39,7 +39,7 @@ def _stack(trees):
 
 
 def _demos(mdp, seed, n=6):
-    sv = mj.soft_value_iteration(mdp, jnp.zeros(S), horizon=T)
+    sv = mj.soft_value_iteration(mdp, jnp.zeros(mdp.num_states), horizon=T)
     return mj.sample_demonstrations(jax.random.PRNGKey(seed), mdp, sv.policy, num_trajectories=n)
 
 
@@ -51,8 +51,12 @@ CASES = [("dense", "plain", "causal", "fixed"), ("dense", "masked+terminal", "zi
 @pytest.mark.parametrize("kind,variant,method,boundary", CASES)
 def test_shared_mdp_equals_the_loop(kind, variant, method, boundary, x64):
     """Values, visitation, log-likelihood and its gradient for M rewards and discounts on one MDP."""
-    mdp = _mdp(kind, variant)
-    R = _rewards()
+    _check_shared_mdp(_mdp(kind, variant), method, boundary)
+
+
+def _check_shared_mdp(mdp, method, boundary):
+    S = mdp.num_states
+    R = _rewards(num_states=S)
     g = jnp.array([0.9, 1.0, 0.7])
     opts = dict(horizon=T, method=method, boundary=boundary)
     sv = mj.batched.soft_value_iteration(mdp, R, discount=g, **opts)
@@ -72,22 +76,18 @@ def test_shared_mdp_equals_the_loop(kind, variant, method, boundary, x64):
 
 
 @pytest.mark.parametrize("kind,variant,method,boundary", [CASES[2], CASES[3]])
-def test_shared_mdp_equals_the_loop_per_action(kind, variant, method, boundary, x64, monkeypatch):
+def test_shared_mdp_equals_the_loop_per_action(kind, variant, method, boundary, x64):
     """The same with the backups per action (what MDPs of >= 2^16 state-action pairs run, see
-    ``maxent_jax.mdp.PER_ACTION_MIN_ELEMENTS``): the batch's log-likelihood then scores its
-    shared demonstrations from V_{t+1} on [S, M] values (``planning.log_policy_from_next``)."""
-    from maxent_jax import mdp as mdp_module
-
-    jax.clear_caches()  # the layout is chosen while tracing
-    monkeypatch.setattr(mdp_module, "PER_ACTION_MIN_ELEMENTS", 0)
-    assert _mdp(kind, variant).planes().per_action
-    test_shared_mdp_equals_the_loop(kind, variant, method, boundary, None)
+    ``maxent_jax.mdp.PER_ACTION_MIN_ELEMENTS``; the MDP padded to that size with unreachable
+    states, ``conftest.pad_to_per_action``): the batch's log-likelihood then scores its shared
+    demonstrations from V_{t+1} on [S, M] values (``planning.log_policy_from_next``)."""
+    _check_shared_mdp(pad_to_per_action(_mdp(kind, variant)), method, boundary)
 
 
 def _goal_demos(mdp):
     """Demonstrations that end in a terminal state (for the goal boundaries), sampled from the
     goal-conditioned policy."""
-    sv = mj.soft_value_iteration(mdp, jnp.zeros(S), horizon=T, boundary="goal")
+    sv = mj.soft_value_iteration(mdp, jnp.zeros(mdp.num_states), horizon=T, boundary="goal")
     return mj.sample_demonstrations(jax.random.PRNGKey(3), mdp, sv.policy, num_trajectories=6)
 
 

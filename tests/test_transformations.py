@@ -15,14 +15,13 @@ compared with an independent one:
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import maxent_jax as mj
+from conftest import pad_to_per_action
 
 # A small deterministic graph with a ring (every state reaches every goal), masked actions,
 # stochastic variants below, and two goals; trajectories toward them.
@@ -102,12 +101,18 @@ CONFIGS = {
 }
 
 
-def _problem(name):
+def _problem(name, per_action=False):
+    """f(θ) of configuration ``name``; ``per_action``: on the MDP padded with unreachable states
+    to the size whose backups run per action (``conftest.pad_to_per_action``), rematerialised
+    every step: the same f."""
     make_mdp, make_demos, opts = CONFIGS[name]
     mdp, demos = make_mdp(), make_demos()
+    if per_action:
+        # and each step checkpointed on its own, what "auto" picks for such MDPs past 16 steps
+        mdp, opts = pad_to_per_action(mdp), dict(opts, checkpoint_every=1)
 
     def f(theta):
-        return mj.log_likelihood(mdp, jnp.asarray(FEATURES) @ theta, demos, **opts)
+        return mj.log_likelihood(mdp, mdp.features @ theta, demos, **opts)
 
     return f
 
@@ -126,21 +131,8 @@ def close(a, b, rtol, atol=1e-9):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=rtol, atol=atol)
 
 
-@pytest.fixture
-def per_action(monkeypatch):
-    """Backups per action (one array [S] each: what MDPs of >= 2^16 state-action pairs run, see
-    ``maxent_jax.mdp.PER_ACTION_MIN_ELEMENTS``) on these small MDPs, which otherwise run on
-    stacked planes. The jit caches are cleared first: the layout is chosen while tracing. (A
-    later test that hits a program traced here runs per action: the same values.)"""
-    from maxent_jax import mdp as mdp_module
-
-    jax.clear_caches()
-    monkeypatch.setattr(mdp_module, "PER_ACTION_MIN_ELEMENTS", 0)
-    yield
-
-
-# The per-action layout through every transformation, on the configurations whose code differs
-# in it: the log-space offset of one successor per action (ziebart2008), goal chunks on batch
+# The per-action layout (the MDP padded to its size) through every transformation, on the
+# configurations whose code differs in it: the log-space offset of one successor per action (ziebart2008), goal chunks on batch
 # planes (goals), the receding first-step policy (rhip). test_planning checks its backup against
 # the planes' for dense and sparse MDPs, both methods, one and several successors.
 PER_ACTION_CONFIGS = ["goals", "rhip", "ziebart2008"]
@@ -148,10 +140,9 @@ PER_ACTION_CONFIGS = ["goals", "rhip", "ziebart2008"]
 
 @pytest.fixture(params=sorted(CONFIGS) + [f"{c}-per_action" for c in PER_ACTION_CONFIGS])
 def problem(request, x64):
+    """(f, f of the same configuration on its unpadded MDP, or None)."""
     name, _, layout = request.param.partition("-")
-    if layout:
-        request.getfixturevalue("per_action")
-    return _problem(name)
+    return _problem(name, per_action=bool(layout)), (_problem(name) if layout else None)
 
 
 def test_first_and_second_order(problem):
@@ -159,7 +150,7 @@ def test_first_and_second_order(problem):
     hessian (jacfwd of grad) and jacrev(grad) against central differences of the checked grad.
     Compiling dominates here, so every transformation, and f and grad at the differencing points
     (lax.map: one copy of each in the program), is in one jitted program: one compile."""
-    f = problem
+    f, unpadded = problem
     x = jnp.asarray(THETA)
     t = jnp.array([0.3, -0.5, 0.2])
     h = 1e-5
@@ -184,6 +175,8 @@ def test_first_and_second_order(problem):
     close(r["ckpt"], r["g"], 1e-10)
     close(r["H"], fd_grad, 1e-5, atol=1e-8)
     close(r["J"], r["H"], 1e-10)
+    if unpadded is not None:  # the padding's unreachable states change nothing: f64 rounding
+        close(r["f"], jax.jit(unpadded)(x), 1e-12)
 
 
 def _fd_in_one_program(fun, x, h=1e-5):
@@ -196,13 +189,11 @@ def _fd_in_one_program(fun, x, h=1e-5):
 
 
 @pytest.mark.parametrize("name", ["maxentpp", "goals", "goals-per_action"])
-def test_vmap_of_hessian_and_grad_of_vmapped_mean(name, x64, request):
+def test_vmap_of_hessian_and_grad_of_vmapped_mean(name, x64):
     """vmap(hessian) equals the loop of hessians; grad of a vmapped mean equals the mean of grads.
     The loop is lax.map (a sequential scan: no batching rule involved); all in one program."""
     name, _, layout = name.partition("-")
-    if layout:
-        request.getfixturevalue("per_action")
-    f = _problem(name)
+    f = _problem(name, per_action=bool(layout))
     xs = jnp.asarray(THETA) * jnp.array([[1.0], [0.5], [1.5]])
 
     @jax.jit
