@@ -11,9 +11,12 @@ action). By default (``checkpoint_every="auto"``) small passes store every step 
 the number of goals or batched rewards <= 2^20 elements), and larger ones are rematerialised in
 segments of ~√T steps (an outer scan over segments whose body is a ``jax.checkpoint``-ed inner
 scan): reverse mode stores one value vector ``[S]`` per segment and the residuals of one segment
-at a time, for one extra backward pass of compute. ``checkpoint_every=None`` stores everything
-(fastest when it fits). With per-trajectory goals the goals are processed ``goal_batch_size`` at a
-time (a ``lax.map`` over chunks), which bounds the memory of the passes in flight.
+at a time, for one extra backward pass of compute. On MDPs whose backups run per action (large
+ones), "auto" instead checkpoints each step on its own while the values of all steps fit
+(``AUTO_STORE_VALUES_ELEMENTS``): reverse mode stores V of every step and recomputes each step's
+backup. ``checkpoint_every=None`` stores everything. With per-trajectory goals the goals are
+processed ``goal_batch_size`` at a time (a ``lax.map`` over chunks), which bounds the memory of
+the passes in flight.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ import jax.numpy as jnp
 from maxent_jax import _batching
 from maxent_jax import _goals
 from maxent_jax.demonstrations import Demonstrations
+from maxent_jax.mdp import backs_up_per_action
 from maxent_jax.planning import (
     _soft_infinite,
     backup_inputs,
@@ -56,6 +60,18 @@ Array = jax.Array
 # steps).
 AUTO_STORE_ELEMENTS = 1 << 20
 
+# For MDPs whose backups run per action (large ones, ``mdp.backs_up_per_action``), "auto" stores
+# only V_{t+1} of every step and recomputes each step's backup in reverse mode (``every=1``: each
+# step checkpointed on its own) while the values of all steps, T·S per pass, stay under this many
+# elements (1.5 GiB in float32); above it, segments of ⌈√T⌉. Per step, XLA:CPU then runs the
+# recomputed backup and its transpose from one stored [S] vector, where a segment's rematerialised
+# forward writes and reads back ~9 arrays [S] per step; and the program compiles faster (one scan
+# instead of the segments' two). The 300k city (benchmarks/README.md, round 4), against segments:
+# one destination, gradient step 3.1-4.1 -> 2.6-2.9 s CPU (median), first call 7.3-10.2 ->
+# 4.6-5.4 s; 8 destinations, first step 2.6-5.3 s shorter, the step unchanged to 18 % less CPU
+# (noisy), peak RSS 1.1 -> 2.4 GiB.
+AUTO_STORE_VALUES_ELEMENTS = 400_000_000
+
 
 def step_elements(mdp) -> int:
     """S·A·K: the size of one step's backup (K successors per action; 1 for a dense MDP)."""
@@ -67,12 +83,16 @@ def segment_length(horizon: int, checkpoint_every, mdp=None, *, batch: int = 1) 
     """Steps per rematerialised segment: an int, None (no remat), or for ``"auto"`` None when
     ``horizon·S·A·K·batch <= AUTO_STORE_ELEMENTS`` (``mdp`` given; ``batch``: the passes whose
     residuals reverse mode keeps at once: the rewards of a batch, every goal of a map over
-    goals) and ⌈√T⌉ otherwise."""
+    goals), else 1 for an MDP whose backups run per action when ``horizon·S·batch <=
+    AUTO_STORE_VALUES_ELEMENTS``, else ⌈√T⌉."""
     if checkpoint_every is None:
         return None
     if checkpoint_every == "auto":
         if mdp is not None and horizon * step_elements(mdp) * batch <= AUTO_STORE_ELEMENTS:
             return None
+        if (mdp is not None and backs_up_per_action(mdp)
+                and horizon * int(mdp.num_states) * batch <= AUTO_STORE_VALUES_ELEMENTS):
+            return 1
         return max(1, math.isqrt(max(horizon - 1, 0)) + 1)
     if isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, int) or checkpoint_every < 1:
         raise ValueError(f'checkpoint_every must be "auto", a positive int or None, got {checkpoint_every!r}')
@@ -85,7 +105,8 @@ def reverse_scan(step, init, xs, *, length: int, every: Optional[int]):
 
     The last ``length mod every`` steps (the first ones processed) run as one checkpointed scan,
     the rest as an outer scan over segments of ``every`` steps whose body is a checkpointed inner
-    scan; the outputs are those of the plain scan.
+    scan; ``every=1`` is one scan of the checkpointed step (reverse mode keeps the carry of every
+    step and recomputes the step). The outputs are those of the plain scan.
     """
     if length == 0:  # RHIP with H = 1: no backup before the first-step policy
         if xs is not None:
@@ -95,6 +116,11 @@ def reverse_scan(step, init, xs, *, length: int, every: Optional[int]):
         if every is None:
             return jax.lax.scan(step, init, xs, length=length, reverse=True)
         return jax.checkpoint(lambda c, x: jax.lax.scan(step, c, x, length=length, reverse=True))(init, xs)
+    if every == 1:
+        # Segments of one step: the plain scan of the checkpointed step. prevent_cse=False: the
+        # scan already keeps XLA from merging the recomputation with the forward pass (JAX's
+        # advice for a checkpoint inside a scan); 5 % less CPU at 300k, one destination.
+        return jax.lax.scan(jax.checkpoint(step, prevent_cse=False), init, xs, length=length, reverse=True)
     n_seg, tail = divmod(length, every)
     head = n_seg * every
     split = lambda lo, hi: jax.tree_util.tree_map(lambda x: x[lo:hi], xs)  # noqa: E731
@@ -459,9 +485,12 @@ def log_likelihood(
         does; see ``maxent_jax/_goals.py``), 8 on accelerators (not measured).
       checkpoint_every: rematerialisation of the backward scan for reverse mode: ``"auto"``
         (store every step when T·S·A·K <= 2^20 elements, K successors per action, dense K = 1,
-        times the number of distinct goals or of rewards in a batch; else segments of ⌈√T⌉
-        steps: memory O(√T·S·A·K) per pass instead of O(T·S·A·K), for one more backward pass of
-        compute), an int (segment length), or None (store every step).
+        times the number of distinct goals or of rewards in a batch; else, on MDPs whose
+        backups run per action, each step checkpointed on its own while T·S times that number
+        <= ``AUTO_STORE_VALUES_ELEMENTS``: memory O(T·S), each step's backup recomputed; else
+        segments of ⌈√T⌉ steps: memory O(√T·S·A·K) per pass instead of O(T·S·A·K), for one
+        more backward pass of compute), an int (segment length; 1: each step checkpointed), or
+        None (store every step).
       mesh: a one-axis ``jax.sharding.Mesh`` to split the distinct goals over (needs goals).
 
     Returns:

@@ -41,6 +41,11 @@ _UNROLL = 16  # short trailing axes (successors, actions) up to this size are un
 PER_ACTION_MIN_ELEMENTS = 1 << 16
 
 
+def backs_up_per_action(mdp) -> bool:
+    """Whether ``mdp``'s backups run per action (S·A >= ``PER_ACTION_MIN_ELEMENTS``)."""
+    return int(mdp.num_states) * int(mdp.num_actions) >= PER_ACTION_MIN_ELEMENTS
+
+
 def _max_and_sum_exp(terms):
     """For equally shaped arrays x_0..x_{n-1}: (m, Σ_i exp(x_i - m)) with m = max_i x_i (0 where
     the max is not finite, as in ``jax.nn.logsumexp``), held out of the gradient."""
@@ -102,7 +107,7 @@ class Planes:
         has_action = self.mask.any(0)
         self.policy_mask = jnp.where(has_action[None], self.mask, True)
         self.dead_end = ~has_action & ~self.terminal
-        self.per_action = self.num_states * self.num_actions >= PER_ACTION_MIN_ELEMENTS
+        self.per_action = backs_up_per_action(mdp)
 
     def expected_next(self, v: Array) -> Array:  # [S] -> [A, S]
         raise NotImplementedError

@@ -199,19 +199,25 @@ def test_rematerialised_equals_stored(x64):
     def all_cases(r):
         return [[jax.value_and_grad(lambda r: mj.log_likelihood(
                     sparse(), r, d, horizon=7, method="ziebart2008", checkpoint_every=every, **kw))(r)
-                 for every in (None, 3)]  # 3: 2 segments of 3 steps + a tail of 1 (receding: 2 + 0)
+                 # 3: 2 segments of 3 steps + a tail of 1 (receding: 2 + 0); 1: each step
+                 # checkpointed on its own (what "auto" picks for large MDPs)
+                 for every in (None, 3, 1)]
                 for kw in cases]
 
-    for (ref_v, ref_g), (v, g) in all_cases(jnp.asarray(R)):
-        np.testing.assert_allclose(v, ref_v, rtol=1e-10)
-        np.testing.assert_allclose(g, ref_g, rtol=1e-10, atol=1e-12)
+    for (ref_v, ref_g), *remat in all_cases(jnp.asarray(R)):
+        for v, g in remat:
+            np.testing.assert_allclose(v, ref_v, rtol=1e-10)
+            np.testing.assert_allclose(g, ref_g, rtol=1e-10, atol=1e-12)
         assert np.abs(np.asarray(ref_g)).max() > 1e-3
 
 
 def test_auto_checkpointing_stores_small_passes_and_segments_large_ones():
-    """checkpoint_every="auto": every step stored while T·S·A·K·batch <= 2^20 elements, else
-    segments of ⌈√T⌉ steps (the rule in maxent_jax/likelihood.py, counted by hand here)."""
-    from maxent_jax.likelihood import AUTO_STORE_ELEMENTS, segment_length
+    """checkpoint_every="auto": every step stored while T·S·A·K·batch <= 2^20 elements; else, for
+    an MDP whose backups run per action, each step checkpointed on its own (1) while the values
+    T·S·batch stay <= AUTO_STORE_VALUES_ELEMENTS; else segments of ⌈√T⌉ steps (the rule in
+    maxent_jax/likelihood.py, counted by hand here)."""
+    from maxent_jax.likelihood import AUTO_STORE_ELEMENTS, AUTO_STORE_VALUES_ELEMENTS, segment_length
+    from maxent_jax.mdp import PER_ACTION_MIN_ELEMENTS
 
     assert AUTO_STORE_ELEMENTS == 2**20
     small = sparse()  # S·A·K from the arrays' shapes
@@ -226,6 +232,16 @@ def test_auto_checkpointing_stores_small_passes_and_segments_large_ones():
     assert segment_length(AUTO_STORE_ELEMENTS // 8 + 1, "auto", dense) == math.isqrt(AUTO_STORE_ELEMENTS // 8) + 1
     assert segment_length(100, "auto") == 10 and segment_length(100, 4, small) == 4
     assert segment_length(100, None) is None
+    # large: 2^16 state-action pairs, one successor each (only the shapes count)
+    S_big = PER_ACTION_MIN_ELEMENTS // 2
+    big = mj.SparseMDP(np.zeros((S_big, 2, 1), np.int32), np.ones((S_big, 2, 1)), np.full(S_big, 1 / S_big))
+    assert big.planes().per_action and not small.planes().per_action
+    assert segment_length(16, "auto", big) is None  # 16 · 2^16 = 2^20
+    assert segment_length(17, "auto", big) == 1 and segment_length(17, "auto", small) is None
+    T = AUTO_STORE_VALUES_ELEMENTS // (S_big * 3)  # the last horizon of 3 goals' values stored
+    assert segment_length(T, "auto", big, batch=3) == 1
+    assert segment_length(T + 1, "auto", big, batch=3) == math.isqrt(T) + 1
+    assert segment_length(100, None, big) is None and segment_length(100, 4, big) == 4
 
 
 def test_goal_gradient_matches_finite_differences(x64):
