@@ -37,7 +37,9 @@ _UNROLL = 16  # short trailing axes (successors, actions) up to this size are un
 # [A, S] planes below it. Per action is what fuses at scale (the 300,000-segment city's gradient
 # step, one destination: 2.4-2.5 -> 1.7-1.8 s wall; benchmarks/README.md, round 3); on small MDPs
 # the run time is fixed costs and the per-action program compiles 1.3-1.8x slower
-# (benchmarks/compile_times.py). 2^16 lies between the sizes measured, not at a measured crossover.
+# (benchmarks/compile_times.py). Around 2^16 the two are close (peers.py's sparse MDPs, B = 4,
+# T = 50, benchmarks/README.md round 4): at S = 4096 the planes' gradient was faster (31 vs
+# 34-39 ms), at S = 16,384 (2^16 pairs) the per-action pass was (52-54 vs 59-64 ms).
 PER_ACTION_MIN_ELEMENTS = 1 << 16
 
 
