@@ -39,7 +39,6 @@ from maxent_jax.planning import (
     check_options,
     goal_boundary,
     log_policy_at,
-    log_policy_at as planning_log_policy_at,
     log_policy_from_next,
     reward_to_sa,
     soft_backup,
@@ -66,10 +65,10 @@ AUTO_STORE_ELEMENTS = 1 << 20
 # elements (1.5 GiB in float32); above it, segments of ⌈√T⌉. Per step, XLA:CPU then runs the
 # recomputed backup and its transpose from one stored [S] vector, where a segment's rematerialised
 # forward writes and reads back ~9 arrays [S] per step; and the program compiles faster (one scan
-# instead of the segments' two). The 300k city (benchmarks/README.md, round 4), against segments:
-# one destination, gradient step 3.1-4.1 -> 2.6-2.9 s CPU (median), first call 7.3-10.2 ->
-# 4.6-5.4 s; 8 destinations, first step 2.6-5.3 s shorter, the step unchanged to 18 % less CPU
-# (noisy), peak RSS 1.1 -> 2.4 GiB.
+# instead of the segments' two). The 300k city against segments (benchmarks/routing_ab.py;
+# benchmarks/README.md, round 4): the first step 35-43 % shorter for one destination and up to
+# 32 % for 8; the step's CPU within this machine's noise; for 8 destinations peak RSS
+# 1.2 -> 2.45 GiB.
 AUTO_STORE_VALUES_ELEMENTS = 400_000_000
 
 
@@ -169,37 +168,37 @@ def _one_goal_log_probs(mdp, r_sa, discount, goal, states, actions, step_mask, v
 
         v_1, _ = reverse_scan(backup, v_T, None, length=horizon - 1, every=every)
         s, a = states[:, :-1], actions
-        b = soft_backup(ops, r_as, v_1, discount, method, v_T, inputs=inputs)
         s, a = s.reshape(-1), a.reshape(-1)
-        lp = (log_policy_from_next(ops, inputs, v_1, discount, s, a, method) if ops.per_action
-              else log_policy_at(ops, b, s, a)).reshape(states[:, :-1].shape)
+        if ops.per_action:
+            lp = log_policy_from_next(ops, inputs, v_1, discount, s, a, method)
+        else:
+            lp = log_policy_at(ops, soft_backup(ops, r_as, v_1, discount, method, v_T, inputs=inputs), s, a)
+        lp = lp.reshape(states[:, :-1].shape)
         return jnp.where(step_mask, lp, 0.0).sum(-1), jnp.array(True)
     lp = _finite_log_probs_plain(mdp, r_sa, discount, v_T, states, actions, step_mask, horizon=horizon,
                                  method=method, every=every)
     return lp, jnp.array(True)
 
 
-def _log_probs_scan(ops, r_as, v_T, discount, xs, *, horizon, method, every, log_policy_at=None):
+def _log_probs_scan(ops, r_as, v_T, discount, xs, *, horizon, method, every, policy_at=None):
     """log π_t(a_t|s_t) of every step ``[T, N, ...]``, gathered inside the backward scan over
     ``xs = (s_t, a_t, mask_t)``, each ``[T, N, ...]``, rematerialised in segments of ``every``
     steps (:func:`reverse_scan`). Layout-generic: plain or batch planes.
 
-    ``log_policy_at=None``: states ``[N]`` (shared by a batch), scored from V_{t+1} at those
+    ``policy_at=None``: states ``[N]`` (shared by a batch), scored from V_{t+1} at those
     states (:func:`~maxent_jax.planning.log_policy_from_next`) for MDPs whose backups run per
     action, else from the step's backup (:func:`~maxent_jax.planning.log_policy_at`). Else
-    ``log_policy_at(ops, backup, s, a)`` (batch planes with per-element states,
-    ``_batching.each_column``)."""
+    ``policy_at(ops, backup, s, a)`` (batch planes with per-element states,
+    ``_batching.each_column(log_policy_at)``)."""
     inputs = backup_inputs(ops, r_as, discount, method)
 
     def step(v_next, x):
         s_t, a_t, m_t = x
         b = soft_backup(ops, r_as, v_next, discount, method, v_T, inputs=inputs)
-        if log_policy_at is None and ops.per_action:
+        if policy_at is None and ops.per_action:
             lp = log_policy_from_next(ops, inputs, v_next, discount, s_t, a_t, method)
-        elif log_policy_at is None:
-            lp = planning_log_policy_at(ops, b, s_t, a_t)
         else:
-            lp = log_policy_at(ops, b, s_t, a_t)
+            lp = (policy_at or log_policy_at)(ops, b, s_t, a_t)
         return b.v, jnp.where(m_t, lp, 0.0)
 
     return reverse_scan(step, v_T, xs, length=horizon, every=every)[1]
@@ -231,7 +230,7 @@ def _finite_log_probs_batched(mdp, r_sa, discount, v_T, states, actions, step_ma
         xs = (states[:, :horizon].T, actions.T, step_mask.T[..., None])
         at = None  # the shared states scored as the plain pass scores them
     lp = _log_probs_scan(_batching.batch_planes(mdp), r_as, v_T, discount, xs, horizon=horizon, method=method,
-                         every=every, log_policy_at=at)
+                         every=every, policy_at=at)
     return lp.sum(0).T
 
 
@@ -263,7 +262,7 @@ def _finite_log_probs_goals(mdp, r_sa, discount, goals, v_T, states, actions, st
     xs = (jnp.transpose(states[:, :, :horizon], (2, 1, 0)), jnp.transpose(actions, (2, 1, 0)),
           jnp.transpose(step_mask, (2, 1, 0)))
     lp = _log_probs_scan(ops, r_sa.T[..., None], _batching.innermost(v_T), discount, xs, horizon=horizon,
-                         method=method, every=every, log_policy_at=_batching.each_column(log_policy_at))
+                         method=method, every=every, policy_at=_batching.each_column(log_policy_at))
     return lp.sum(0).T
 
 

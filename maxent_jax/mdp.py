@@ -48,16 +48,30 @@ def backs_up_per_action(mdp) -> bool:
     return int(mdp.num_states) * int(mdp.num_actions) >= PER_ACTION_MIN_ELEMENTS
 
 
-def _max_and_sum_exp(terms):
-    """For equally shaped arrays x_0..x_{n-1}: (m, Σ_i exp(x_i - m)) with m = max_i x_i (0 where
-    the max is not finite, as in ``jax.nn.logsumexp``), held out of the gradient."""
+def max_exps_and_total(terms, *, finite_max=False):
+    """For equally shaped arrays x_0..x_{n-1}: ``(m, [exp(x_i - m)], Σ_i exp(x_i - m))`` with
+    m = max_i x_i held out of the gradient (``finite_max``: 0 where the max is not finite, as in
+    ``jax.nn.logsumexp``).
+
+    The reductions are n - 1 elementwise ops, not ``jnp.max`` / ``jnp.sum`` over a stacked axis:
+    XLA:CPU hands those to a library kernel that took 6 ms per call at S = 100,000 (16 ns per
+    element; see benchmarks/README.md)."""
     m = terms[0]
     for x in terms[1:]:
         m = jnp.maximum(m, x)
-    m = jax.lax.stop_gradient(jnp.where(jnp.isfinite(m), m, 0.0))
-    total = jnp.exp(terms[0] - m)
-    for x in terms[1:]:
-        total = total + jnp.exp(x - m)
+    if finite_max:
+        m = jnp.where(jnp.isfinite(m), m, 0.0)
+    m = jax.lax.stop_gradient(m)
+    exps = [jnp.exp(x - m) for x in terms]
+    total = exps[0]
+    for e in exps[1:]:
+        total = total + e
+    return m, exps, total
+
+
+def _max_and_sum_exp(terms):
+    """``(m, Σ_i exp(x_i - m))`` of :func:`max_exps_and_total`, m finite."""
+    m, _, total = max_exps_and_total(terms, finite_max=True)
     return m, total
 
 

@@ -22,6 +22,7 @@ import numpy as np
 from maxent_jax import _batching
 from maxent_jax import _goals
 from maxent_jax import _validation as V
+from maxent_jax.mdp import max_exps_and_total
 
 Array = jax.Array
 
@@ -144,25 +145,19 @@ class Backup(NamedTuple):
     log_total: Array
 
 
-class BackupInputs(NamedTuple):
-    """The part of a soft backup that is the same at every step: ``reward``, the reward plus the
-    discounted constant part of the continuation (log P for one successor per action), NEG at
-    impossible actions; per action (A arrays ``[S]``) when ``ops.per_action``, else planes
-    ``[A, S]``."""
-
-    reward: object
-
-
-def backup_inputs(ops, r_as: Array, discount, method: str) -> BackupInputs:
-    """:class:`BackupInputs` of the reward ``r_as`` ``[A, S]``: computed once, outside a backward
-    scan, so that the masks and log-probabilities are not read again at every step."""
+def backup_inputs(ops, r_as: Array, discount, method: str):
+    """The part of a soft backup that is the same at every step, computed once outside a backward
+    scan so that the masks and log-probabilities are not read again at every step: the reward
+    ``r_as`` ``[A, S]`` plus the discounted constant part of the continuation (log P for one
+    successor per action), NEG at impossible actions; a list of A arrays ``[S]`` when
+    ``ops.per_action``, else planes ``[A, S]``."""
     offsets = ops.continuation_offsets(method)
     if offsets is not None:
         r_as = r_as + discount * jnp.stack(offsets)
     reward = jnp.where(ops.mask, r_as, V.NEG).astype(r_as.dtype)
     if ops.per_action:
-        return BackupInputs([reward[a] for a in range(ops.num_actions)])
-    return BackupInputs(reward)
+        return [reward[a] for a in range(ops.num_actions)]
+    return reward
 
 
 def _q_values(reward, cont, discount):
@@ -179,33 +174,18 @@ def _q_values(reward, cont, discount):
     return out
 
 
-def _max_and_log_total(xs):
-    """``(m, exp(x - m), Σ_a exp(x_a - m))`` over the actions of ``xs`` (a list of per-action
-    arrays, or planes ``[A, ...]``), m = max_a x_a held out of the gradient (finite: every
-    state keeps one policy action, NEG at worst).
-
-    The reductions over actions are A - 1 elementwise ops, not ``jnp.max(x, 0)`` /
-    ``jnp.sum(x, 0)``: XLA:CPU hands those to a library kernel that took 6 ms per call at
-    S = 100,000 (16 ns per element; see benchmarks/README.md)."""
-    rows = xs if isinstance(xs, list) else [xs[a] for a in range(xs.shape[0])]
-    m = rows[0]
-    for x in rows[1:]:
-        m = jnp.maximum(m, x)
-    m = jax.lax.stop_gradient(m)
+def _max_exps_and_total(xs):
+    """:func:`maxent_jax.mdp.max_exps_and_total` over the actions of ``xs``: a list of per-action
+    arrays (exps a list), or planes ``[A, ...]`` (exps planes). m is finite: every state keeps
+    one policy action, NEG at worst."""
     if isinstance(xs, list):
-        es = [jnp.exp(x - m) for x in xs]
-        e_rows = es
-    else:
-        es = jnp.exp(xs - m)
-        e_rows = [es[a] for a in range(xs.shape[0])]
-    total = e_rows[0]
-    for e in e_rows[1:]:
-        total = total + e
-    return m, es, total
+        return max_exps_and_total(xs)
+    m, exps, total = max_exps_and_total([xs[a] for a in range(xs.shape[0])])
+    return m, jnp.stack(exps), total
 
 
 def soft_backup(ops, r_as: Array, v_next: Array, discount, method: str, v_terminal=0.0,
-                inputs: Optional[BackupInputs] = None) -> Backup:
+                inputs=None) -> Backup:
     """One step of the soft Bellman recursion from V_{t+1} ``[S]``, on action planes
     (``ops = mdp.planes()``, ``r_as`` = the reward ``[A, S]``; ``inputs``: its
     :func:`backup_inputs`, computed here when not given).
@@ -223,13 +203,13 @@ def soft_backup(ops, r_as: Array, v_next: Array, discount, method: str, v_termin
     # finite (NEG at worst) and no NaN appears; states from which every action is impossible get
     # a uniform policy over their valid actions.
     cont = ops.continuations(v_next, method) if ops.per_action else ops.continuation_planes(v_next, method)
-    q = _q_values(inputs.reward, cont, discount)
+    q = _q_values(inputs, cont, discount)
     pmask = ops.policy_mask
     if ops.per_action:
         xs = [jnp.where(pmask[a], q_a, -jnp.inf) for a, q_a in enumerate(q)]
     else:
         xs = jnp.where(pmask, q, -jnp.inf)
-    m, es, total = _max_and_log_total(xs)
+    m, es, total = _max_exps_and_total(xs)
     log_total = jnp.log(total)
     v = jnp.where(ops.terminal, v_terminal, m + log_total)
     x = jnp.stack(xs) if ops.per_action else xs
@@ -256,7 +236,7 @@ def log_policy_at(ops, b: Backup, s: Array, a: Array) -> Array:
     return jnp.where(valid, lp, V.NEG)
 
 
-def log_policy_from_next(ops, inputs: BackupInputs, v_next: Array, discount, s: Array, a: Array,
+def log_policy_from_next(ops, inputs, v_next: Array, discount, s: Array, a: Array,
                          method: str) -> Array:
     """``log_policy_at(ops, soft_backup(...), s, a)``, the backup from ``v_next`` (with
     ``inputs``, its :func:`backup_inputs`), computed at the N states ``s`` only: Q of all A
@@ -271,11 +251,11 @@ def log_policy_from_next(ops, inputs: BackupInputs, v_next: Array, discount, s: 
     per_state = jnp.ndim(discount) == 1 and jnp.ndim(v_next) == 1
     d = discount[s] if per_state else discount
     A = ops.num_actions
-    reward = inputs.reward if isinstance(inputs.reward, list) else [inputs.reward[k] for k in range(A)]
+    reward = inputs if isinstance(inputs, list) else [inputs[k] for k in range(A)]
     q = _q_values([r[s] for r in reward],
                   [ops.continuation_at(v_next, s, jnp.full(s.shape, k), method) for k in range(A)], d)
     xs = [jnp.where(ops.policy_mask[k, s], q_k, -jnp.inf) for k, q_k in enumerate(q)]
-    m, _, total = _max_and_log_total(xs)
+    m, _, total = _max_exps_and_total(xs)
     q_a = q[0]
     for k in range(1, A):
         q_a = jnp.where((a == k).reshape(a.shape + (1,) * (q_a.ndim - a.ndim)), q[k], q_a)
