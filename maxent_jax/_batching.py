@@ -51,6 +51,17 @@ class _SparseBatchPlanes(_SparsePlanes):
     def _column(self, x):
         return x[..., None]
 
+    def continuation_at(self, v, s, a, method):
+        """Shared states ``s``, ``a`` ``[N]``: ``[N, M]``; or each batch element's own, ``[N, M]``
+        (element m reads column m of ``v``)."""
+        if s.ndim == 1:
+            return super().continuation_at(v, s, a, method)
+        column = jnp.arange(v.shape[-1])
+        if self.successors.shape[0] > _UNROLL:
+            return self.continuation_planes(v, method)[a, s, column]
+        return self._continuation(v, self.successors[:, a, s], self.probabilities[:, a, s], method,
+                                  lambda v, i: v[i, column], column=lambda x: x)
+
     def push_forward(self, d_as):  # [A, S, M] -> [S, M]
         # A scatter-add of whole rows: M contiguous values per index (0.4 ns per value at S = 4096,
         # M = 64, against 3.5 ns for the per-element scatters of a plain vmap; see

@@ -185,12 +185,18 @@ def _log_probs_scan(ops, r_as, v_T, discount, xs, *, horizon, method, every, pol
     ``xs = (s_t, a_t, mask_t)``, each ``[T, N, ...]``, rematerialised in segments of ``every``
     steps (:func:`reverse_scan`). Layout-generic: plain or batch planes.
 
-    ``policy_at=None``: states ``[N]`` (shared by a batch), scored from V_{t+1} at those
-    states (:func:`~maxent_jax.planning.log_policy_from_next`) for MDPs whose backups run per
-    action, else from the step's backup (:func:`~maxent_jax.planning.log_policy_at`). Else
-    ``policy_at(ops, backup, s, a)`` (batch planes with per-element states,
-    ``_batching.each_column(log_policy_at)``)."""
+    ``policy_at=None``: states ``[N]`` (shared by a batch), scored from V_{t+1} at those states
+    (:func:`~maxent_jax.planning.log_policy_from_next`) for MDPs whose backups run per action
+    (there also per-element states ``[N, M]`` of batch planes), else from the step's backup
+    (:func:`~maxent_jax.planning.log_policy_at`). Else ``policy_at(ops, backup, s, a)`` (batch
+    planes with per-element states, ``_batching.each_column(log_policy_at)``)."""
     inputs = backup_inputs(ops, r_as, discount, method)
+    if ops.per_action:
+        # A reward shared by a batch ([S, 1] per action, the goals') enters the scan broadcast to
+        # the values' [S, M]: reverse mode then accumulates its cotangent per element and sums
+        # it over the batch once, after the scan, instead of reducing [S, M] -> [S, 1] at every
+        # step (a library reduction kernel on XLA:CPU, ~7 ms per action per step at 300k, M = 8).
+        inputs = [jnp.broadcast_to(r, jnp.broadcast_shapes(r.shape, v_T.shape)) for r in inputs]
 
     def step(v_next, x):
         s_t, a_t, m_t = x
@@ -261,8 +267,11 @@ def _finite_log_probs_goals(mdp, r_sa, discount, goals, v_T, states, actions, st
     ops = goal_planes(mdp, goals)
     xs = (jnp.transpose(states[:, :, :horizon], (2, 1, 0)), jnp.transpose(actions, (2, 1, 0)),
           jnp.transpose(step_mask, (2, 1, 0)))
+    # Per action, each goal's trajectories are scored from V_{t+1} at their own states
+    # (log_policy_from_next on per-column states); on planes, from the step's backup.
+    at = None if ops.per_action else _batching.each_column(log_policy_at)
     lp = _log_probs_scan(ops, r_sa.T[..., None], _batching.innermost(v_T), discount, xs, horizon=horizon,
-                         method=method, every=every, policy_at=_batching.each_column(log_policy_at))
+                         method=method, every=every, policy_at=at)
     return lp.sum(0).T
 
 

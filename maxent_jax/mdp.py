@@ -235,18 +235,19 @@ class _SparsePlanes(Planes):
         log_p = log_probabilities(self.probabilities[0])
         return [self._column(log_p[a]) for a in range(self.num_actions)]
 
-    def _continuation(self, v, succ, p, method, take):
+    def _continuation(self, v, succ, p, method, take, column=None):
         # one action's successor slots: succ, p [B, N] (N = S in a backup, the demonstrated
-        # states in continuation_at)
+        # states in continuation_at); column: how p broadcasts against take's values
+        column = column or self._column
         if method == "causal":
-            x = self._column(p[0]) * take(v, succ[0])
+            x = column(p[0]) * take(v, succ[0])
             for b in range(1, succ.shape[0]):
-                x = x + self._column(p[b]) * take(v, succ[b])
+                x = x + column(p[b]) * take(v, succ[b])
             return x
         if succ.shape[0] == 1:
             return take(v, succ[0])  # log P is in continuation_offsets
         log_p = log_probabilities(p)
-        return logsumexp_list([self._column(log_p[b]) + take(v, succ[b]) for b in range(succ.shape[0])])
+        return logsumexp_list([column(log_p[b]) + take(v, succ[b]) for b in range(succ.shape[0])])
 
     def continuations(self, v, method):
         if self.successors.shape[0] > _UNROLL:

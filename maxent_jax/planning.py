@@ -236,6 +236,15 @@ def log_policy_at(ops, b: Backup, s: Array, a: Array) -> Array:
     return jnp.where(valid, lp, V.NEG)
 
 
+def _at_states(x: Array, s: Array) -> Array:
+    """``x`` ``[S, ...]`` at the states ``s``: shared states ``[N]`` give ``x[s]``; per-column
+    states ``[N, M]`` of batch planes (``x`` ``[S, M]``, or ``[S, 1]`` shared by the batch) give
+    ``[N, M]``, column m at ``s[:, m]``."""
+    if s.ndim == 1 or x.ndim == 1:
+        return x[s]
+    return x[s, jnp.arange(s.shape[-1]) if x.shape[-1] != 1 else 0]
+
+
 def log_policy_from_next(ops, inputs, v_next: Array, discount, s: Array, a: Array,
                          method: str) -> Array:
     """``log_policy_at(ops, soft_backup(...), s, a)``, the backup from ``v_next`` (with
@@ -246,23 +255,28 @@ def log_policy_from_next(ops, inputs, v_next: Array, discount, s: Array, a: Arra
     but V, and XLA:CPU runs the step as one loop over states (the likelihood uses it for
     MDPs whose backups run per action; its program is larger to compile than
     :func:`log_policy_at`'s, which small MDPs keep). Layout-generic: plain planes (``v_next``
-    ``[S]``; ``discount`` a scalar or ``[S]``, one per state) or batch planes with shared states
-    (``v_next`` ``[S, M]``, ``discount`` a scalar or ``[M]``; returns ``[N, M]``)."""
+    ``[S]``; ``discount`` a scalar or ``[S]``, one per state), batch planes with shared states
+    (``v_next`` ``[S, M]``, ``s``, ``a`` ``[N]``, ``discount`` a scalar or ``[M]``; returns
+    ``[N, M]``), or batch planes with each element's own states (``s``, ``a`` ``[N, M]``: column
+    m of ``v_next`` scored at ``s[:, m]``; ``discount`` a scalar; returns ``[N, M]``)."""
     per_state = jnp.ndim(discount) == 1 and jnp.ndim(v_next) == 1
     d = discount[s] if per_state else discount
     A = ops.num_actions
     reward = inputs if isinstance(inputs, list) else [inputs[k] for k in range(A)]
-    q = _q_values([r[s] for r in reward],
+    q = _q_values([_at_states(r, s) for r in reward],
                   [ops.continuation_at(v_next, s, jnp.full(s.shape, k), method) for k in range(A)], d)
-    xs = [jnp.where(ops.policy_mask[k, s], q_k, -jnp.inf) for k, q_k in enumerate(q)]
+    mask = [_at_states(ops.policy_mask[k], s) for k in range(A)]
+    xs = [jnp.where(mask[k], q_k, -jnp.inf) for k, q_k in enumerate(q)]
     m, _, total = _max_exps_and_total(xs)
-    q_a = q[0]
+    q_a, valid = q[0], mask[0]
+    expand = lambda x: x.reshape(x.shape + (1,) * (q_a.ndim - a.ndim))  # noqa: E731
     for k in range(1, A):
-        q_a = jnp.where((a == k).reshape(a.shape + (1,) * (q_a.ndim - a.ndim)), q[k], q_a)
-    valid = ops.policy_mask[a, s] & ~ops.dead_end[s]
-    n_valid = ops.policy_mask[:, s].sum(0).astype(q_a.dtype)
+        q_a = jnp.where(expand(a == k), q[k], q_a)
+        valid = jnp.where(expand(a == k), mask[k], valid)
+    valid = valid & ~_at_states(ops.dead_end, s)
+    n_valid = sum(x.astype(q_a.dtype) for x in mask)
     lp = (jnp.where(valid, q_a, -jnp.inf) - m) - jnp.log(total)
-    lp = jnp.where(ops.terminal[s], -jnp.log(n_valid), lp)
+    lp = jnp.where(_at_states(ops.terminal, s), -jnp.log(n_valid), lp)
     return jnp.where(valid, lp, V.NEG)
 
 
