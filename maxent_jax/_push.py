@@ -38,10 +38,10 @@ def plain_push(x, prob, succ):
     """The same computation in ``jnp`` (the primitive's implementation and its reference)."""
     S = succ.shape[-1]
     tail = x.shape[2:]
-    out = jnp.zeros((S,) + tail, x.dtype)
-    for b in range(succ.shape[0]):
-        out = out.at[succ[b].reshape(-1)].add((_expand(prob[b], x) * x).reshape((-1,) + tail))
-    return out
+    # One scatter-add of all B·A·S updates, computed in one elementwise pass: per successor slot,
+    # XLA:CPU recomputed the mass x in each slot's update (4 passes at B = 4).
+    updates = (prob.reshape(prob.shape + (1,) * (x.ndim - 2)) * x[None]).reshape((-1,) + tail)
+    return jnp.zeros((S,) + tail, x.dtype).at[succ.reshape(-1)].add(updates)
 
 
 _push_p = Primitive("maxent_push_rows")

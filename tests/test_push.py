@@ -24,10 +24,19 @@ def _close(a, b):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-12, atol=1e-12)
 
 
+def _loop_push(x, prob, succ):
+    """The forward step as one scatter-add per successor slot (``plain_push`` does one for all
+    slots): the reference, independent of the primitive's implementation."""
+    out = jnp.zeros((succ.shape[-1],) + x.shape[2:], x.dtype)
+    for b in range(succ.shape[0]):
+        out = out.at[succ[b].reshape(-1)].add((P._expand(prob[b], x) * x).reshape((-1,) + x.shape[2:]))
+    return out
+
+
 def _pair(v, x, prob, use_primitives):
     """A scalar through all three operations: gather rows, push forward, scatter rows."""
     take = P.take_rows if use_primitives else P.plain_take
-    push = P.push_rows if use_primitives else P.plain_push
+    push = P.push_rows if use_primitives else _loop_push
     add = P.add_rows if use_primitives else (lambda a, i, n: P.plain_add(a, i, num_rows=n))
     g = take(v, SUCC[0])                         # [A, S]
     d = push(x * jnp.tanh(g), prob, SUCC)        # [S]
