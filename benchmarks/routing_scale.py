@@ -14,7 +14,9 @@ step, then the same for the forward pass alone (the log-likelihood without its g
 time and process CPU time (all threads; wall time depends on how many cores are free), and the
 process's peak resident memory (``ru_maxrss``) after the gradient steps. Last, the issue's "exp
 bound" (destinations x T x transitions x 4 passes x 3 transcendental ops, at the cost of one
-``jnp.exp`` per element measured in the same process) and its fraction of the gradient step.
+``jnp.exp`` per element measured in the same process) and its fraction of the gradient step, and
+the step's primitive floor (``primitive_floor``: the gathers, log-sum-exp, exps and scatter-adds
+a step is made of, each timed alone on this MDP in the same process).
 ``--profile N``: then one more gradient step under ``jax.profiler``, and its N costliest events
 (XLA fusions, per step and per call; benchmarks/hotspots.py's trace summary).
 """
@@ -29,7 +31,7 @@ import numpy as np
 
 # benchmarks/batched.py's timer and hotspots.py's trace summary (a script's own folder is on
 # sys.path)
-from batched import median_time
+from batched import median_time, median_times
 from hotspots import trace_summary
 
 import maxent_jax as mj
@@ -38,6 +40,51 @@ from maxent_jax.routing import city, drivers, features, maxent
 
 def peak_gib():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
+
+
+def primitive_floor(mdp, horizon: int, reps: int = 3):
+    """Per destination and step (ms of process CPU time, median of ``reps``), the costs of the
+    primitives one backup step is made of, each as a jitted ``lax.scan`` of ``horizon`` steps on
+    this MDP's own successor arrays: the A successor gathers V[succ_a], the log-sum-exp over the
+    A actions (A exps, a log, the max), A exps alone, and the A scatter-adds of reverse mode.
+
+    The gradient with each step checkpointed (the default at this scale) runs per destination
+    and step a forward backup (gathers + log-sum-exp), its recomputation in reverse mode (gathers
+    + exps) and the transpose (scatter-adds); ``floor`` is their sum: what the step costs if
+    nothing else ran (no masks, selects, products or accumulations)."""
+    succ = jnp.asarray(mdp.successors[..., 0].T)  # [A, S]
+    A, S = succ.shape
+    rng = np.random.default_rng(0)
+    r = jnp.asarray(-rng.uniform(0.5, 1.5, size=(A, S)), jnp.float32)
+    v0 = jnp.asarray(-rng.uniform(0.0, 50.0, size=S), jnp.float32)
+
+    def gathers(v):
+        return sum(v[succ[a]] for a in range(A)) * 0.25 - 0.1
+
+    def log_sum_exp(v):
+        xs = [r[a] + v for a in range(A)]
+        m = xs[0]
+        for x in xs[1:]:
+            m = jnp.maximum(m, x)
+        return m + jnp.log(sum(jnp.exp(x - m) for x in xs)) - 1.0
+
+    def exps(v):
+        return sum(jnp.exp(r[a] + 0.01 * v) for a in range(A)) - 3.0
+
+    def scatters(v):
+        out = jnp.zeros(S, v.dtype)
+        for a in range(A):
+            out = out.at[succ[a]].add(r[a] * v)
+        return 0.3 * out
+
+    ms = {}
+    for name, body in (("gathers", gathers), ("log-sum-exp", log_sum_exp), ("exps", exps),
+                       ("scatter-adds", scatters)):
+        fn = jax.jit(lambda v, body=body: jax.lax.scan(lambda c, _: (body(c), None), v, None,
+                                                       length=horizon)[0])
+        ms[name] = median_times(fn, (v0,), reps)[1] / horizon * 1e3
+    ms["floor"] = 2 * ms["gathers"] + ms["log-sum-exp"] + ms["exps"] + ms["scatter-adds"]
+    return ms
 
 
 def _every(text):
@@ -139,6 +186,15 @@ def main(argv=None):
     rows.append(("exp bound: G x T x transitions x 4 passes x 3 ops [s]", bound))
     rows.append(("exp bound / gradient step CPU time", bound / grad_cpu))
     rows.append(("forward pass / gradient step (CPU)", fwd_cpu / grad_cpu))
+    # The floor of this formulation: per destination and step, the primitives the gradient
+    # cannot do without (primitive_floor), timed in this process on this MDP.
+    floor = primitive_floor(mdp, T)
+    for name in ("gathers", "log-sum-exp", "exps", "scatter-adds"):
+        rows.append((f"per destination and step: {name}, CPU [ms]", floor[name]))
+    floor_s = G * T * floor["floor"] * 1e-3
+    rows.append(("primitive floor: G x T x (2 gathers + log-sum-exp + exps + scatter-adds), CPU [s]",
+                 floor_s))
+    rows.append(("gradient step CPU time / primitive floor", grad_cpu / floor_s))
     print(f"mean log-prob {float(out[0]):.6f}, |grad| {np.linalg.norm(out[1]):.6f}", flush=True)
     print(f"\n| stage ({net.num_segments} segments, {net.num_transitions} transitions, "
           f"{G} destinations, T = {T}) | value |")
