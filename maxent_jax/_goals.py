@@ -37,11 +37,14 @@ def check_goals(goal, num_states: int, name: str = "goal"):
 
 # Goals per chunk for goal_batch_size="auto". A chunk of several goals runs as one pass on
 # batch-innermost planes (likelihood._finite_log_probs_goals: one row of G values per successor
-# gather). On XLA:CPU that pass still costs more per goal than one goal at a time: 20,000-segment
-# city, 8 goals, gradient step (benchmarks/routing_scale.py --segments 20000 [--goal-batch-size 8],
-# CPU time): 1.38 s one goal at a time, 1.90 s in one chunk of 8 (with stacked action planes,
-# before issue 19's per-action backups: 1.99 s and 4.97 s). So CPU runs goals one at a time. Accelerators take
-# chunks of 8: a guess, not measured (no accelerator was lent to time it).
+# gather, each goal's trajectories scored at their own states). On XLA:CPU that pass costs about
+# what one goal at a time does at 20,000 segments and more at 300k, where the [S, G] arrays no
+# longer fit the cache: gradient step, 8 goals, CPU time (benchmarks/routing_scale.py [--segments
+# 20000] [--goal-batch-size G], runs minutes apart, benchmarks/README.md round 5): at 20k 1.28 and
+# 1.03 s one goal at a time, 1.19 and 1.46 s in one chunk of 8 (1.38 against 1.90 s before the
+# per-column scoring); at 300k 18.6 s one at a time, 20.8 s in chunks of 2, 23.0 s in one chunk
+# of 8. So CPU runs goals one at a time. Accelerators take chunks of 8: a guess, not measured (no
+# accelerator was lent to time it).
 AUTO_BATCH = {"cpu": 1}
 AUTO_BATCH_OTHER = 8
 

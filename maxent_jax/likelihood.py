@@ -489,8 +489,9 @@ def log_likelihood(
       goal_batch_size: distinct goals processed at a time (a ``lax.map`` over chunks; a chunk of
         several goals is one pass on batch-innermost planes, values ``[S, G]``): the memory that
         grows with the number of destinations is that of this many passes. None: all at once;
-        ``"auto"``: 1 on CPU (where a chunk of 8 costs ~1.4x per goal what one goal at a time
-        does; see ``maxent_jax/_goals.py``), 8 on accelerators (not measured).
+        ``"auto"``: 1 on CPU (where a chunk costs as much per goal as one goal at a time at
+        20,000 states and more at 300,000; see ``maxent_jax/_goals.py``), 8 on accelerators
+        (not measured).
       checkpoint_every: rematerialisation of the backward scan for reverse mode: ``"auto"``
         (store every step when T·S·A·K <= 2^20 elements, K successors per action, dense K = 1,
         times the number of distinct goals or of rewards in a batch; else, on MDPs whose
