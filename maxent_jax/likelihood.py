@@ -31,7 +31,7 @@ import jax.numpy as jnp
 from maxent_jax import _batching
 from maxent_jax import _goals
 from maxent_jax.demonstrations import Demonstrations
-from maxent_jax.mdp import backs_up_per_action
+from maxent_jax.mdp import TabularMDP, backs_up_per_action
 from maxent_jax.planning import (
     _soft_infinite,
     backup_inputs,
@@ -267,9 +267,11 @@ def _finite_log_probs_goals(mdp, r_sa, discount, goals, v_T, states, actions, st
     ops = goal_planes(mdp, goals)
     xs = (jnp.transpose(states[:, :, :horizon], (2, 1, 0)), jnp.transpose(actions, (2, 1, 0)),
           jnp.transpose(step_mask, (2, 1, 0)))
-    # Per action, each goal's trajectories are scored from V_{t+1} at their own states
-    # (log_policy_from_next on per-column states); on planes, from the step's backup.
-    at = None if ops.per_action else _batching.each_column(log_policy_at)
+    # Per action on a sparse MDP, each goal's trajectories are scored from V_{t+1} at their own
+    # states (log_policy_from_next on per-column states); on planes, and on a dense MDP (whose
+    # continuation at a few states is a row of P times V, per goal), from the step's backup.
+    per_column = ops.per_action and not isinstance(mdp, TabularMDP)
+    at = None if per_column else _batching.each_column(log_policy_at)
     lp = _log_probs_scan(ops, r_sa.T[..., None], _batching.innermost(v_T), discount, xs, horizon=horizon,
                          method=method, every=every, policy_at=at)
     return lp.sum(0).T

@@ -157,8 +157,13 @@ class Planes:
         return [x[a] for a in range(self.num_actions)]
 
     def continuation_at(self, v: Array, s: Array, a: Array, method: str) -> Array:
-        """:meth:`continuations` of action ``a[n]`` at state ``s[n]`` only (int ``[N]``): ``[N]``."""
-        return self.continuation_planes(v, method)[a, s]
+        """:meth:`continuations` of action ``a[n]`` at state ``s[n]`` only (int ``[N]``): ``[N]``
+        (``[N, M]`` for batch values ``[S, M]``; per-column ``s``, ``a`` ``[N, M]``: column m
+        at ``s[:, m]``)."""
+        x = self.continuation_planes(v, method)
+        if s.ndim == 2 and jnp.ndim(v) == 2:
+            return x[a, s, jnp.arange(v.shape[-1])]
+        return x[a, s]
 
 
 class _DensePlanes(Planes):

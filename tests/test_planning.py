@@ -313,7 +313,8 @@ def test_per_action_continuations_equal_the_planes(x64, mdp_kind, method, succes
     """``Planes.continuations`` (one array per action, what soft_backup runs on per action) plus
     ``continuation_offsets`` equal ``expected_next`` / ``log_expected_next``, for plain planes
     (values [S]) and batch planes (values [S, M]); ``continuation_planes`` stacks them and
-    ``continuation_at`` equals them at given (state, action) pairs."""
+    ``continuation_at`` equals them at given (state, action) pairs, shared by the batch or each
+    column's own (per-column states [N, M], what a chunk of goals scores)."""
     from maxent_jax import _batching
 
     arrays, _, v_next = _backup_case(successors)
@@ -333,6 +334,12 @@ def test_per_action_continuations_equal_the_planes(x64, mdp_kind, method, succes
             np.testing.assert_array_equal(np.asarray(stacked[a]), np.asarray(conts[a]))
             at = ops.continuation_at(v, s, jnp.full(s.shape, a), method)
             np.testing.assert_allclose(np.asarray(at), np.asarray(conts[a][s]), rtol=1e-12, atol=1e-12)
+    ops, stacked = _batching.batch_planes(mdp), _batching.batch_planes(mdp).continuation_planes(vs, method)
+    s_cols = jnp.stack([s, s[::-1], jnp.roll(s, 2)], axis=-1)  # [N, M]: column m's own states
+    a_cols = jnp.asarray(np.arange(15).reshape(5, 3) % 3)
+    at = ops.continuation_at(vs, s_cols, a_cols, method)
+    ref = [[stacked[a_cols[n, m], s_cols[n, m], m] for m in range(3)] for n in range(5)]
+    np.testing.assert_allclose(np.asarray(at), np.asarray(ref), rtol=1e-12, atol=1e-12)
 
 
 # ----------------------------------------------------------------------------------------------
