@@ -54,11 +54,9 @@ class _SparseBatchPlanes(_SparsePlanes):
     def continuation_at(self, v, s, a, method):
         """Shared states ``s``, ``a`` ``[N]``: ``[N, M]``; or each batch element's own, ``[N, M]``
         (element m reads column m of ``v``)."""
-        if s.ndim == 1:
+        if s.ndim == 1 or self.successors.shape[0] > _UNROLL:
             return super().continuation_at(v, s, a, method)
         column = jnp.arange(v.shape[-1])
-        if self.successors.shape[0] > _UNROLL:
-            return self.continuation_planes(v, method)[a, s, column]
         return self._continuation(v, self.successors[:, a, s], self.probabilities[:, a, s], method,
                                   lambda v, i: v[i, column], column=lambda x: x)
 
