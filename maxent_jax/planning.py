@@ -313,8 +313,14 @@ def shortest_path_values(mdp, r_sa, discount, is_goal, *, max_iterations: int) -
     Hard value iteration to the goal (Bellman-Ford: V_k = the best path of at most k steps) from
     V_0 = 0 at ``is_goal`` and NEG elsewhere; terminal non-goal states keep NEG. It stops when
     no value changes (exactly: the hard max repeats its arithmetic), after at most
-    ``max_iterations`` sweeps. NEG where no goal is reachable. Rewards must not form a positive
-    cycle (the best path would be unbounded; then the sweeps stop at ``max_iterations``).
+    ``max_iterations`` sweeps, and undiscounted after at most S + 1: a best path without a
+    positive cycle is a simple path of at most S - 1 moves, so by then the values have stopped
+    changing unless a cycle of positive reward makes them grow without bound. NEG where no goal
+    is reachable. Rewards must not form a positive cycle (the best path would be unbounded; the
+    values returned are then those of the last sweep, meaningless). Why the S + 1 cap: an
+    L-BFGS line search that tries negative route costs creates such cycles, and 10,000 sweeps of
+    the 1,480-segment city with their tangent solve took 14.5 s for that one evaluation (the
+    "H = 2 anomaly" of docs/routing.md).
 
     Differentiated, not under ``stop_gradient``: with a finite horizon the likelihood depends on
     the reward through this boundary (RHIP with H = 1 has almost all its dependence here), and
@@ -324,6 +330,11 @@ def shortest_path_values(mdp, r_sa, discount, is_goal, *, max_iterations: int) -
     the goal, so it ends after as many iterations as the longest best path has moves.
     """
     v_goal = jnp.where(is_goal, 0.0, V.NEG).astype(r_sa.dtype)
+    # Undiscounted, S + 1 sweeps settle every best path (see above), and S + 1 iterations solve
+    # the tangent system (the greedy map is nilpotent of order <= S); discounted, the iteration
+    # converges geometrically and only max_iterations bounds it.
+    cap = jnp.where(jnp.min(jnp.asarray(discount)) >= 1.0,
+                    min(int(max_iterations), int(mdp.num_states) + 1), int(max_iterations))
 
     def bellman(v):
         return _hard_backup(mdp, r_sa, v, discount, v_goal)[1]
@@ -333,20 +344,27 @@ def shortest_path_values(mdp, r_sa, discount, is_goal, *, max_iterations: int) -
     # beyond 1e29, so it would stop after one sweep). The tangent iteration, which computes
     # (J x - x) + x and can wobble in the last bits, stops at _fixed_point_iterate's rounding
     # floor (an exact-repeat rule ran it to max_iterations: 180 ms per goal on the DRT map).
+    #
+    # A sweep is the Bellman backup itself, not the residual plus v: (b - v) + v rounds to 0 where
+    # v is still NEG and b is finite, so states entered the iteration at 0, above their best
+    # path, and the overestimate took more sweeps to wash out than the S + 1 that bound plain
+    # Bellman-Ford (custom_root differentiates through the residual, never through this solve).
     def solve(f, v0):
+        del f
+
         def cond(c):
             k, _, changed = c
-            return changed & (k < max_iterations)
+            return changed & (k < cap)
 
         def body(c):
             k, v, _ = c
-            v_new = f(v) + v
+            v_new = bellman(v)
             return k + 1, v_new, jnp.any(v_new != v)
 
         return jax.lax.while_loop(cond, body, (jnp.array(0), v0, jnp.array(True)))[1]
 
     return jax.lax.custom_root(lambda v: bellman(v) - v, v_goal, solve,
-                               linear_fixed_point_solver(discount, 0.0, max_iterations))
+                               linear_fixed_point_solver(discount, 0.0, cap))
 
 
 def goal_boundary(mdp, r_sa, discount, boundary: str, goal, *, max_iterations: int = 10_000):

@@ -174,3 +174,40 @@ def test_option_errors():
         mj.log_likelihood(mdp(), R, demos(), horizon=5, checkpoint_every=0)
     with pytest.raises(ValueError, match="goal_batch_size"):
         mj.log_likelihood(mdp(), R, demos(), horizon=5, goal_batch_size=0)
+
+
+def _cycle_mdp():
+    """0 <-> 1 (reward +1 each way: a positive cycle) and 1 -> 2 (the goal, reward -1)."""
+    succ = np.array([[1, 1], [0, 2], [2, 2]])
+    mask = np.array([[True, False], [True, True], [False, False]])
+    r = np.array([[1.0, 0.0], [1.0, -1.0], [0.0, 0.0]])
+    return mj.SparseMDP(succ[..., None], np.ones((3, 2, 1)), np.full(3, 1 / 3), action_mask=mask), r
+
+
+def test_shortest_path_sweeps_stop_after_s_plus_one_without_discount(x64):
+    """The boundary's sweeps are plain Bellman-Ford (values rise from NEG to the best path, so
+    S sweeps settle every best path of the graph above), and undiscounted they stop by S + 1
+    whatever max_iterations says: a positive cycle (which makes the best path unbounded) then
+    costs S + 1 sweeps, not max_iterations. Discounted, the values converge geometrically and
+    are not cut at S + 1."""
+    for g in (2, 5, 7):
+        ref = bellman_ford(R, g)
+        reach = np.isfinite(ref)
+        vi = mj.value_iteration(mdp(), R, horizon=1, boundary="shortest_path", goal=g, max_iterations=S)
+        np.testing.assert_allclose(np.asarray(vi.v[-1])[reach], ref[reach], rtol=1e-12)
+
+    cycle, r = _cycle_mdp()
+
+    def boundary(max_iterations, discount=1.0):
+        vi = mj.value_iteration(cycle, r, horizon=1, boundary="shortest_path", goal=2, discount=discount,
+                                max_iterations=max_iterations)
+        return np.asarray(vi.v[-1])
+
+    capped = boundary(10_000)
+    np.testing.assert_array_equal(capped, boundary(4))  # S + 1 = 4 sweeps either way
+    assert not np.array_equal(capped, boundary(3))  # the cycle still raises the values there
+    # Discounted: the fixed point v = max_a r + γ v(s') of the cycle (NumPy, to convergence).
+    gamma, v = 0.9, np.array([-1e30, -1e30, 0.0])
+    for _ in range(2000):
+        v = np.array([r[0, 0] + gamma * v[1], max(r[1, 0] + gamma * v[0], r[1, 1] + gamma * v[2]), 0.0])
+    np.testing.assert_allclose(boundary(10_000, gamma), v, rtol=1e-10)
