@@ -8,7 +8,9 @@ forward pass of the goal-conditioned log-likelihood (``boundary="shortest_path"`
 Prints, per H, the first call's wall time (compile + run) and the process CPU time of the
 following calls (median and every call; CPU time, because this machine is shared). Issue 19
 saw H = 2 cost 2.5-4x more per step than H = 1 or H = 5 in the routes experiment; this script
-isolates the likelihood from the fit around it.
+isolates the likelihood from the fit around it. (The cause was in the fit: L-BFGS trial points
+with negative route costs, where the shortest-path boundary ran max_iterations sweeps; see
+docs/routing.md, "The H = 2 outlier, found".)
 """
 
 import argparse

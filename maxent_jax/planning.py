@@ -320,7 +320,7 @@ def shortest_path_values(mdp, r_sa, discount, is_goal, *, max_iterations: int) -
     values returned are then those of the last sweep, meaningless). Why the S + 1 cap: an
     L-BFGS line search that tries negative route costs creates such cycles, and 10,000 sweeps of
     the 1,480-segment city with their tangent solve took 14.5 s for that one evaluation (the
-    "H = 2 anomaly" of docs/routing.md).
+    "H = 2 outlier" in docs/routing.md).
 
     Differentiated, not under ``stop_gradient``: with a finite horizon the likelihood depends on
     the reward through this boundary (RHIP with H = 1 has almost all its dependence here), and
@@ -582,7 +582,7 @@ def soft_value_iteration(
         1e-7·|V|/(1-γ), whatever ``tol`` says.
       max_iterations: cap on the iterations (static); reaching it before ``tol`` sets
         ``converged=False`` in the result and, for an eager call, warns (``ConvergenceWarning``).
-        It also bounds the sweeps of the shortest-path boundary.
+        It also bounds the sweeps of the shortest-path boundary (undiscounted, S + 1 bound them too).
       goal: None (the goals are the MDP's terminal states), an int (that state is the only goal;
         the MDP's other terminal states absorb without being goals), or int ``[G]`` (one pass per
         goal, vmapped: every output gets a leading ``[G]`` axis).
