@@ -317,10 +317,9 @@ def shortest_path_values(mdp, r_sa, discount, is_goal, *, max_iterations: int) -
     positive cycle is a simple path of at most S - 1 moves, so by then the values have stopped
     changing unless a cycle of positive reward makes them grow without bound. NEG where no goal
     is reachable. Rewards must not form a positive cycle (the best path would be unbounded; the
-    values returned are then those of the last sweep, meaningless). Why the S + 1 cap: an
-    L-BFGS line search that tries negative route costs creates such cycles, and 10,000 sweeps of
-    the 1,480-segment city with their tangent solve took 14.5 s for that one evaluation (the
-    "H = 2 outlier" in docs/routing.md).
+    values returned are then those of the last sweep, meaningless). A line search that tries
+    negative route costs creates such cycles: the cap keeps that trial point at S + 1 sweeps
+    (docs/routing.md, "The H = 2 outlier, found").
 
     Differentiated, not under ``stop_gradient``: with a finite horizon the likelihood depends on
     the reward through this boundary (RHIP with H = 1 has almost all its dependence here), and
@@ -344,11 +343,9 @@ def shortest_path_values(mdp, r_sa, discount, is_goal, *, max_iterations: int) -
     # beyond 1e29, so it would stop after one sweep). The tangent iteration, which computes
     # (J x - x) + x and can wobble in the last bits, stops at _fixed_point_iterate's rounding
     # floor (an exact-repeat rule ran it to max_iterations: 180 ms per goal on the DRT map).
-    #
-    # A sweep is the Bellman backup itself, not the residual plus v: (b - v) + v rounds to 0 where
-    # v is still NEG and b is finite, so states entered the iteration at 0, above their best
-    # path, and the overestimate took more sweeps to wash out than the S + 1 that bound plain
-    # Bellman-Ford (custom_root differentiates through the residual, never through this solve).
+    # A sweep is the Bellman backup itself, not f(v) + v: (b - v) + v rounds to 0 where v is
+    # still NEG, which let states enter above their best path (custom_root differentiates
+    # through the residual, never through this solve).
     def solve(f, v0):
         del f
 
