@@ -69,6 +69,10 @@ def map_goals(fn: Callable, xs, *, batch_size: Optional[int] = None, mesh=None):
         return sharded_vmap(fn, in_axes=0, mesh=mesh, batch_size=batch_size)(xs)
     if batch_size is None:
         return jax.vmap(fn)(xs)
+    if batch_size == 1:
+        # lax.map with batch_size vmaps fn over chunks even of one goal: each pass would run on
+        # [S, 1] batch layouts, and the native soft-backup kernel (maxent_jax/_backup.py) on none
+        return jax.lax.map(fn, xs)
     return jax.lax.map(fn, xs, batch_size=batch_size)
 
 
