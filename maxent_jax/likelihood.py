@@ -42,6 +42,7 @@ from maxent_jax.planning import (
     log_policy_from_next,
     reward_to_sa,
     soft_backup,
+    soft_value_per_action,
     warn_unconverged,
     with_goal,
 )
@@ -163,7 +164,11 @@ def _one_goal_log_probs(mdp, r_sa, discount, goal, states, actions, step_mask, v
         r_as = r_sa.T
         inputs = backup_inputs(ops, r_as, discount, method)
 
+        value = soft_value_per_action(ops, inputs, discount, method, v_T)
+
         def backup(v_next, _):
+            if value is not None:
+                return value(v_next), None
             return soft_backup(ops, r_as, v_next, discount, method, v_T, inputs=inputs).v, None
 
         v_1, _ = reverse_scan(backup, v_T, None, length=horizon - 1, every=every)
@@ -198,6 +203,8 @@ def _log_probs_scan(ops, r_as, v_T, discount, xs, *, horizon, method, every, pol
         # step (a library reduction kernel on XLA:CPU, ~7 ms per action per step at 300k, M = 8).
         inputs = [jnp.broadcast_to(r, jnp.broadcast_shapes(r.shape, v_T.shape)) for r in inputs]
 
+    value = soft_value_per_action(ops, inputs, discount, method, v_T) if policy_at is None else None
+
     def step(v_next, x):
         s_t, a_t, m_t = x
         b = soft_backup(ops, r_as, v_next, discount, method, v_T, inputs=inputs)
@@ -205,7 +212,7 @@ def _log_probs_scan(ops, r_as, v_T, discount, xs, *, horizon, method, every, pol
             lp = log_policy_from_next(ops, inputs, v_next, discount, s_t, a_t, method)
         else:
             lp = (policy_at or log_policy_at)(ops, b, s_t, a_t)
-        return b.v, jnp.where(m_t, lp, 0.0)
+        return (b.v if value is None else value(v_next)), jnp.where(m_t, lp, 0.0)
 
     return reverse_scan(step, v_T, xs, length=horizon, every=every)[1]
 

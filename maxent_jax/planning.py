@@ -19,10 +19,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from maxent_jax import _batching
+from maxent_jax import _backup, _batching
 from maxent_jax import _goals
 from maxent_jax import _validation as V
-from maxent_jax.mdp import max_exps_and_total
+from maxent_jax.mdp import _SparsePlanes, max_exps_and_total
 
 Array = jax.Array
 
@@ -221,6 +221,36 @@ def soft_backup(ops, r_as: Array, v_next: Array, discount, method: str, v_termin
     log_pi = jnp.where(ops.terminal, -jnp.log(n_valid), (x - m) - log_total)
     live = pmask & ~ops.dead_end
     return Backup(q, v, jnp.where(live, pi, 0.0), jnp.where(live, log_pi, V.NEG), m, log_total)
+
+
+def soft_value_per_action(ops, inputs, discount, method: str, v_terminal=0.0):
+    """``v_next -> soft_backup(ops, ..., v_next, ...).v``, the value of the backup alone, as a
+    function whose reverse mode is one native loop per step on CPU (``maxent_jax/_backup.py``),
+    for one sparse MDP whose backups run per action (``inputs``: its :func:`backup_inputs`);
+    None where that does not apply (planes, batch planes, a dense MDP, ``ziebart2008`` with
+    several successors per action, a batched discount or boundary), which keeps ``soft_backup``.
+
+    Why: the backward scans of the likelihood keep only V of each step, and XLA:CPU ran reverse
+    mode of the jnp backup as ~17 loops over the states per step (benchmarks/README.md)."""
+    if type(ops) is not _SparsePlanes or not ops.per_action:
+        return None
+    succ = ops.successors
+    causal = method == "causal"
+    if not causal and succ.shape[0] != 1:
+        return None
+    reward = jnp.stack(inputs)
+    S, dtype = ops.num_states, reward.dtype
+    d = jnp.reshape(jnp.asarray(discount, dtype), (-1,))
+    v_T = jnp.asarray(v_terminal, dtype)
+    if d.shape not in ((1,), (S,)) or v_T.ndim > 1:
+        return None
+    v_T = jnp.broadcast_to(v_T, (S,))
+    succ, prob = succ.astype(jnp.int32), ops.probabilities.astype(dtype)
+
+    def value(v_next):
+        return _backup.soft_value(v_next, reward, d, v_T, succ, prob, ops.policy_mask, ops.terminal, causal)
+
+    return value
 
 
 def log_policy_at(ops, b: Backup, s: Array, a: Array) -> Array:

@@ -1,0 +1,233 @@
+"""The value of one soft Bellman backup on a sparse MDP, per action, with a native reverse mode.
+
+``soft_value`` computes V_t from V_{t+1} as the jnp code of ``planning.soft_backup`` does, as a
+``jax.custom_jvp`` over three primitives that run as one native loop over the states each on CPU
+(``maxent_jax/_kernels/soft_backup.cc``):
+
+- ``backup_value(v_next, reward, ...)`` ``[S]``: V_t itself;
+- ``backup_jvp(dv_next, dreward; v_next, reward, ...)`` ``[S]``: its JVP in V_{t+1} and the reward,
+  Σ_a π_a (dr_a + d · dc_a); linear in its first two arguments;
+- ``backup_vjp(ct; v_next, reward, ...)`` ``(ct_v_next [S], ct_reward [A, S])``: its transpose, the
+  step of reverse mode (one loop where XLA:CPU ran the jnp form as ~17).
+
+``backup_jvp`` and ``backup_vjp`` are each other's transpose. The JVP (second order: ``hessian``,
+``jacfwd`` of ``grad``) and batching (``vmap``) rules of all three differentiate or vmap their jnp
+definitions (:func:`plain_soft_value`, ``jax.jvp`` / ``jax.vjp`` of it); those definitions are also
+their lowering wherever the kernels do not run (other backends, a dtype other than float32 /
+float64, more than 8 actions or 16 successors, ``MAXENT_JAX_NATIVE=0``, no compiler) and the
+reference that tests/test_backup.py checks the kernels against. The tangents in the discount, the
+probabilities and the boundary values are jnp's (rarely asked for; a ``SymbolicZero`` costs
+nothing).
+
+Arguments, shared by all three: ``v_next`` ``[S]``; ``reward`` ``[A, S]`` (NEG at masked actions,
+log P added for ``ziebart2008``, as ``planning.backup_inputs`` builds it); ``discount`` ``[1]`` or
+``[S]``; ``succ`` int32 / ``prob`` ``[B, A, S]``; ``pmask`` bool ``[A, S]`` (the policy's actions);
+``terminal`` bool ``[S]``; ``causal`` (static): the continuation Σ_b p_b V_{t+1}(s'_b), else
+V_{t+1}(s'_0) (``ziebart2008`` with one successor per action).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.custom_derivatives import SymbolicZero
+from jax.extend.core import Primitive
+from jax.interpreters import ad, batching, mlir
+
+from maxent_jax import _kernels
+from maxent_jax import _validation as V
+from maxent_jax._push import take_rows
+from maxent_jax.mdp import max_exps_and_total
+
+Array = jax.Array
+
+MAX_ACTIONS, MAX_SUCCESSORS = 8, 16  # soft_backup.cc: A a template argument, B a loop bound
+
+
+def plain_soft_value(v_next, reward, discount, succ, prob, pmask, terminal, *, causal):
+    """log Σ_a exp(Q_a) at non-terminal states, 0 at terminal ones ``[S]`` (jnp)."""
+    B, A, _ = succ.shape
+    xs = []
+    for a in range(A):
+        if causal:
+            c = prob[0, a] * take_rows(v_next, succ[0, a])
+            for b in range(1, B):
+                c = c + prob[b, a] * take_rows(v_next, succ[b, a])
+        else:
+            c = take_rows(v_next, succ[0, a])
+        q = reward[a] + discount * c
+        xs.append(jnp.where(pmask[a], jnp.where(q > V.IMPOSSIBLE, q, V.NEG), -jnp.inf))
+    m, _, total = max_exps_and_total(xs)
+    return jnp.where(terminal, 0.0, m + jnp.log(total)).astype(v_next.dtype)
+
+
+def _plain_jvp(dv_next, dreward, v_next, reward, discount, succ, prob, pmask, terminal, *, causal):
+    f = lambda v, r: plain_soft_value(v, r, discount, succ, prob, pmask, terminal, causal=causal)  # noqa: E731
+    return jax.jvp(f, (v_next, reward), (dv_next, dreward))[1]
+
+
+def _plain_vjp(ct, v_next, reward, discount, succ, prob, pmask, terminal, *, causal):
+    f = lambda v, r: plain_soft_value(v, r, discount, succ, prob, pmask, terminal, causal=causal)  # noqa: E731
+    return list(jax.vjp(f, v_next, reward)[1](ct))
+
+
+_jvp_p = Primitive("maxent_soft_backup_jvp")
+_vjp_p = Primitive("maxent_soft_backup_vjp")
+_vjp_p.multiple_results = True
+_jvp_p.def_impl(_plain_jvp)
+_vjp_p.def_impl(_plain_vjp)
+_jvp_p.def_abstract_eval(lambda dv, dr, v, *_, causal: jax.core.ShapedArray(v.shape, v.dtype))
+_vjp_p.def_abstract_eval(lambda ct, v, r, *_, causal: [jax.core.ShapedArray(v.shape, v.dtype),
+                                                       jax.core.ShapedArray(r.shape, r.dtype)])
+mlir.register_lowering(_jvp_p, mlir.lower_fun(_plain_jvp, multiple_results=False))
+_plain_vjp_lowering = mlir.lower_fun(_plain_vjp, multiple_results=True)
+mlir.register_lowering(_vjp_p, _plain_vjp_lowering)
+
+
+def _plain_value(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, *, causal):
+    v = plain_soft_value(v_next, reward, discount, succ, prob, pmask, terminal, causal=causal)
+    return jnp.where(terminal, v_terminal, v)
+
+
+_value_p = Primitive("maxent_soft_backup_value")
+_value_p.def_impl(_plain_value)
+_value_p.def_abstract_eval(lambda v, *_, causal: jax.core.ShapedArray(v.shape, v.dtype))
+_plain_value_lowering = mlir.lower_fun(_plain_value, multiple_results=False)
+mlir.register_lowering(_value_p, _plain_value_lowering)
+
+
+def kernel_runs(v_next, reward, discount, succ, prob, pmask, terminal, *, causal, more=()) -> bool:
+    """Whether the native kernels cover these (abstract) arguments (``more``: other ``[S]`` float
+    arguments, the cotangent or the boundary)."""
+    B, A, S = succ.shape
+    dtype = np.dtype(v_next.dtype)
+    return (_kernels.enabled() and dtype in (np.float32, np.float64) and A <= MAX_ACTIONS
+            and (B <= MAX_SUCCESSORS if causal else B == 1) and np.dtype(succ.dtype) == np.int32
+            and all(np.dtype(x.dtype) == dtype for x in (reward, discount, prob, *more))
+            and v_next.shape == terminal.shape == (S,) and all(x.shape == (S,) for x in more)
+            and reward.shape == pmask.shape == (A, S) and prob.shape == succ.shape
+            and discount.shape in ((1,), (S,)))
+
+
+def _native_lowering(kind, plain_lowering, split):
+    """The CPU lowering of a primitive: the kernel ``kind`` where it runs, else ``plain_lowering``;
+    ``split(avals)`` -> (the backup's arguments, the other ``[S]`` ones)."""
+
+    def lowering(ctx, *args, causal):
+        backup, more = split(ctx.avals_in)
+        if kernel_runs(*backup, causal=causal, more=more):
+            targets = _kernels.soft_backup_targets()
+            if targets is not None:
+                dtype = "f32" if np.dtype(ctx.avals_in[0].dtype) == np.float32 else "f64"
+                return jax.ffi.ffi_lowering(targets[kind, dtype])(ctx, *args, causal=np.int32(causal))
+        return plain_lowering(ctx, *args, causal=causal)
+
+    return lowering
+
+
+# value(v_next, reward, discount, v_terminal, succ, ...); vjp(ct, v_next, reward, discount, succ, ...)
+mlir.register_lowering(_value_p, _native_lowering(
+    "value", _plain_value_lowering, lambda a: ((*a[:3], *a[4:]), (a[3],))), platform="cpu")
+mlir.register_lowering(_vjp_p, _native_lowering(
+    "vjp", _plain_vjp_lowering, lambda a: (a[1:], (a[0],))), platform="cpu")
+
+
+def _jvp_transpose(ct, dv_next, dreward, v_next, reward, *rest, causal):
+    if any(ad.is_undefined_primal(x) for x in (v_next, reward, *rest)):
+        raise ValueError("backup_jvp is linear in its tangents only")
+    ct = ad.instantiate_zeros(ct)
+    ct_v, ct_r = _vjp_p.bind(ct, v_next, reward, *rest, causal=causal)
+    return (ct_v if ad.is_undefined_primal(dv_next) else None,
+            ct_r if ad.is_undefined_primal(dreward) else None, None, None, *([None] * len(rest)))
+
+
+def _vjp_transpose(cts, ct, v_next, reward, *rest, causal):
+    if any(ad.is_undefined_primal(x) for x in (v_next, reward, *rest)):
+        raise ValueError("backup_vjp is linear in its cotangent only")
+    c_v, c_r = (ad.instantiate_zeros(c) for c in cts)
+    return (_jvp_p.bind(c_v, c_r, v_next, reward, *rest, causal=causal), None, None, *([None] * len(rest)))
+
+
+ad.primitive_transposes[_jvp_p] = _jvp_transpose
+ad.primitive_transposes[_vjp_p] = _vjp_transpose
+
+
+def _differentiable(x):
+    return jnp.issubdtype(x.dtype, jnp.inexact)
+
+
+def _jvp_of(plain):
+    """A JVP rule that differentiates the primitive's jnp definition (second-order derivatives)."""
+
+    def rule(primals, tangents, *, causal):
+        idx = [i for i, x in enumerate(primals) if _differentiable(x)]
+
+        def f(*xs):
+            args = list(primals)
+            for i, x in zip(idx, xs):
+                args[i] = x
+            return plain(*args, causal=causal)
+
+        ts = [ad.instantiate_zeros(tangents[i]) for i in idx]
+        return jax.jvp(f, [primals[i] for i in idx], ts)
+
+    return rule
+
+
+ad.primitive_jvps[_value_p] = _jvp_of(_plain_value)
+ad.primitive_jvps[_jvp_p] = _jvp_of(_plain_jvp)
+ad.primitive_jvps[_vjp_p] = _jvp_of(_plain_vjp)
+
+
+def _batch_of(plain, multiple_results):
+    def rule(args, dims, *, causal):
+        out = jax.vmap(functools.partial(plain, causal=causal), in_axes=tuple(dims))(*args)
+        return (out, [0] * len(out)) if multiple_results else (out, 0)
+
+    return rule
+
+
+batching.primitive_batchers[_value_p] = _batch_of(_plain_value, False)
+batching.primitive_batchers[_jvp_p] = _batch_of(_plain_jvp, False)
+batching.primitive_batchers[_vjp_p] = _batch_of(_plain_vjp, True)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(8,))
+def soft_value(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, causal):
+    """V_t ``[S]`` from V_{t+1}: the boundary ``v_terminal`` ``[S]`` at terminal states, else
+    log Σ_a exp(Q_a) (see the module's docstring for the arguments)."""
+    return _value_p.bind(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, causal=causal)
+
+
+def _is_zero(t) -> bool:
+    return isinstance(t, SymbolicZero)
+
+
+def _soft_value_jvp(causal, primals, tangents):
+    v_next, reward, discount, v_terminal, succ, prob, pmask, terminal = primals
+    dv_next, dreward, ddiscount, dv_terminal, _, dprob, _, _ = tangents
+    out = soft_value(*primals, causal)
+    terms = []
+    if not (_is_zero(dv_next) and _is_zero(dreward)):
+        dv_next = jnp.zeros_like(v_next) if _is_zero(dv_next) else dv_next
+        dreward = jnp.zeros_like(reward) if _is_zero(dreward) else dreward
+        terms.append(_jvp_p.bind(dv_next, dreward, v_next, reward, discount, succ, prob, pmask, terminal,
+                                 causal=causal))
+    if not (_is_zero(ddiscount) and _is_zero(dprob)):
+        f = lambda d, p: plain_soft_value(v_next, reward, d, succ, p, pmask, terminal, causal=causal)  # noqa: E731
+        terms.append(jax.jvp(f, (discount, prob), (jnp.zeros_like(discount) if _is_zero(ddiscount) else ddiscount,
+                                                   jnp.zeros_like(prob) if _is_zero(dprob) else dprob))[1])
+    if not _is_zero(dv_terminal):
+        terms.append(jnp.where(terminal, dv_terminal, 0.0))
+    if not terms:
+        return out, jnp.zeros_like(out)
+    tangent = terms[0]
+    for t in terms[1:]:
+        tangent = tangent + t
+    return out, tangent.astype(out.dtype)
+
+
+soft_value.defjvp(_soft_value_jvp, symbolic_zeros=True)

@@ -1,0 +1,103 @@
+"""Native CPU kernels, built from the C++ sources beside this file with the system's compiler.
+
+Why: XLA:CPU runs reverse mode of a per-action soft backup as ~17 loops over the states per step
+(benchmarks/README.md, round 5); ``soft_backup.cc`` does the same arithmetic in one pass. It is
+the CPU lowering of a JAX primitive (``maxent_jax/_backup.py``) whose jnp computation stays its
+reference and its lowering on other backends and wherever the kernel cannot run.
+
+The library is compiled at first use (~10 s) into a cache directory (``$MAXENT_JAX_CACHE``, else
+``$XDG_CACHE_HOME/maxent_jax`` or ``~/.cache/maxent_jax``) under a name that hashes the source,
+the compiler's flags, jaxlib's version and this CPU's instruction-set flags, so a changed machine
+or source builds a fresh copy. ``MAXENT_JAX_NATIVE=0`` turns the kernels off; without a C++
+compiler they are off with one warning, and every result is the same, computed by XLA.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+from typing import Optional
+
+SOURCE = Path(__file__).with_name("soft_backup.cc")
+FLAGS = ("-O3", "-march=native", "-std=c++17", "-fno-math-errno", "-shared", "-fPIC", "-w")
+TARGETS = {(kind, dtype): f"MjSoftBackup{kind.title()}{dtype.upper()}" for kind in ("value", "vjp")
+           for dtype in ("f32", "f64")}
+
+
+def enabled() -> bool:
+    """False when ``MAXENT_JAX_NATIVE`` is ``0`` (read at each lowering, so tests can flip it)."""
+    return os.environ.get("MAXENT_JAX_NATIVE", "1") != "0"
+
+
+def _cpu_flags() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return line
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _cache_dir() -> Path:
+    root = os.environ.get("MAXENT_JAX_CACHE")
+    if root:
+        return Path(root)
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "maxent_jax"
+
+
+def _build(compiler: str) -> Path:
+    import jax
+    import jaxlib
+
+    key = hashlib.sha256("\n".join([SOURCE.read_text(), " ".join(FLAGS), compiler, jaxlib.__version__,
+                                    platform.machine(), _cpu_flags()]).encode()).hexdigest()[:16]
+    out = _cache_dir() / f"soft_backup-{key}.so"
+    if out.exists():
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    # Built under a temporary name and renamed: processes building at once (pytest-xdist) each
+    # rename a complete library.
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
+    os.close(fd)
+    try:
+        subprocess.run([compiler, *FLAGS, "-I", jax.ffi.include_dir(), str(SOURCE), "-o", tmp],
+                       check=True, capture_output=True, text=True)
+        os.replace(tmp, out)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return out
+
+
+@functools.lru_cache(maxsize=None)
+def soft_backup_targets() -> Optional[dict]:
+    """``{(kind, dtype): FFI target}`` (kind ``"value"`` or ``"vjp"``, dtype ``"f32"`` or ``"f64"``)
+    of the soft-backup kernels, registered with XLA on CPU; None (after one warning) when they
+    cannot be built."""
+    import jax
+
+    compiler = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")
+    if compiler is None:
+        warnings.warn("maxent_jax: no C++ compiler found, so the native CPU soft-backup kernel is off and "
+                      "XLA computes the same results more slowly (set CXX, or MAXENT_JAX_NATIVE=0 to "
+                      "silence this)", RuntimeWarning, stacklevel=2)
+        return None
+    try:
+        lib = ctypes.cdll.LoadLibrary(str(_build(compiler)))
+    except (OSError, subprocess.CalledProcessError) as e:
+        detail = getattr(e, "stderr", "") or str(e)
+        warnings.warn(f"maxent_jax: building the native CPU soft-backup kernel failed, so XLA computes the "
+                      f"same results more slowly: {detail[-2000:]}", RuntimeWarning, stacklevel=2)
+        return None
+    for symbol in TARGETS.values():
+        jax.ffi.register_ffi_target(symbol, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
+    return dict(TARGETS)

@@ -1,0 +1,357 @@
+// One soft Bellman backup on a sparse MDP, per action, and its reverse mode, each as one loop over
+// the states.
+//
+// The backup (maxent_jax/_backup.py, plain_soft_value) is, at a non-terminal state s,
+//   c_a  = sum_b p_b(a, s) v'[succ_b(a, s)]   (causal)   or   v'[succ_0(a, s)]   (ziebart2008 with
+//          one successor per action: its log P is in the reward),
+//   q_a  = r_a(s) + d(s) c_a,   x_a = q_a where the policy may take a (NEG when q_a <= IMPOSSIBLE),
+//          -inf elsewhere,
+//   v(s) = log sum_a exp(x_a),   the boundary v_T(s) at terminal states.
+// MjSoftBackupValue* returns v. MjSoftBackupVjp*, given the cotangent ct of v, returns the
+// cotangents of v' and r:
+//   g_a(s) = pi_a(s) ct(s) [q_a > IMPOSSIBLE],   pi = softmax_a(x),   ct_r_a(s) = g_a(s),
+//   ct_v'[succ_b(a, s)] += d(s) p_b(a, s) g_a(s)   (p = 1 for ziebart2008),
+// with g = 0 at terminal states. XLA:CPU runs the jnp form of the reverse step as ~17 loops over
+// the states; here it is one loop (gathers, softmax, g) and one scatter loop. float32 runs eight
+// states at a time in vector registers (GCC / Clang vector extensions; GCC's auto-vectoriser left
+// the plain loop scalar), with exp and log by polynomials; float64 runs the plain loop with
+// std::exp / std::log. maxent_jax/_kernels/__init__.py builds this file and maxent_jax/_backup.py
+// registers it as the CPU lowering of two JAX primitives whose jnp definitions are the reference.
+
+#include <cmath>
+#include <cstdint>
+#include <limits>
+#include <type_traits>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+constexpr double kNeg = -1e30;         // maxent_jax._validation.NEG
+constexpr double kImpossible = -1e24;  // maxent_jax._validation.IMPOSSIBLE
+
+template <typename T>
+struct Backup {
+  int64_t S;
+  const T* v_next;    // [S]
+  const T* reward;    // [A, S]
+  const T* discount;  // [1] or [S]
+  const int32_t* succ;  // [B, A, S]
+  const T* prob;        // [B, A, S]
+  const bool* pmask;    // [A, S]
+  const bool* terminal;  // [S]
+  int B;                 // successor slots (causal; ziebart2008 takes 1)
+  bool per_state_discount;
+};
+
+// One state at a time (any T).
+template <typename T>
+struct Scalar {
+  using V = T;
+  using M = bool;
+  static constexpr int kWidth = 1;
+  static V load(const T* p) { return *p; }
+  static V gather(const T* v, const int32_t* idx) { return v[*idx]; }
+  static M mask(const bool* p) { return *p; }
+  static M greater(V a, T b) { return a > b; }
+  static V select(M c, V a, V b) { return c ? a : b; }
+  static V splat(T x) { return x; }
+  static V max(V a, V b) { return a > b ? a : b; }
+  static V exp_nonpositive(V x) { return std::exp(x); }
+  static V log_total(V x) { return std::log(x); }
+  static void store(T* p, V x) { *p = x; }
+  static T lane(V x, int) { return x; }
+};
+
+typedef float v8f __attribute__((vector_size(32)));
+typedef int32_t v8i __attribute__((vector_size(32)));
+typedef unsigned char v8b __attribute__((vector_size(8)));
+
+// Eight float32 states at a time.
+struct Vec8 {
+  using V = v8f;
+  using M = v8i;  // lanes 0 or -1
+  static constexpr int kWidth = 8;
+  static V load(const float* p) {
+    V x;
+    __builtin_memcpy(&x, p, sizeof x);
+    return x;
+  }
+  static V gather(const float* v, const int32_t* p) {
+    v8i i;
+    __builtin_memcpy(&i, p, sizeof i);
+    return V{v[i[0]], v[i[1]], v[i[2]], v[i[3]], v[i[4]], v[i[5]], v[i[6]], v[i[7]]};
+  }
+  static M mask(const bool* p) {
+    v8b x;
+    __builtin_memcpy(&x, p, sizeof x);
+    return __builtin_convertvector(x != 0, v8i);
+  }
+  static M greater(V a, float b) { return a > b; }
+  static V select(M c, V a, V b) { return c ? a : b; }
+  static V splat(float x) { return V{x, x, x, x, x, x, x, x}; }
+  static V max(V a, V b) { return a > b ? a : b; }
+  // exp(x), x <= 0: x = n ln 2 + r, |r| <= ln 2 / 2; exp(r) by its degree-7 Taylor polynomial
+  // (relative error < 2e-8), times 2^n built in the exponent bits; 0 below -87 (a softmax weight
+  // under 1.6e-38 next to the max's 1, which float32 cannot tell from 0).
+  static V exp_nonpositive(V x) {
+    const M keep = x > -87.0f;
+    x = keep ? x : splat(-87.0f);
+    const V magic = splat(12582912.0f);  // 1.5 * 2^23: adding and subtracting it rounds
+    const V n = (x * 1.44269504088896341f + magic) - magic;
+    V r = x - n * 0.693145751953125f;  // ln 2 in two parts: n * high is exact for |n| < 2^11
+    r = r - n * 1.42860682030941723212e-6f;
+    V p = splat(1.0f / 5040.0f);
+    p = p * r + 1.0f / 720.0f;
+    p = p * r + 1.0f / 120.0f;
+    p = p * r + 1.0f / 24.0f;
+    p = p * r + 1.0f / 6.0f;
+    p = p * r + 0.5f;
+    p = p * r + 1.0f;
+    p = p * r + 1.0f;
+    const v8i bits = (__builtin_convertvector(n, v8i) + 127) << 23;
+    V scale;
+    __builtin_memcpy(&scale, &bits, sizeof scale);
+    return keep ? p * scale : splat(0.0f);
+  }
+  // log(x) for x in [1, 8] (a softmax's total: the max's 1 plus at most 7 terms <= 1):
+  // x = 2^k f, f in [sqrt(1/2), sqrt(2)), log f = 2 atanh(z), z = (f - 1) / (f + 1), |z| < 0.172,
+  // by its series to z^9 (relative error < 4e-10).
+  static V log_total(V x) {
+    v8i bits;
+    __builtin_memcpy(&bits, &x, sizeof bits);
+    v8i k = (bits >> 23) - 127;
+    const v8i mantissa = (bits & 0x007fffff) | 0x3f800000;
+    V f;
+    __builtin_memcpy(&f, &mantissa, sizeof f);
+    const M big = f > 1.41421356f;
+    f = big ? f * 0.5f : f;
+    k = big ? k + 1 : k;
+    const V z = (f - 1.0f) / (f + 1.0f);
+    const V z2 = z * z;
+    V s = splat(1.0f / 9.0f);
+    s = s * z2 + 1.0f / 7.0f;
+    s = s * z2 + 1.0f / 5.0f;
+    s = s * z2 + 1.0f / 3.0f;
+    s = s * z2 + 1.0f;
+    return __builtin_convertvector(k, v8f) * 0.693147180559945309f + 2.0f * z * s;
+  }
+  static void store(float* p, V x) { __builtin_memcpy(p, &x, sizeof x); }
+  static float lane(V x, int j) { return x[j]; }
+};
+
+// The softmax at Ops::kWidth states from s: q_a, exp(x_a - m) and their total, and m.
+template <typename Ops, typename T, int A, bool kCausal>
+inline void softmax(const Backup<T>& k, int64_t s, typename Ops::V* q, typename Ops::V* e,
+                    typename Ops::V& m, typename Ops::V& total) {
+  using V = typename Ops::V;
+  const int64_t S = k.S;
+  const V d = k.per_state_discount ? Ops::load(k.discount + s) : Ops::splat(k.discount[0]);
+  const V neg = Ops::splat(static_cast<T>(kNeg));
+  const V minus_inf = Ops::splat(-std::numeric_limits<T>::infinity());
+  m = minus_inf;
+  for (int a = 0; a < A; ++a) {
+    V c;
+    if (kCausal) {
+      c = Ops::splat(0);
+      for (int b = 0; b < k.B; ++b) {
+        const int64_t i = (static_cast<int64_t>(b) * A + a) * S + s;
+        c = c + Ops::load(k.prob + i) * Ops::gather(k.v_next, k.succ + i);
+      }
+    } else {
+      c = Ops::gather(k.v_next, k.succ + a * S + s);
+    }
+    q[a] = Ops::load(k.reward + a * S + s) + d * c;
+    const V kept = Ops::select(Ops::greater(q[a], static_cast<T>(kImpossible)), q[a], neg);
+    e[a] = Ops::select(Ops::mask(k.pmask + a * S + s), kept, minus_inf);
+    m = Ops::max(m, e[a]);
+  }
+  total = Ops::splat(0);
+  for (int a = 0; a < A; ++a) {
+    e[a] = Ops::exp_nonpositive(e[a] - m);
+    total = total + e[a];
+  }
+}
+
+template <typename T>
+using Fast = std::conditional_t<std::is_same_v<T, float>, Vec8, Scalar<T>>;
+
+template <typename T, int A, bool kCausal>
+struct Kernels {
+  template <typename Ops>
+  static void value_at(const Backup<T>& k, const T* v_terminal, int64_t s, T* v) {
+    typename Ops::V q[A], e[A], m, total;
+    softmax<Ops, T, A, kCausal>(k, s, q, e, m, total);
+    Ops::store(v + s, Ops::select(Ops::mask(k.terminal + s), Ops::load(v_terminal + s),
+                                  m + Ops::log_total(total)));
+  }
+
+  static void value(const Backup<T>& k, const T* v_terminal, T* v) {
+    using Ops = Fast<T>;
+    const int64_t full = k.S - k.S % Ops::kWidth;
+    for (int64_t s = 0; s < full; s += Ops::kWidth) value_at<Ops>(k, v_terminal, s, v);
+    for (int64_t s = full; s < k.S; ++s) value_at<Scalar<T>>(k, v_terminal, s, v);
+  }
+
+  template <typename Ops>
+  static void weights_at(const Backup<T>& k, const T* ct, int64_t s, T* ct_r) {
+    using V = typename Ops::V;
+    V q[A], e[A], m, total;
+    softmax<Ops, T, A, kCausal>(k, s, q, e, m, total);
+    const V zero = Ops::splat(0);
+    const V scale = Ops::select(Ops::mask(k.terminal + s), zero, Ops::load(ct + s) / total);
+    for (int a = 0; a < A; ++a)
+      Ops::store(ct_r + a * k.S + s,
+                 Ops::select(Ops::greater(q[a], static_cast<T>(kImpossible)), e[a] * scale, zero));
+  }
+
+  static void vjp(const Backup<T>& k, const T* ct, T* ct_v, T* ct_r) {
+    using Ops = Fast<T>;
+    const int64_t S = k.S, full = S - S % Ops::kWidth;
+    for (int64_t s = 0; s < full; s += Ops::kWidth) weights_at<Ops>(k, ct, s, ct_r);
+    for (int64_t s = full; s < S; ++s) weights_at<Scalar<T>>(k, ct, s, ct_r);
+    for (int64_t s = 0; s < S; ++s) ct_v[s] = 0;
+    for (int a = 0; a < A; ++a) {
+      const T* g = ct_r + a * S;
+      for (int b = 0; b < (kCausal ? k.B : 1); ++b) {
+        const int64_t off = (static_cast<int64_t>(b) * A + a) * S;
+        const int32_t* to = k.succ + off;
+        const T* p = k.prob + off;
+        for (int64_t s = 0; s < S; ++s) {
+          const T d = k.per_state_discount ? k.discount[s] : k.discount[0];
+          ct_v[to[s]] += d * (kCausal ? p[s] : T(1)) * g[s];
+        }
+      }
+    }
+  }
+};
+
+// Runs f.template run<Kernels<T, A, causal>>() for the runtime A <= 8.
+template <typename T, int A, typename F>
+bool dispatch(int a, bool causal, F& f) {
+  if (a == A) {
+    if (causal) f.template run<Kernels<T, A, true>>();
+    else f.template run<Kernels<T, A, false>>();
+    return true;
+  }
+  if constexpr (A < 8) return dispatch<T, A + 1>(a, causal, f);
+  return false;
+}
+
+// The two kernels as callables of the Kernels instance that dispatch picks.
+template <typename T>
+struct RunValue {
+  const Backup<T>& k;
+  const T* v_terminal;
+  T* v;
+  template <typename K>
+  void run() { K::value(k, v_terminal, v); }
+};
+
+template <typename T>
+struct RunVjp {
+  const Backup<T>& k;
+  const T* ct;
+  T* ct_v;
+  T* ct_r;
+  template <typename K>
+  void run() { K::vjp(k, ct, ct_v, ct_r); }
+};
+
+template <ffi::DataType DT>
+ffi::Error make_backup(ffi::Buffer<DT>& v_next, ffi::Buffer<DT>& reward, ffi::Buffer<DT>& discount,
+                       ffi::Buffer<ffi::S32>& succ, ffi::Buffer<DT>& prob,
+                       ffi::Buffer<ffi::PRED>& pmask, ffi::Buffer<ffi::PRED>& terminal,
+                       int32_t causal, Backup<ffi::NativeType<DT>>* k, int* a) {
+  auto sd = succ.dimensions();
+  if (sd.size() != 3) return ffi::Error::InvalidArgument("successors must be [B, A, S]");
+  const int b = static_cast<int>(sd[0]);
+  *a = static_cast<int>(sd[1]);
+  const int64_t S = sd[2];
+  const int64_t nd = static_cast<int64_t>(discount.element_count());
+  if (static_cast<int64_t>(v_next.element_count()) != S ||
+      static_cast<int64_t>(reward.element_count()) != *a * S ||
+      static_cast<int64_t>(pmask.element_count()) != *a * S ||
+      static_cast<int64_t>(terminal.element_count()) != S ||
+      prob.element_count() != succ.element_count() || (nd != 1 && nd != S))
+    return ffi::Error::InvalidArgument("soft backup kernel: inconsistent shapes");
+  if (!causal && b != 1) return ffi::Error::InvalidArgument("ziebart2008 takes one successor");
+  if (*a < 1 || *a > 8 || b < 1 || b > 16)
+    return ffi::Error::InvalidArgument("soft backup kernel: 1-8 actions, 1-16 successors");
+  *k = Backup<ffi::NativeType<DT>>{S, v_next.typed_data(), reward.typed_data(), discount.typed_data(),
+                                   succ.typed_data(), prob.typed_data(), pmask.typed_data(),
+                                   terminal.typed_data(), b, nd == S};
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error ValueImpl(ffi::Buffer<DT> v_next, ffi::Buffer<DT> reward, ffi::Buffer<DT> discount,
+                     ffi::Buffer<DT> v_terminal, ffi::Buffer<ffi::S32> succ, ffi::Buffer<DT> prob,
+                     ffi::Buffer<ffi::PRED> pmask, ffi::Buffer<ffi::PRED> terminal,
+                     int32_t causal, ffi::ResultBuffer<DT> v) {
+  using T = ffi::NativeType<DT>;
+  Backup<T> k;
+  int a;
+  ffi::Error err = make_backup<DT>(v_next, reward, discount, succ, prob, pmask, terminal, causal, &k, &a);
+  if (err.failure()) return err;
+  if (static_cast<int64_t>(v_terminal.element_count()) != k.S)
+    return ffi::Error::InvalidArgument("soft backup kernel: v_terminal must be [S]");
+  RunValue<T> f{k, v_terminal.typed_data(), v->typed_data()};
+  dispatch<T, 1>(a, causal != 0, f);
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error VjpImpl(ffi::Buffer<DT> ct, ffi::Buffer<DT> v_next, ffi::Buffer<DT> reward,
+                   ffi::Buffer<DT> discount, ffi::Buffer<ffi::S32> succ, ffi::Buffer<DT> prob,
+                   ffi::Buffer<ffi::PRED> pmask, ffi::Buffer<ffi::PRED> terminal, int32_t causal,
+                   ffi::ResultBuffer<DT> ct_v, ffi::ResultBuffer<DT> ct_r) {
+  using T = ffi::NativeType<DT>;
+  Backup<T> k;
+  int a;
+  ffi::Error err = make_backup<DT>(v_next, reward, discount, succ, prob, pmask, terminal, causal, &k, &a);
+  if (err.failure()) return err;
+  if (static_cast<int64_t>(ct.element_count()) != k.S)
+    return ffi::Error::InvalidArgument("soft backup kernel: ct must be [S]");
+  RunVjp<T> f{k, ct.typed_data(), ct_v->typed_data(), ct_r->typed_data()};
+  dispatch<T, 1>(a, causal != 0, f);
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+#define MJ_VALUE(name, DT)                                                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, ValueImpl<DT>,                                       \
+                                ffi::Ffi::Bind()                                           \
+                                    .Arg<ffi::Buffer<DT>>()          /* v_next */          \
+                                    .Arg<ffi::Buffer<DT>>()          /* reward */          \
+                                    .Arg<ffi::Buffer<DT>>()          /* discount */        \
+                                    .Arg<ffi::Buffer<DT>>()          /* v_terminal */      \
+                                    .Arg<ffi::Buffer<ffi::S32>>()    /* successors */      \
+                                    .Arg<ffi::Buffer<DT>>()          /* probabilities */   \
+                                    .Arg<ffi::Buffer<ffi::PRED>>()   /* policy mask */     \
+                                    .Arg<ffi::Buffer<ffi::PRED>>()   /* terminal */        \
+                                    .Attr<int32_t>("causal")                               \
+                                    .Ret<ffi::Buffer<DT>>())
+
+#define MJ_VJP(name, DT)                                                                   \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, VjpImpl<DT>,                                         \
+                                ffi::Ffi::Bind()                                           \
+                                    .Arg<ffi::Buffer<DT>>()          /* ct */              \
+                                    .Arg<ffi::Buffer<DT>>()          /* v_next */          \
+                                    .Arg<ffi::Buffer<DT>>()          /* reward */          \
+                                    .Arg<ffi::Buffer<DT>>()          /* discount */        \
+                                    .Arg<ffi::Buffer<ffi::S32>>()    /* successors */      \
+                                    .Arg<ffi::Buffer<DT>>()          /* probabilities */   \
+                                    .Arg<ffi::Buffer<ffi::PRED>>()   /* policy mask */     \
+                                    .Arg<ffi::Buffer<ffi::PRED>>()   /* terminal */        \
+                                    .Attr<int32_t>("causal")                               \
+                                    .Ret<ffi::Buffer<DT>>()          /* ct_v_next */       \
+                                    .Ret<ffi::Buffer<DT>>())         /* ct_reward */
+
+MJ_VALUE(MjSoftBackupValueF32, ffi::F32);
+MJ_VALUE(MjSoftBackupValueF64, ffi::F64);
+MJ_VJP(MjSoftBackupVjpF32, ffi::F32);
+MJ_VJP(MjSoftBackupVjpF64, ffi::F64);

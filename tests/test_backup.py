@@ -1,0 +1,228 @@
+"""The native soft-backup kernels (maxent_jax/_kernels/soft_backup.cc, the CPU lowering of
+maxent_jax/_backup.py's primitives) against a NumPy loop and an independent jnp backup, and every
+JAX transformation through ``soft_value``, with the kernels on and off.
+
+Which path ran is checked on the lowered program (a ``custom_call`` is the kernel), since the
+switch ``MAXENT_JAX_NATIVE`` acts when a program is lowered: each variant is a fresh function.
+"""
+
+from __future__ import annotations
+
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import maxent_jax as mj
+from maxent_jax import _backup, _kernels
+from maxent_jax import _validation as V
+from conftest import make_sparse, pad_to_per_action, random_dense
+
+NEG, IMPOSSIBLE = V.NEG, V.IMPOSSIBLE
+
+needs_compiler = pytest.mark.skipif(
+    shutil.which("c++") is None and shutil.which("g++") is None,
+    reason="no C++ compiler: the kernels are off and the jnp path (tested everywhere else) runs")
+
+
+def _problem(seed, S, A, B, *, causal, per_state, dtype):
+    """Random backup arguments with masked actions (reward NEG), impossible values (NEG in V'),
+    terminal states, a state whose actions are all masked and S not a multiple of 8."""
+    rng = np.random.default_rng(seed)
+    succ = rng.integers(0, S, (B, A, S)).astype(np.int32)
+    prob = rng.dirichlet(np.ones(B), (A, S)).transpose(2, 0, 1) if causal else np.ones((B, A, S))
+    mask = rng.random((A, S)) < 0.75
+    mask[0, : S // 2] = True
+    mask[:, 1] = False  # no valid action: a dead end
+    # the policy's actions, as Planes.policy_mask builds them: all of them where none is valid
+    pmask = np.where(mask.any(0), mask, True)
+    reward = np.where(mask, rng.normal(size=(A, S)) * 3, NEG)
+    v_next = rng.normal(size=S) * 5
+    v_next[2] = NEG
+    terminal = rng.random(S) < 0.1
+    terminal[1] = False
+    discount = rng.uniform(0.5, 1.0, S if per_state else 1)
+    v_terminal = rng.normal(size=S)
+    f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    return dict(v_next=f(v_next), reward=f(reward), discount=f(discount), v_terminal=f(v_terminal),
+                succ=jnp.asarray(succ), prob=f(prob), pmask=jnp.asarray(pmask), terminal=jnp.asarray(terminal))
+
+
+def _numpy_value(p, causal):
+    """V of the backup, one state at a time in float64 NumPy."""
+    v_next, reward, discount = (np.asarray(p[k], np.float64) for k in ("v_next", "reward", "discount"))
+    succ, prob, pmask, terminal = (np.asarray(p[k]) for k in ("succ", "prob", "pmask", "terminal"))
+    B, A, S = succ.shape
+    out = np.empty(S)
+    for s in range(S):
+        if terminal[s]:
+            out[s] = p["v_terminal"][s]
+            continue
+        d = discount[s] if discount.size == S else discount[0]
+        xs = []
+        for a in range(A):
+            c = sum(prob[b, a, s] * v_next[succ[b, a, s]] for b in range(B)) if causal else v_next[succ[0, a, s]]
+            q = reward[a, s] + d * c
+            if pmask[a, s]:
+                xs.append(q if q > IMPOSSIBLE else NEG)
+        m = max(xs)
+        out[s] = m + np.log(sum(np.exp(x - m) for x in xs))
+    return out
+
+
+def _jnp_value(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, causal):
+    """The backup in jnp on stacked planes, written apart from the library's: its reference."""
+    c = jnp.sum(prob * v_next[succ], axis=0) if causal else v_next[succ[0]]
+    q = reward + discount * c
+    x = jnp.where(pmask, jnp.where(q > IMPOSSIBLE, q, NEG), -jnp.inf)
+    m = jax.lax.stop_gradient(jnp.max(x, axis=0))
+    v = m + jnp.log(jnp.sum(jnp.exp(x - m), axis=0))
+    return jnp.where(terminal, v_terminal, v)
+
+
+def _native(p, causal):
+    return lambda v, r: _backup.soft_value(v, r, p["discount"], p["v_terminal"], p["succ"], p["prob"], p["pmask"],
+                                           p["terminal"], causal)
+
+
+def _reference(p, causal):
+    return lambda v, r: _jnp_value(v, r, p["discount"], p["v_terminal"], p["succ"], p["prob"], p["pmask"],
+                                   p["terminal"], causal)
+
+
+def _lowered_uses_kernel(fn, *args) -> bool:
+    return "custom_call" in jax.jit(fn).lower(*args).as_text()
+
+
+CASES = [  # S, A, B, causal, per-state discount
+    (101, 4, 1, False, False),  # the routing layout: ziebart2008, one successor per action
+    (37, 3, 2, True, True),
+    (64, 8, 4, True, False),
+    (9, 1, 1, False, True),
+    (13, 5, 3, True, False),
+    (11, 2, 6, True, True),  # more successors than the 4 unrolled by the planes
+]
+
+
+@needs_compiler
+@pytest.mark.parametrize("S,A,B,causal,per_state", CASES)
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_kernels_match_numpy_and_jnp(S, A, B, causal, per_state, dtype):
+    with jax.enable_x64(dtype == "float64"):
+        p = _problem(S * A + B, S, A, B, causal=causal, per_state=per_state, dtype=dtype)
+        ct = jnp.asarray(np.random.default_rng(1).normal(size=S), dtype)
+        value = lambda v, r: _native(p, causal)(v, r)  # noqa: E731
+        pullback = lambda v, r, c: jax.vjp(_native(p, causal), v, r)[1](c)  # noqa: E731
+        assert _lowered_uses_kernel(value, p["v_next"], p["reward"])
+        assert _lowered_uses_kernel(pullback, p["v_next"], p["reward"], ct)
+        got_v = jax.jit(value)(p["v_next"], p["reward"])
+        got_ct = jax.jit(pullback)(p["v_next"], p["reward"], ct)
+        want_ct = jax.vjp(_reference(p, causal), p["v_next"], p["reward"])[1](ct)
+        # float32: the kernel's exp and log (polynomials, relative error < 2e-8) and XLA's differ
+        # by a few roundings of 2^-24 in values up to |V| ~ 20 and in weights <= 1: 1e-5 absolute
+        # covers ten of them at that size; float64 rounds at 1e-16.
+        tol = dict(rtol=1e-12, atol=1e-12) if dtype == "float64" else dict(rtol=1e-6, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(got_v, np.float64), _numpy_value(p, causal), **tol)
+        for g, w in zip(got_ct, want_ct):
+            np.testing.assert_allclose(np.asarray(g), np.asarray(w), **tol)
+        # both cotangents are finite; a masked action and a dead end get none
+        assert np.all(np.isfinite(np.asarray(got_ct[0]))) and np.all(np.isfinite(np.asarray(got_ct[1])))
+        assert np.all(np.asarray(got_ct[1])[~np.asarray(p["pmask"])] == 0)
+
+
+def test_switched_off_lowers_to_jnp(monkeypatch):
+    monkeypatch.setenv("MAXENT_JAX_NATIVE", "0")
+    p = _problem(0, 21, 4, 1, causal=False, per_state=False, dtype="float32")
+    pullback = lambda v, r, c: jax.vjp(_native(p, False), v, r)[1](c)  # noqa: E731
+    assert not _lowered_uses_kernel(pullback, p["v_next"], p["reward"], p["v_next"])
+    got = jax.jit(pullback)(p["v_next"], p["reward"], p["v_next"])
+    want = jax.vjp(_reference(p, False), p["v_next"], p["reward"])[1](p["v_next"])
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-6, atol=1e-6)
+
+
+def _scalar(fn, p):
+    """A scalar of two backups (so that V' itself depends on the reward), smooth in every float
+    argument: the discount, the boundary values and the probabilities too."""
+
+    def f(r, d, vt, prob):
+        args = (d, vt, p["succ"], prob, p["pmask"], p["terminal"])
+        v1 = fn(p["v_next"], r, *args)
+        v0 = fn(v1, r, *args)
+        return jnp.sum(jnp.sin(v0) * jnp.arange(1.0, v0.shape[0] + 1))
+
+    return f
+
+
+@pytest.mark.parametrize("native", ["on", "off"])
+def test_every_transformation_composes(native, x64, jit_mode, monkeypatch):
+    monkeypatch.setenv("MAXENT_JAX_NATIVE", "1" if native == "on" else "0")
+    p = _problem(3, 19, 3, 2, causal=True, per_state=True, dtype="float64")
+    lib = _scalar(lambda v, r, *a: _backup.soft_value(v, r, *a, True), p)
+    ref = _scalar(lambda v, r, *a: _jnp_value(v, r, *a, True), p)
+    x = (p["reward"], p["discount"], p["v_terminal"], p["prob"])
+    t = jax.tree_util.tree_map(lambda a: jnp.cos(jnp.arange(a.size, dtype=a.dtype)).reshape(a.shape), x)
+
+    def close(a, b):
+        for u, w in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+            np.testing.assert_allclose(np.asarray(u), np.asarray(w), rtol=1e-10, atol=1e-10)
+
+    argnums = (0, 1, 2, 3)
+    close(jit_mode(jax.grad(lib, argnums))(*x), jax.grad(ref, argnums)(*x))
+    close(jit_mode(lambda *a: jax.jvp(lib, a, t))(*x), jax.jvp(ref, x, t))
+    close(jit_mode(jax.hessian(lib, (0, 1)))(*x), jax.hessian(ref, (0, 1))(*x))
+    close(jit_mode(jax.jacrev(jax.grad(lib)))(*x), jax.jacrev(jax.grad(ref))(*x))
+    close(jit_mode(jax.jacfwd(jax.grad(lib, 2), 2))(*x), jax.jacfwd(jax.grad(ref, 2), 2)(*x))
+    rs = jnp.stack([x[0], 0.5 * x[0], -x[0]])
+    close(jit_mode(jax.vmap(jax.grad(lib), (0, None, None, None)))(rs, *x[1:]),
+          jax.vmap(jax.grad(ref), (0, None, None, None))(rs, *x[1:]))
+    close(jit_mode(jax.vmap(jax.hessian(lib), (0, None, None, None)))(rs[:2], *x[1:]),
+          jax.vmap(jax.hessian(ref), (0, None, None, None))(rs[:2], *x[1:]))
+    # the first-order program is the kernel's where it is on
+    assert _lowered_uses_kernel(jax.grad(lib), *x) == (native == "on" and _kernels.soft_backup_targets() is not None)
+
+
+def test_jvp_and_vjp_primitives_are_each_others_transpose(x64):
+    p = _problem(5, 23, 4, 3, causal=True, per_state=False, dtype="float64")
+    rest = (p["discount"], p["succ"], p["prob"], p["pmask"], p["terminal"])
+    rng = np.random.default_rng(2)
+    dv, dr, ct = (jnp.asarray(rng.normal(size=s)) for s in ((23,), (4, 23), (23,)))
+    jv = _backup._jvp_p.bind(dv, dr, p["v_next"], p["reward"], *rest, causal=True)
+    ct_v, ct_r = _backup._vjp_p.bind(ct, p["v_next"], p["reward"], *rest, causal=True)
+    np.testing.assert_allclose(float(ct @ jv), float(ct_v @ dv + jnp.sum(ct_r * dr)), rtol=1e-12)
+
+
+@needs_compiler
+@pytest.mark.parametrize("method", ["ziebart2008", "causal"])
+def test_likelihood_gradient_native_equals_xla(method, x64, monkeypatch):
+    """The per-action likelihood (the routing engine's path): the gradient with the kernels equals
+    the one XLA computes from the jnp backup, on a padded random MDP with goals."""
+    S, A, T = 8, 3, 4
+    rng = np.random.default_rng(7)
+    small = make_sparse(random_dense(rng, S, A, num_successors=1 if method == "ziebart2008" else 2, masked=True,
+                                     terminal=True, deterministic=method == "ziebart2008"))
+    r = jnp.asarray(rng.normal(size=(S, A)))
+    d = mj.sample_demonstrations(jax.random.PRNGKey(1), small, mj.soft_value_iteration(small, r, horizon=T).policy,
+                                 num_trajectories=8)
+    states = np.asarray(d.states)
+    ends = np.minimum(1 + np.arange(8) % T, np.asarray(d.lengths))
+    goals = states[np.arange(8), ends]
+    lengths = np.array([int(np.argmax(s == g)) for s, g in zip(states, goals)])
+    demos = mj.Demonstrations(states, d.actions, lengths, goals=goals)
+    mdp = pad_to_per_action(small)
+    theta = jnp.asarray(rng.normal(size=mdp.features.shape[-1]))
+
+    def grad_fn():
+        return jax.jit(jax.value_and_grad(lambda th: mj.log_likelihood(
+            mdp, mdp.features @ th, demos, horizon=T, method=method, boundary="goal")))
+
+    monkeypatch.setenv("MAXENT_JAX_NATIVE", "1")
+    assert "custom_call" in grad_fn().lower(theta).as_text()
+    native = grad_fn()(theta)
+    monkeypatch.setenv("MAXENT_JAX_NATIVE", "0")
+    assert "custom_call" not in grad_fn().lower(theta).as_text()
+    xla = grad_fn()(theta)
+    np.testing.assert_allclose(float(native[0]), float(xla[0]), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(native[1]), np.asarray(xla[1]), rtol=1e-10, atol=1e-12)
