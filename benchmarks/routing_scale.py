@@ -17,11 +17,15 @@ bound" (destinations x T x transitions x 4 passes x 3 transcendental ops, at the
 ``jnp.exp`` per element measured in the same process) and its fraction of the gradient step, and
 the step's primitive floor (``primitive_floor``: the gathers, log-sum-exp, exps and scatter-adds
 a step is made of, each timed alone on this MDP in the same process).
+Then the gradient step with the native CPU kernels off (``MAXENT_JAX_NATIVE=0``: XLA runs the
+jnp backup; ``maxent_jax/_backup.py``), compiled in the same process and called alternately with
+the default step, and the ratio (``--no-baseline`` skips it).
 ``--profile N``: then one more gradient step under ``jax.profiler``, and its N costliest events
 (XLA fusions, per step and per call; benchmarks/hotspots.py's trace summary).
 """
 
 import argparse
+import os
 import resource
 import time
 
@@ -109,6 +113,8 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument("--closed", action="store_true",
                    help="close the jitted step over the MDP (its arrays become XLA constants)")
+    p.add_argument("--no-baseline", action="store_true",
+                   help="skip the step with the native kernels off (MAXENT_JAX_NATIVE=0)")
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="trace one more gradient step and list its N costliest XLA fusions")
     args = p.parse_args(argv)
@@ -195,12 +201,45 @@ def main(argv=None):
     rows.append(("primitive floor: G x T x (2 gathers + log-sum-exp + exps + scatter-adds), CPU [s]",
                  floor_s))
     rows.append(("gradient step CPU time / primitive floor", grad_cpu / floor_s))
+    native = "custom_call" in step.lower(*call_args).as_text()
+    rows.append(("native CPU kernels in the step (1 yes, 0 no)", float(native)))
+    if not args.no_baseline:
+        # The same step with the kernels off, compiled now (the switch acts when a program is
+        # lowered), and both called alternately: the machine's load changes within minutes.
+        saved = os.environ.get("MAXENT_JAX_NATIVE")
+        os.environ["MAXENT_JAX_NATIVE"] = "0"
+        try:
+            fn = (lambda th: jax.value_and_grad(objective)(th, mdp)) if args.closed else (
+                lambda th, m: jax.value_and_grad(objective)(th, m))
+            t, c = time.perf_counter(), time.process_time()
+            xla_step = jax.jit(fn).lower(*call_args).compile()
+            rows.append(("kernels off: compile, wall [s]", time.perf_counter() - t))
+        finally:
+            if saved is None:
+                del os.environ["MAXENT_JAX_NATIVE"]
+            else:
+                os.environ["MAXENT_JAX_NATIVE"] = saved
+        assert "custom_call" not in xla_step.as_text()
+        xla_out = jax.block_until_ready(xla_step(*call_args))
+        cpu = {"on": [], "off": []}
+        for i in range(max(args.repeats, 2)):
+            for name, fn in ((("on", step), ("off", xla_step)) if i % 2 == 0 else (("off", xla_step), ("on", step))):
+                c = time.process_time()
+                jax.block_until_ready(fn(*call_args))
+                cpu[name].append(time.process_time() - c)
+        on, off = float(np.median(cpu["on"])), float(np.median(cpu["off"]))
+        rows.append((f"kernels off (XLA): gradient step, process CPU (median of {len(cpu['off'])}, "
+                     "alternating) [s]", off))
+        rows.append(("kernels on: the same alternation, process CPU [s]", on))
+        rows.append(("kernels on / off, CPU", on / off))
+        rows.append(("kernels on - off: largest |difference| in the gradient",
+                     float(np.max(np.abs(np.asarray(out[1]) - np.asarray(xla_out[1]))))))
     print(f"mean log-prob {float(out[0]):.6f}, |grad| {np.linalg.norm(out[1]):.6f}", flush=True)
     print(f"\n| stage ({net.num_segments} segments, {net.num_transitions} transitions, "
           f"{G} destinations, T = {T}) | value |")
     print("| --- | ---: |")
     for name, v in rows:
-        print(f"| {name} | {v:.2f} |")
+        print(f"| {name} | {v:.2f} |" if v == 0 or abs(v) >= 0.01 else f"| {name} | {v:.2e} |")
     print(f"\njax {jax.__version__}, backend {jax.default_backend()}, "
           f"devices {jax.device_count()}")
     if args.profile:
