@@ -19,11 +19,15 @@ reference that tests/test_backup.py checks the kernels against. The tangents in 
 probabilities and the boundary values are jnp's (rarely asked for; a ``SymbolicZero`` costs
 nothing).
 
-Arguments, shared by all three: ``v_next`` ``[S]``; ``reward`` ``[A, S]`` (NEG at masked actions,
-log P added for ``ziebart2008``, as ``planning.backup_inputs`` builds it); ``discount`` ``[1]`` or
-``[S]``; ``succ`` int32 / ``prob`` ``[B, A, S]``; ``pmask`` bool ``[A, S]`` (the policy's actions);
-``terminal`` bool ``[S]``; ``causal`` (static): the continuation Σ_b p_b V_{t+1}(s'_b), else
-V_{t+1}(s'_0) (``ziebart2008`` with one successor per action).
+Arguments, shared by all three: ``v_next`` ``[S]``, or ``[S, G]`` for G columns (destinations)
+sharing the MDP and the reward, which the kernels run G values at a time per state (one row of G
+per successor gather); ``reward`` ``[A, S]`` (NEG at masked actions, log P added for
+``ziebart2008``, as ``planning.backup_inputs`` builds it); ``discount`` ``[1]`` or ``[S]``;
+``succ`` int32 / ``prob`` ``[B, A, S]``; ``pmask`` bool ``[A, S]`` (the policy's actions);
+``terminal`` bool ``[S]`` or shaped as ``v_next``; ``v_terminal`` and the cotangent shaped as
+``v_next``; ``causal`` (static): the continuation Σ_b p_b V_{t+1}(s'_b), else V_{t+1}(s'_0)
+(``ziebart2008`` with one successor per action). The reward's cotangent is ``[A, S]``, summed over
+the columns.
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ from jax.interpreters import ad, batching, mlir
 from maxent_jax import _kernels
 from maxent_jax import _validation as V
 from maxent_jax._push import take_rows
-from maxent_jax.mdp import max_exps_and_total
+from maxent_jax.mdp import SparseMDP, backs_up_per_action, max_exps_and_total
 
 Array = jax.Array
 
@@ -48,20 +52,28 @@ MAX_ACTIONS, MAX_SUCCESSORS = 8, 16  # soft_backup.cc: A a template argument, B 
 
 
 def plain_soft_value(v_next, reward, discount, succ, prob, pmask, terminal, *, causal):
-    """log Σ_a exp(Q_a) at non-terminal states, 0 at terminal ones ``[S]`` (jnp)."""
+    """log Σ_a exp(Q_a) at non-terminal states, 0 at terminal ones, shaped as ``v_next`` (jnp)."""
     B, A, _ = succ.shape
+    # [S, G] values (a batch of G columns sharing the MDP and the reward): the per-state arrays
+    # broadcast along the columns
+    col = (lambda x: x[:, None]) if v_next.ndim == 2 else (lambda x: x)  # noqa: E731
     xs = []
     for a in range(A):
         if causal:
-            c = prob[0, a] * take_rows(v_next, succ[0, a])
+            c = col(prob[0, a]) * take_rows(v_next, succ[0, a])
             for b in range(1, B):
-                c = c + prob[b, a] * take_rows(v_next, succ[b, a])
+                c = c + col(prob[b, a]) * take_rows(v_next, succ[b, a])
         else:
             c = take_rows(v_next, succ[0, a])
-        q = reward[a] + discount * c
-        xs.append(jnp.where(pmask[a], jnp.where(q > V.IMPOSSIBLE, q, V.NEG), -jnp.inf))
+        q = col(reward[a]) + col(discount) * c
+        xs.append(jnp.where(col(pmask[a]), jnp.where(q > V.IMPOSSIBLE, q, V.NEG), -jnp.inf))
     m, _, total = max_exps_and_total(xs)
-    return jnp.where(terminal, 0.0, m + jnp.log(total)).astype(v_next.dtype)
+    return jnp.where(_like(terminal, v_next), 0.0, m + jnp.log(total)).astype(v_next.dtype)
+
+
+def _like(terminal, v):
+    """``terminal`` ``[S]`` or shaped as ``v``, broadcastable against ``v``."""
+    return terminal if terminal.ndim == v.ndim else terminal.reshape(terminal.shape + (1,) * (v.ndim - 1))
 
 
 def _plain_jvp(dv_next, dreward, v_next, reward, discount, succ, prob, pmask, terminal, *, causal):
@@ -87,9 +99,20 @@ _plain_vjp_lowering = mlir.lower_fun(_plain_vjp, multiple_results=True)
 mlir.register_lowering(_vjp_p, _plain_vjp_lowering)
 
 
+def runs_natively(mdp, method: str) -> bool:
+    """Whether the likelihood's backups of ``mdp`` run on the native kernels here: a SparseMDP
+    whose backups run per action, at most 8 actions and 16 successors (one for ``ziebart2008``),
+    on CPU, the kernels on and a compiler found."""
+    if not (isinstance(mdp, SparseMDP) and backs_up_per_action(mdp)) or jax.default_backend() != "cpu":
+        return False
+    B = mdp.successors.shape[-1]
+    return (_kernels.available() and mdp.num_actions <= MAX_ACTIONS
+            and (B <= MAX_SUCCESSORS if method == "causal" else B == 1))
+
+
 def _plain_value(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, *, causal):
     v = plain_soft_value(v_next, reward, discount, succ, prob, pmask, terminal, causal=causal)
-    return jnp.where(terminal, v_terminal, v)
+    return jnp.where(_like(terminal, v), v_terminal, v)
 
 
 _value_p = Primitive("maxent_soft_backup_value")
@@ -100,14 +123,15 @@ mlir.register_lowering(_value_p, _plain_value_lowering)
 
 
 def kernel_runs(v_next, reward, discount, succ, prob, pmask, terminal, *, causal, more=()) -> bool:
-    """Whether the native kernels cover these (abstract) arguments (``more``: other ``[S]`` float
-    arguments, the cotangent or the boundary)."""
+    """Whether the native kernels cover these (abstract) arguments (``more``: the other arguments
+    shaped as ``v_next``, the cotangent or the boundary)."""
     B, A, S = succ.shape
     dtype = np.dtype(v_next.dtype)
     return (_kernels.enabled() and dtype in (np.float32, np.float64) and A <= MAX_ACTIONS
             and (B <= MAX_SUCCESSORS if causal else B == 1) and np.dtype(succ.dtype) == np.int32
             and all(np.dtype(x.dtype) == dtype for x in (reward, discount, prob, *more))
-            and v_next.shape == terminal.shape == (S,) and all(x.shape == (S,) for x in more)
+            and v_next.shape[:1] == (S,) and v_next.ndim <= 2 and terminal.shape in ((S,), v_next.shape)
+            and all(x.shape == v_next.shape for x in more)
             and reward.shape == pmask.shape == (A, S) and prob.shape == succ.shape
             and discount.shape in ((1,), (S,)))
 
@@ -221,7 +245,7 @@ def _soft_value_jvp(causal, primals, tangents):
         terms.append(jax.jvp(f, (discount, prob), (jnp.zeros_like(discount) if _is_zero(ddiscount) else ddiscount,
                                                    jnp.zeros_like(prob) if _is_zero(dprob) else dprob))[1])
     if not _is_zero(dv_terminal):
-        terms.append(jnp.where(terminal, dv_terminal, 0.0))
+        terms.append(jnp.where(_like(terminal, dv_terminal), dv_terminal, 0.0))
     if not terms:
         return out, jnp.zeros_like(out)
     tangent = terms[0]

@@ -37,22 +37,29 @@ def check_goals(goal, num_states: int, name: str = "goal"):
 
 # Goals per chunk for goal_batch_size="auto". A chunk of several goals runs as one pass on
 # batch-innermost planes (likelihood._finite_log_probs_goals: one row of G values per successor
-# gather, each goal's trajectories scored at their own states). On XLA:CPU that pass costs about
-# what one goal at a time does at 20,000 segments and more at 300k, where the [S, G] arrays no
-# longer fit the cache: gradient step, 8 goals, CPU time (benchmarks/routing_scale.py [--segments
-# 20000] [--goal-batch-size G], runs minutes apart, benchmarks/README.md round 5): at 20k 1.28 and
-# 1.03 s one goal at a time, 1.19 and 1.46 s in one chunk of 8 (1.38 against 1.90 s before the
-# per-column scoring); at 300k 18.6 s one at a time, 20.8 s in chunks of 2, 23.0 s in one chunk
-# of 8. So CPU runs goals one at a time. Accelerators take chunks of 8: a guess, not measured (no
+# gather, each goal's trajectories scored at their own states). Where the native CPU kernels run
+# that pass (maxent_jax/_backup.py: a sparse MDP whose backups run per action), a chunk of 8 goals
+# is one kernel call per step that reads the MDP once for all 8, 8 float32 values per vector
+# register: gradient step, 8 goals, CPU time (one process, alternating; benchmarks/README.md round
+# 6): 20k segments 0.516 s one at a time, 0.332 s in one chunk; 300k 9.04 s against 6.07 s. With
+# XLA's jnp backup instead (the kernels off, or smaller MDPs), a chunk costs about what one goal at
+# a time does at 20,000 segments and more at 300k, where the [S, G] arrays no longer fit the cache
+# (round 5: at 300k 18.6 s one at a time, 20.8 s in chunks of 2, 23.0 s in one chunk of 8): there
+# CPU runs goals one at a time. Accelerators take chunks of 8: a guess, not measured (no
 # accelerator was lent to time it).
+AUTO_BATCH_NATIVE = 8
 AUTO_BATCH = {"cpu": 1}
 AUTO_BATCH_OTHER = 8
 
 
-def resolve_batch_size(goal_batch_size):
-    """``goal_batch_size`` as a positive int or None; ``"auto"`` by the default backend."""
+def resolve_batch_size(goal_batch_size, native: bool = False):
+    """``goal_batch_size`` as a positive int or None; ``"auto"`` by the default backend, and on CPU
+    by ``native``: whether the native kernels run the MDP's backups."""
     if goal_batch_size == "auto":
-        return AUTO_BATCH.get(jax.default_backend(), AUTO_BATCH_OTHER)
+        backend = jax.default_backend()
+        if backend == "cpu" and native:
+            return AUTO_BATCH_NATIVE
+        return AUTO_BATCH.get(backend, AUTO_BATCH_OTHER)
     if goal_batch_size is not None and (isinstance(goal_batch_size, bool)
                                         or not isinstance(goal_batch_size, int) or goal_batch_size < 1):
         raise ValueError(f'goal_batch_size must be "auto", a positive int or None, got {goal_batch_size!r}')

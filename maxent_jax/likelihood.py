@@ -28,7 +28,7 @@ from typing import Optional
 import jax
 import jax.numpy as jnp
 
-from maxent_jax import _batching
+from maxent_jax import _backup, _batching
 from maxent_jax import _goals
 from maxent_jax.demonstrations import Demonstrations
 from maxent_jax.mdp import TabularMDP, backs_up_per_action
@@ -196,14 +196,14 @@ def _log_probs_scan(ops, r_as, v_T, discount, xs, *, horizon, method, every, pol
     (:func:`~maxent_jax.planning.log_policy_at`). Else ``policy_at(ops, backup, s, a)`` (batch
     planes with per-element states, ``_batching.each_column(log_policy_at)``)."""
     inputs = backup_inputs(ops, r_as, discount, method)
+    # the native backup takes the shared reward as it is: before the broadcast below
+    value = soft_value_per_action(ops, inputs, discount, method, v_T) if policy_at is None else None
     if ops.per_action:
         # A reward shared by a batch ([S, 1] per action, the goals') enters the scan broadcast to
         # the values' [S, M]: reverse mode then accumulates its cotangent per element and sums
         # it over the batch once, after the scan, instead of reducing [S, M] -> [S, 1] at every
         # step (a library reduction kernel on XLA:CPU, ~7 ms per action per step at 300k, M = 8).
         inputs = [jnp.broadcast_to(r, jnp.broadcast_shapes(r.shape, v_T.shape)) for r in inputs]
-
-    value = soft_value_per_action(ops, inputs, discount, method, v_T) if policy_at is None else None
 
     def step(v_next, x):
         s_t, a_t, m_t = x
@@ -411,14 +411,16 @@ def goal_groups(demos: Demonstrations):
     return _goals.group_by_goal(demos.goals)
 
 
-def check_likelihood_options(method, boundary, horizon, discount, receding, goal_batch_size):
-    """The options' checks; returns ``goal_batch_size`` resolved (see ``_goals``)."""
+def check_likelihood_options(method, boundary, horizon, discount, receding, goal_batch_size, mdp=None):
+    """The options' checks; returns ``goal_batch_size`` resolved (see ``_goals``; ``mdp``: whether
+    the native kernels run its backups decides ``"auto"`` on CPU)."""
     check_options(method, boundary, horizon, discount)
     if receding and horizon is None:
         raise ValueError("receding=True needs a finite planning horizon")
     if not isinstance(receding, bool):
         raise ValueError(f"receding must be True or False, got {receding!r}")
-    return _goals.resolve_batch_size(goal_batch_size)
+    native = mdp is not None and _backup.runs_natively(mdp, method)
+    return _goals.resolve_batch_size(goal_batch_size, native=native)
 
 
 def trajectory_log_probs(
@@ -439,7 +441,7 @@ def trajectory_log_probs(
 ) -> Array:
     """Σ_t log π_t(a_t | s_t) for each trajectory: ``[N]`` (see :func:`log_likelihood`)."""
     goal_batch_size = check_likelihood_options(method, boundary, horizon, discount, receding,
-                                               goal_batch_size)
+                                               goal_batch_size, mdp)
     if horizon is not None:
         segment_length(horizon, checkpoint_every)
     r_sa = reward_to_sa(mdp, reward)

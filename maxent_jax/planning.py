@@ -225,14 +225,18 @@ def soft_backup(ops, r_as: Array, v_next: Array, discount, method: str, v_termin
 
 def soft_value_per_action(ops, inputs, discount, method: str, v_terminal=0.0):
     """``v_next -> soft_backup(ops, ..., v_next, ...).v``, the value of the backup alone, as a
-    function whose reverse mode is one native loop per step on CPU (``maxent_jax/_backup.py``),
-    for one sparse MDP whose backups run per action (``inputs``: its :func:`backup_inputs`);
-    None where that does not apply (planes, batch planes, a dense MDP, ``ziebart2008`` with
-    several successors per action, a batched discount or boundary), which keeps ``soft_backup``.
+    function whose forward and reverse steps are one native loop each on CPU
+    (``maxent_jax/_backup.py``), for a sparse MDP whose backups run per action (``inputs``: its
+    :func:`backup_inputs`, one array ``[S]`` per action): plain planes (values ``[S]``), or batch
+    planes of G columns sharing the reward and the discount (values ``[S, G]``: the destinations
+    of a goal chunk, ``inputs`` ``[S, 1]`` each); None where that does not apply (stacked
+    planes, a dense MDP, ``ziebart2008`` with several successors per action, a reward or
+    discount per column), which keeps ``soft_backup``.
 
     Why: the backward scans of the likelihood keep only V of each step, and XLA:CPU ran reverse
     mode of the jnp backup as ~17 loops over the states per step (benchmarks/README.md)."""
-    if type(ops) is not _SparsePlanes or not ops.per_action:
+    batch = type(ops) is _batching._SparseBatchPlanes
+    if not (batch or type(ops) is _SparsePlanes) or not ops.per_action:
         return None
     succ = ops.successors
     causal = method == "causal"
@@ -240,15 +244,23 @@ def soft_value_per_action(ops, inputs, discount, method: str, v_terminal=0.0):
         return None
     reward = jnp.stack(inputs)
     S, dtype = ops.num_states, reward.dtype
-    d = jnp.reshape(jnp.asarray(discount, dtype), (-1,))
+    d = jnp.asarray(discount, dtype)
     v_T = jnp.asarray(v_terminal, dtype)
-    if d.shape not in ((1,), (S,)) or v_T.ndim > 1:
-        return None
-    v_T = jnp.broadcast_to(v_T, (S,))
+    pmask, terminal = ops.policy_mask, ops.terminal
+    if batch:
+        if reward.shape[-1] != 1 or d.ndim != 0 or v_T.ndim != 2 or terminal.shape not in ((S, 1), v_T.shape):
+            return None
+        reward, pmask = reward[..., 0], pmask[..., 0]
+        terminal = terminal[:, 0] if terminal.shape[-1] == 1 else terminal
+    else:
+        if d.ndim > 1 or d.size not in (1, S) or v_T.ndim > 1:
+            return None
+        v_T = jnp.broadcast_to(v_T, (S,))
+    d = jnp.reshape(d, (-1,))
     succ, prob = succ.astype(jnp.int32), ops.probabilities.astype(dtype)
 
     def value(v_next):
-        return _backup.soft_value(v_next, reward, d, v_T, succ, prob, ops.policy_mask, ops.terminal, causal)
+        return _backup.soft_value(v_next, reward, d, v_T, succ, prob, pmask, terminal, causal)
 
     return value
 

@@ -488,7 +488,7 @@ def _setup(mdp, demos, *, horizon, method, boundary, discount, reward_model, par
     ``(mdp, demos or target, kind, reward_model, params, groups, ll_opts)`` (the MDP with float
     features)."""
     goal_batch_size = check_likelihood_options(method, boundary, horizon, discount, receding,
-                                               goal_batch_size)
+                                               goal_batch_size, mdp)
     if gradient not in GRADIENTS:
         raise ValueError(f"gradient must be one of {GRADIENTS}, got {gradient!r}")
     if reward_model is None:

@@ -27,10 +27,13 @@ needs_compiler = pytest.mark.skipif(
     reason="no C++ compiler: the kernels are off and the jnp path (tested everywhere else) runs")
 
 
-def _problem(seed, S, A, B, *, causal, per_state, dtype):
+def _problem(seed, S, A, B, *, causal, per_state, dtype, G=None, terminal_per_column=False):
     """Random backup arguments with masked actions (reward NEG), impossible values (NEG in V'),
-    terminal states, a state whose actions are all masked and S not a multiple of 8."""
+    terminal states, a state whose actions are all masked and S not a multiple of 8; values
+    ``[S]``, or ``[S, G]`` (G columns sharing the MDP and the reward; ``terminal_per_column``:
+    each column its own terminal states, as each goal of a goal chunk has)."""
     rng = np.random.default_rng(seed)
+    shape = (S,) if G is None else (S, G)
     succ = rng.integers(0, S, (B, A, S)).astype(np.int32)
     prob = rng.dirichlet(np.ones(B), (A, S)).transpose(2, 0, 1) if causal else np.ones((B, A, S))
     mask = rng.random((A, S)) < 0.75
@@ -39,47 +42,54 @@ def _problem(seed, S, A, B, *, causal, per_state, dtype):
     # the policy's actions, as Planes.policy_mask builds them: all of them where none is valid
     pmask = np.where(mask.any(0), mask, True)
     reward = np.where(mask, rng.normal(size=(A, S)) * 3, NEG)
-    v_next = rng.normal(size=S) * 5
+    v_next = rng.normal(size=shape) * 5
     v_next[2] = NEG
-    terminal = rng.random(S) < 0.1
+    terminal = rng.random(shape if terminal_per_column else (S,)) < 0.1
     terminal[1] = False
     discount = rng.uniform(0.5, 1.0, S if per_state else 1)
-    v_terminal = rng.normal(size=S)
+    v_terminal = rng.normal(size=shape)
     f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
     return dict(v_next=f(v_next), reward=f(reward), discount=f(discount), v_terminal=f(v_terminal),
                 succ=jnp.asarray(succ), prob=f(prob), pmask=jnp.asarray(pmask), terminal=jnp.asarray(terminal))
 
 
 def _numpy_value(p, causal):
-    """V of the backup, one state at a time in float64 NumPy."""
+    """V of the backup, one state (and column) at a time in float64 NumPy."""
     v_next, reward, discount = (np.asarray(p[k], np.float64) for k in ("v_next", "reward", "discount"))
     succ, prob, pmask, terminal = (np.asarray(p[k]) for k in ("succ", "prob", "pmask", "terminal"))
+    v_terminal = np.asarray(p["v_terminal"], np.float64)
     B, A, S = succ.shape
-    out = np.empty(S)
+    columns = v_next.reshape(S, -1)
+    terminal = np.broadcast_to(terminal.reshape(S, -1), columns.shape)
+    out = np.empty(columns.shape)
     for s in range(S):
-        if terminal[s]:
-            out[s] = p["v_terminal"][s]
-            continue
-        d = discount[s] if discount.size == S else discount[0]
-        xs = []
-        for a in range(A):
-            c = sum(prob[b, a, s] * v_next[succ[b, a, s]] for b in range(B)) if causal else v_next[succ[0, a, s]]
-            q = reward[a, s] + d * c
-            if pmask[a, s]:
-                xs.append(q if q > IMPOSSIBLE else NEG)
-        m = max(xs)
-        out[s] = m + np.log(sum(np.exp(x - m) for x in xs))
-    return out
+        for g in range(columns.shape[1]):
+            if terminal[s, g]:
+                out[s, g] = v_terminal.reshape(S, -1)[s, g]
+                continue
+            d = discount[s] if discount.size == S else discount[0]
+            xs = []
+            for a in range(A):
+                c = (sum(prob[b, a, s] * columns[succ[b, a, s], g] for b in range(B)) if causal
+                     else columns[succ[0, a, s], g])
+                q = reward[a, s] + d * c
+                if pmask[a, s]:
+                    xs.append(q if q > IMPOSSIBLE else NEG)
+            m = max(xs)
+            out[s, g] = m + np.log(sum(np.exp(x - m) for x in xs))
+    return out.reshape(v_next.shape)
 
 
 def _jnp_value(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, causal):
-    """The backup in jnp on stacked planes, written apart from the library's: its reference."""
-    c = jnp.sum(prob * v_next[succ], axis=0) if causal else v_next[succ[0]]
-    q = reward + discount * c
-    x = jnp.where(pmask, jnp.where(q > IMPOSSIBLE, q, NEG), -jnp.inf)
+    """The backup in jnp on stacked planes, written apart from the library's: its reference.
+    Values ``[S]`` or ``[S, G]`` (then the per-state arrays get a trailing unit axis)."""
+    col = (lambda x: x[..., None]) if v_next.ndim == 2 else (lambda x: x)  # noqa: E731
+    c = jnp.sum(col(prob) * v_next[succ], axis=0) if causal else v_next[succ[0]]
+    q = col(reward) + col(discount) * c
+    x = jnp.where(col(pmask), jnp.where(q > IMPOSSIBLE, q, NEG), -jnp.inf)
     m = jax.lax.stop_gradient(jnp.max(x, axis=0))
     v = m + jnp.log(jnp.sum(jnp.exp(x - m), axis=0))
-    return jnp.where(terminal, v_terminal, v)
+    return jnp.where(terminal if terminal.ndim == v.ndim else col(terminal), v_terminal, v)
 
 
 def _native(p, causal):
@@ -96,23 +106,27 @@ def _lowered_uses_kernel(fn, *args) -> bool:
     return "custom_call" in jax.jit(fn).lower(*args).as_text()
 
 
-CASES = [  # S, A, B, causal, per-state discount
-    (101, 4, 1, False, False),  # the routing layout: ziebart2008, one successor per action
-    (37, 3, 2, True, True),
-    (64, 8, 4, True, False),
-    (9, 1, 1, False, True),
-    (13, 5, 3, True, False),
-    (11, 2, 6, True, True),  # more successors than the 4 unrolled by the planes
+CASES = [  # S, A, B, causal, per-state discount, columns G (None: values [S]), terminal per column
+    (101, 4, 1, False, False, None, False),  # the routing layout: ziebart2008, one successor per action
+    (37, 3, 2, True, True, None, False),
+    (64, 8, 4, True, False, None, False),
+    (9, 1, 1, False, True, None, False),
+    (13, 5, 3, True, False, None, False),
+    (11, 2, 6, True, True, None, False),  # more successors than the 4 unrolled by the planes
+    (29, 4, 1, False, False, 8, True),  # a chunk of 8 destinations: one vector register per state
+    (17, 3, 2, True, True, 11, False),  # 8 columns in a register, 3 one at a time
+    (10, 2, 1, False, True, 3, True),
 ]
 
 
 @needs_compiler
-@pytest.mark.parametrize("S,A,B,causal,per_state", CASES)
+@pytest.mark.parametrize("S,A,B,causal,per_state,G,tcol", CASES)
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
-def test_kernels_match_numpy_and_jnp(S, A, B, causal, per_state, dtype):
+def test_kernels_match_numpy_and_jnp(S, A, B, causal, per_state, G, tcol, dtype):
     with jax.enable_x64(dtype == "float64"):
-        p = _problem(S * A + B, S, A, B, causal=causal, per_state=per_state, dtype=dtype)
-        ct = jnp.asarray(np.random.default_rng(1).normal(size=S), dtype)
+        p = _problem(S * A + B, S, A, B, causal=causal, per_state=per_state, dtype=dtype, G=G,
+                     terminal_per_column=tcol)
+        ct = jnp.asarray(np.random.default_rng(1).normal(size=p["v_next"].shape), dtype)
         value = lambda v, r: _native(p, causal)(v, r)  # noqa: E731
         pullback = lambda v, r, c: jax.vjp(_native(p, causal), v, r)[1](c)  # noqa: E731
         assert _lowered_uses_kernel(value, p["v_next"], p["reward"])
@@ -151,7 +165,7 @@ def _scalar(fn, p):
         args = (d, vt, p["succ"], prob, p["pmask"], p["terminal"])
         v1 = fn(p["v_next"], r, *args)
         v0 = fn(v1, r, *args)
-        return jnp.sum(jnp.sin(v0) * jnp.arange(1.0, v0.shape[0] + 1))
+        return jnp.sum(jnp.sin(v0) * jnp.arange(1.0, v0.size + 1).reshape(v0.shape))
 
     return f
 
@@ -182,6 +196,21 @@ def test_every_transformation_composes(native, x64, jit_mode, monkeypatch):
           jax.vmap(jax.hessian(ref), (0, None, None, None))(rs[:2], *x[1:]))
     # the first-order program is the kernel's where it is on
     assert _lowered_uses_kernel(jax.grad(lib), *x) == (native == "on" and _kernels.soft_backup_targets() is not None)
+
+
+def test_transformations_compose_on_columns(x64):
+    """The same on [S, G] values (a goal chunk's layout), jitted, the kernels on."""
+    p = _problem(4, 13, 3, 2, causal=True, per_state=False, dtype="float64", G=3, terminal_per_column=True)
+    lib = _scalar(lambda v, r, *a: _backup.soft_value(v, r, *a, True), p)
+    ref = _scalar(lambda v, r, *a: _jnp_value(v, r, *a, True), p)
+    x = (p["reward"], p["discount"], p["v_terminal"], p["prob"])
+    for transform in (jax.grad, jax.hessian, lambda f: jax.jacrev(jax.grad(f))):
+        got, want = jax.jit(transform(lib))(*x), transform(ref)(*x)
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-10, atol=1e-10)
+    t = jax.tree_util.tree_map(jnp.ones_like, x)
+    np.testing.assert_allclose(jax.jit(lambda *a: jax.jvp(lib, a, t)[1])(*x), jax.jvp(ref, x, t)[1], rtol=1e-10)
+    if _kernels.soft_backup_targets() is not None:
+        assert _lowered_uses_kernel(jax.grad(lib), *x)
 
 
 def test_jvp_and_vjp_primitives_are_each_others_transpose(x64):
@@ -226,3 +255,19 @@ def test_likelihood_gradient_native_equals_xla(method, x64, monkeypatch):
     xla = grad_fn()(theta)
     np.testing.assert_allclose(float(native[0]), float(xla[0]), rtol=1e-12)
     np.testing.assert_allclose(np.asarray(native[1]), np.asarray(xla[1]), rtol=1e-10, atol=1e-12)
+
+
+def test_auto_goal_chunks_follow_the_kernels(monkeypatch):
+    """``goal_batch_size="auto"`` on CPU: chunks of 8 destinations where the kernels run the
+    backups (a per-action sparse MDP), one goal at a time where XLA does (benchmarks/README.md,
+    rounds 5 and 6)."""
+    from maxent_jax.likelihood import check_likelihood_options
+
+    small = make_sparse(random_dense(np.random.default_rng(0), 8, 3, num_successors=1, deterministic=True))
+    big = pad_to_per_action(small)
+    options = ("ziebart2008", "goal", 4, 1.0, False, "auto")
+    assert check_likelihood_options(*options, small) == 1
+    assert check_likelihood_options(*options, big) == (8 if _kernels.compiler() else 1)
+    assert check_likelihood_options(*options[:-1], 3, big) == 3  # an explicit size is kept
+    monkeypatch.setenv("MAXENT_JAX_NATIVE", "0")
+    assert check_likelihood_options(*options, big) == 1

@@ -37,6 +37,17 @@ def enabled() -> bool:
     return os.environ.get("MAXENT_JAX_NATIVE", "1") != "0"
 
 
+def compiler() -> Optional[str]:
+    """The C++ compiler the kernels are built with: ``$CXX``, else ``c++`` or ``g++`` on the PATH."""
+    return os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")
+
+
+def available() -> bool:
+    """Whether the kernels can run here: on, and a compiler found (the build itself happens at
+    first use, and a failed one falls back to XLA with a warning)."""
+    return enabled() and compiler() is not None
+
+
 def _cpu_flags() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -85,14 +96,14 @@ def soft_backup_targets() -> Optional[dict]:
     cannot be built."""
     import jax
 
-    compiler = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")
-    if compiler is None:
+    cxx = compiler()
+    if cxx is None:
         warnings.warn("maxent_jax: no C++ compiler found, so the native CPU soft-backup kernel is off and "
                       "XLA computes the same results more slowly (set CXX, or MAXENT_JAX_NATIVE=0 to "
                       "silence this)", RuntimeWarning, stacklevel=2)
         return None
     try:
-        lib = ctypes.cdll.LoadLibrary(str(_build(compiler)))
+        lib = ctypes.cdll.LoadLibrary(str(_build(cxx)))
     except (OSError, subprocess.CalledProcessError) as e:
         detail = getattr(e, "stderr", "") or str(e)
         warnings.warn(f"maxent_jax: building the native CPU soft-backup kernel failed, so XLA computes the "

@@ -35,13 +35,15 @@ constexpr double kImpossible = -1e24;  // maxent_jax._validation.IMPOSSIBLE
 template <typename T>
 struct Backup {
   int64_t S;
-  const T* v_next;    // [S]
+  int64_t G;          // columns of the values: [S] is G = 1, [S, G] a batch sharing the MDP
+  const T* v_next;    // [S] or [S, G]
   const T* reward;    // [A, S]
   const T* discount;  // [1] or [S]
   const int32_t* succ;  // [B, A, S]
   const T* prob;        // [B, A, S]
   const bool* pmask;    // [A, S]
-  const bool* terminal;  // [S]
+  const bool* terminal;  // [S], or [S, G] when terminal_per_column
+  bool terminal_per_column;
   int B;                 // successor slots (causal; ziebart2008 takes 1)
   bool per_state_discount;
 };
@@ -55,6 +57,8 @@ struct Scalar {
   static V load(const T* p) { return *p; }
   static V gather(const T* v, const int32_t* idx) { return v[*idx]; }
   static M mask(const bool* p) { return *p; }
+  static M splat_mask(bool b) { return b; }
+  static T sum(V x) { return x; }
   static M greater(V a, T b) { return a > b; }
   static V select(M c, V a, V b) { return c ? a : b; }
   static V splat(T x) { return x; }
@@ -89,6 +93,11 @@ struct Vec8 {
     __builtin_memcpy(&x, p, sizeof x);
     return __builtin_convertvector(x != 0, v8i);
   }
+  static M splat_mask(bool b) {
+    const int32_t m = b ? -1 : 0;
+    return M{m, m, m, m, m, m, m, m};
+  }
+  static float sum(V x) { return ((x[0] + x[1]) + (x[2] + x[3])) + ((x[4] + x[5]) + (x[6] + x[7])); }
   static M greater(V a, float b) { return a > b; }
   static V select(M c, V a, V b) { return c ? a : b; }
   static V splat(float x) { return V{x, x, x, x, x, x, x, x}; }
@@ -175,6 +184,45 @@ inline void softmax(const Backup<T>& k, int64_t s, typename Ops::V* q, typename 
   }
 }
 
+// The softmax at state s of columns [c, c + Ops::kWidth) of [S, G] values: one contiguous row
+// of each successor's values per gather, the MDP's arrays read once for all G columns.
+template <typename Ops, typename T, int A, bool kCausal>
+inline void softmax_columns(const Backup<T>& k, int64_t s, int64_t c, typename Ops::V* q,
+                            typename Ops::V* e, typename Ops::V& m, typename Ops::V& total) {
+  using V = typename Ops::V;
+  const int64_t S = k.S, G = k.G;
+  const V d = Ops::splat(k.per_state_discount ? k.discount[s] : k.discount[0]);
+  const V neg = Ops::splat(static_cast<T>(kNeg));
+  const V minus_inf = Ops::splat(-std::numeric_limits<T>::infinity());
+  m = minus_inf;
+  for (int a = 0; a < A; ++a) {
+    V cont;
+    if (kCausal) {
+      cont = Ops::splat(0);
+      for (int b = 0; b < k.B; ++b) {
+        const int64_t i = (static_cast<int64_t>(b) * A + a) * S + s;
+        cont = cont + Ops::splat(k.prob[i]) * Ops::load(k.v_next + k.succ[i] * G + c);
+      }
+    } else {
+      cont = Ops::load(k.v_next + k.succ[a * S + s] * G + c);
+    }
+    q[a] = Ops::splat(k.reward[a * S + s]) + d * cont;
+    const V kept = Ops::select(Ops::greater(q[a], static_cast<T>(kImpossible)), q[a], neg);
+    e[a] = k.pmask[a * S + s] ? kept : minus_inf;
+    m = Ops::max(m, e[a]);
+  }
+  total = Ops::splat(0);
+  for (int a = 0; a < A; ++a) {
+    e[a] = Ops::exp_nonpositive(e[a] - m);
+    total = total + e[a];
+  }
+}
+
+template <typename Ops, typename T>
+inline typename Ops::M terminal_columns(const Backup<T>& k, int64_t s, int64_t c) {
+  return k.terminal_per_column ? Ops::mask(k.terminal + s * k.G + c) : Ops::splat_mask(k.terminal[s]);
+}
+
 template <typename T>
 using Fast = std::conditional_t<std::is_same_v<T, float>, Vec8, Scalar<T>>;
 
@@ -226,6 +274,59 @@ struct Kernels {
       }
     }
   }
+
+  // [S, G] values: states one by one, each state's G columns eight at a time.
+  template <typename Ops>
+  static void value_columns_at(const Backup<T>& k, const T* v_terminal, int64_t s, int64_t c, T* v) {
+    typename Ops::V q[A], e[A], m, total;
+    softmax_columns<Ops, T, A, kCausal>(k, s, c, q, e, m, total);
+    const int64_t i = s * k.G + c;
+    Ops::store(v + i, Ops::select(terminal_columns<Ops>(k, s, c), Ops::load(v_terminal + i),
+                                  m + Ops::log_total(total)));
+  }
+
+  static void value_columns(const Backup<T>& k, const T* v_terminal, T* v) {
+    using Ops = Fast<T>;
+    const int64_t full = k.G - k.G % Ops::kWidth;
+    for (int64_t s = 0; s < k.S; ++s) {
+      for (int64_t c = 0; c < full; c += Ops::kWidth) value_columns_at<Ops>(k, v_terminal, s, c, v);
+      for (int64_t c = full; c < k.G; ++c) value_columns_at<Scalar<T>>(k, v_terminal, s, c, v);
+    }
+  }
+
+  // g at columns [c, c + width) of state s, added to ct_r_s[a] (summed over the columns: the
+  // reward is shared) and scattered to the successors' rows of ct_v.
+  template <typename Ops>
+  static void vjp_columns_at(const Backup<T>& k, const T* ct, int64_t s, int64_t c, T* ct_v, T* ct_r_s) {
+    using V = typename Ops::V;
+    V q[A], e[A], m, total;
+    softmax_columns<Ops, T, A, kCausal>(k, s, c, q, e, m, total);
+    const int64_t S = k.S, G = k.G;
+    const V zero = Ops::splat(0);
+    const V scale = Ops::select(terminal_columns<Ops>(k, s, c), zero, Ops::load(ct + s * G + c) / total);
+    const T d = k.per_state_discount ? k.discount[s] : k.discount[0];
+    for (int a = 0; a < A; ++a) {
+      const V g = Ops::select(Ops::greater(q[a], static_cast<T>(kImpossible)), e[a] * scale, zero);
+      ct_r_s[a] += Ops::sum(g);
+      for (int b = 0; b < (kCausal ? k.B : 1); ++b) {
+        const int64_t i = (static_cast<int64_t>(b) * A + a) * S + s;
+        T* row = ct_v + k.succ[i] * G + c;
+        Ops::store(row, Ops::load(row) + g * Ops::splat(d * (kCausal ? k.prob[i] : T(1))));
+      }
+    }
+  }
+
+  static void vjp_columns(const Backup<T>& k, const T* ct, T* ct_v, T* ct_r) {
+    using Ops = Fast<T>;
+    const int64_t S = k.S, G = k.G, full = G - G % Ops::kWidth;
+    for (int64_t i = 0; i < S * G; ++i) ct_v[i] = 0;
+    for (int64_t s = 0; s < S; ++s) {
+      T ct_r_s[A] = {};
+      for (int64_t c = 0; c < full; c += Ops::kWidth) vjp_columns_at<Ops>(k, ct, s, c, ct_v, ct_r_s);
+      for (int64_t c = full; c < G; ++c) vjp_columns_at<Scalar<T>>(k, ct, s, c, ct_v, ct_r_s);
+      for (int a = 0; a < A; ++a) ct_r[a * S + s] = ct_r_s[a];
+    }
+  }
 };
 
 // Runs f.template run<Kernels<T, A, causal>>() for the runtime A <= 8.
@@ -247,7 +348,10 @@ struct RunValue {
   const T* v_terminal;
   T* v;
   template <typename K>
-  void run() { K::value(k, v_terminal, v); }
+  void run() {
+    if (k.G == 1) K::value(k, v_terminal, v);
+    else K::value_columns(k, v_terminal, v);
+  }
 };
 
 template <typename T>
@@ -257,7 +361,10 @@ struct RunVjp {
   T* ct_v;
   T* ct_r;
   template <typename K>
-  void run() { K::vjp(k, ct, ct_v, ct_r); }
+  void run() {
+    if (k.G == 1) K::vjp(k, ct, ct_v, ct_r);
+    else K::vjp_columns(k, ct, ct_v, ct_r);
+  }
 };
 
 template <ffi::DataType DT>
@@ -271,18 +378,21 @@ ffi::Error make_backup(ffi::Buffer<DT>& v_next, ffi::Buffer<DT>& reward, ffi::Bu
   *a = static_cast<int>(sd[1]);
   const int64_t S = sd[2];
   const int64_t nd = static_cast<int64_t>(discount.element_count());
-  if (static_cast<int64_t>(v_next.element_count()) != S ||
+  auto vd = v_next.dimensions();
+  const int64_t G = vd.size() == 2 ? vd[1] : 1;
+  const int64_t nt = static_cast<int64_t>(terminal.element_count());
+  if (vd.size() < 1 || vd.size() > 2 || vd[0] != S ||
       static_cast<int64_t>(reward.element_count()) != *a * S ||
-      static_cast<int64_t>(pmask.element_count()) != *a * S ||
-      static_cast<int64_t>(terminal.element_count()) != S ||
+      static_cast<int64_t>(pmask.element_count()) != *a * S || (nt != S && nt != S * G) ||
       prob.element_count() != succ.element_count() || (nd != 1 && nd != S))
     return ffi::Error::InvalidArgument("soft backup kernel: inconsistent shapes");
   if (!causal && b != 1) return ffi::Error::InvalidArgument("ziebart2008 takes one successor");
   if (*a < 1 || *a > 8 || b < 1 || b > 16)
     return ffi::Error::InvalidArgument("soft backup kernel: 1-8 actions, 1-16 successors");
-  *k = Backup<ffi::NativeType<DT>>{S, v_next.typed_data(), reward.typed_data(), discount.typed_data(),
-                                   succ.typed_data(), prob.typed_data(), pmask.typed_data(),
-                                   terminal.typed_data(), b, nd == S};
+  *k = Backup<ffi::NativeType<DT>>{S, G, v_next.typed_data(), reward.typed_data(),
+                                   discount.typed_data(), succ.typed_data(), prob.typed_data(),
+                                   pmask.typed_data(), terminal.typed_data(), G > 1 && nt == S * G,
+                                   b, nd == S};
   return ffi::Error::Success();
 }
 
@@ -296,8 +406,8 @@ ffi::Error ValueImpl(ffi::Buffer<DT> v_next, ffi::Buffer<DT> reward, ffi::Buffer
   int a;
   ffi::Error err = make_backup<DT>(v_next, reward, discount, succ, prob, pmask, terminal, causal, &k, &a);
   if (err.failure()) return err;
-  if (static_cast<int64_t>(v_terminal.element_count()) != k.S)
-    return ffi::Error::InvalidArgument("soft backup kernel: v_terminal must be [S]");
+  if (static_cast<int64_t>(v_terminal.element_count()) != k.S * k.G)
+    return ffi::Error::InvalidArgument("soft backup kernel: v_terminal must be shaped as v_next");
   RunValue<T> f{k, v_terminal.typed_data(), v->typed_data()};
   dispatch<T, 1>(a, causal != 0, f);
   return ffi::Error::Success();
@@ -313,8 +423,8 @@ ffi::Error VjpImpl(ffi::Buffer<DT> ct, ffi::Buffer<DT> v_next, ffi::Buffer<DT> r
   int a;
   ffi::Error err = make_backup<DT>(v_next, reward, discount, succ, prob, pmask, terminal, causal, &k, &a);
   if (err.failure()) return err;
-  if (static_cast<int64_t>(ct.element_count()) != k.S)
-    return ffi::Error::InvalidArgument("soft backup kernel: ct must be [S]");
+  if (static_cast<int64_t>(ct.element_count()) != k.S * k.G)
+    return ffi::Error::InvalidArgument("soft backup kernel: ct must be shaped as v_next");
   RunVjp<T> f{k, ct.typed_data(), ct_v->typed_data(), ct_r->typed_data()};
   dispatch<T, 1>(a, causal != 0, f);
   return ffi::Error::Success();
