@@ -500,8 +500,10 @@ def log_likelihood(
       goal_batch_size: distinct goals processed at a time (a ``lax.map`` over chunks; a chunk of
         several goals is one pass on batch-innermost planes, values ``[S, G]``): the memory that
         grows with the number of destinations is that of this many passes. None: all at once;
-        ``"auto"``: 1 on CPU (where a chunk costs as much per goal as one goal at a time at
-        20,000 states and more at 300,000; see ``maxent_jax/_goals.py``), 8 on accelerators
+        ``"auto"``: on CPU 8 where the native kernels run the backups (a sparse MDP whose
+        backups run per action: a chunk is then one kernel call per step reading the MDP once
+        for all 8) and 1 elsewhere (XLA's chunk costs as much per goal as one goal at a time at
+        20,000 states and more at 300,000); see ``maxent_jax/_goals.py``; 8 on accelerators
         (not measured).
       checkpoint_every: rematerialisation of the backward scan for reverse mode: ``"auto"``
         (store every step when T·S·A·K <= 2^20 elements, K successors per action, dense K = 1,
