@@ -271,3 +271,42 @@ def test_auto_goal_chunks_follow_the_kernels(monkeypatch):
     assert check_likelihood_options(*options[:-1], 3, big) == 3  # an explicit size is kept
     monkeypatch.setenv("MAXENT_JAX_NATIVE", "0")
     assert check_likelihood_options(*options, big) == 1
+
+
+def test_without_a_compiler_the_kernels_are_off_with_one_warning(tmp_path):
+    """A fresh process whose compiler does not exist: one RuntimeWarning, no custom call, and the
+    gradient XLA computes, equal to this process's (kernels on where a compiler exists)."""
+    import os
+    import subprocess
+    import sys
+
+    script = """
+import warnings, numpy as np, jax, jax.numpy as jnp
+jax.config.update("jax_enable_x64", True)
+from maxent_jax import _backup, _kernels
+import test_backup as tb
+p = tb._problem(0, 23, 4, 1, causal=False, per_state=False, dtype="float64")
+f = lambda r: jnp.sum(tb._native(p, False)(p["v_next"], r) ** 2)
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    text = jax.jit(jax.grad(f)).lower(p["reward"]).as_text()
+    g = jax.jit(jax.grad(f))(p["reward"])
+assert _kernels.soft_backup_targets() is None
+assert "custom_call" not in text
+ours = [str(w.message) for w in caught if "soft-backup kernels" in str(w.message)]
+assert len(ours) == 1 and all(issubclass(w.category, RuntimeWarning) for w in caught if str(w.message) in ours), ours
+print(ours[0])
+np.save(sys.argv[1], np.asarray(g))
+"""
+    env = dict(os.environ, CXX=str(tmp_path / "no-such-compiler"), MAXENT_JAX_CACHE=str(tmp_path / "cache"),
+               PYTHONPATH=os.pathsep.join([os.path.dirname(__file__), os.environ.get("PYTHONPATH", "")]))
+    out = tmp_path / "grad.npy"
+    run = subprocess.run([sys.executable, "-c", "import sys; " + script, str(out)], env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "building the native CPU soft-backup kernels failed" in run.stdout
+    with jax.enable_x64(True):
+        p = _problem(0, 23, 4, 1, causal=False, per_state=False, dtype="float64")
+        f = lambda r: jnp.sum(_native(p, False)(p["v_next"], r) ** 2)  # noqa: E731
+        np.testing.assert_allclose(np.load(out), np.asarray(jax.jit(jax.grad(f))(p["reward"])), rtol=1e-12,
+                                   atol=1e-12)

@@ -43,9 +43,11 @@ def compiler() -> Optional[str]:
 
 
 def available() -> bool:
-    """Whether the kernels can run here: on, and a compiler found (the build itself happens at
-    first use, and a failed one falls back to XLA with a warning)."""
-    return enabled() and compiler() is not None
+    """Whether the kernels can run here: on, ``jax.ffi`` present, and a compiler found (the build
+    itself happens at first use, and a failed one falls back to XLA with a warning)."""
+    import jax
+
+    return enabled() and hasattr(jax, "ffi") and compiler() is not None
 
 
 def _cpu_flags() -> str:
@@ -97,18 +99,19 @@ def soft_backup_targets() -> Optional[dict]:
     import jax
 
     cxx = compiler()
-    if cxx is None:
-        warnings.warn("maxent_jax: no C++ compiler found, so the native CPU soft-backup kernel is off and "
-                      "XLA computes the same results more slowly (set CXX, or MAXENT_JAX_NATIVE=0 to "
-                      "silence this)", RuntimeWarning, stacklevel=2)
+    if cxx is None or not hasattr(jax, "ffi"):
+        why = "no C++ compiler found" if cxx is None else f"jax {jax.__version__} has no jax.ffi"
+        warnings.warn(f"maxent_jax: {why}, so the native CPU soft-backup kernels are off and XLA computes "
+                      "the same results more slowly (set CXX, or MAXENT_JAX_NATIVE=0 to silence this)",
+                      RuntimeWarning, stacklevel=2)
         return None
     try:
         lib = ctypes.cdll.LoadLibrary(str(_build(cxx)))
-    except (OSError, subprocess.CalledProcessError) as e:
-        detail = getattr(e, "stderr", "") or str(e)
-        warnings.warn(f"maxent_jax: building the native CPU soft-backup kernel failed, so XLA computes the "
+        for symbol in TARGETS.values():
+            jax.ffi.register_ffi_target(symbol, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
+    except Exception as e:  # a failed build, load or registration: XLA's path stays correct
+        detail = getattr(e, "stderr", "") or repr(e)
+        warnings.warn(f"maxent_jax: building the native CPU soft-backup kernels failed, so XLA computes the "
                       f"same results more slowly: {detail[-2000:]}", RuntimeWarning, stacklevel=2)
         return None
-    for symbol in TARGETS.values():
-        jax.ffi.register_ffi_target(symbol, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
     return dict(TARGETS)
