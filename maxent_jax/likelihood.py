@@ -254,8 +254,11 @@ def goal_planes(mdp, goals: Array):
     ``[S, G]``; the masks stay shared (``[A, S, 1]``)."""
     ops = _batching.batch_planes(mdp)
     is_goal = jnp.arange(mdp.num_states)[:, None] == goals[None, :]
-    has_action = mdp.mask.any(-1)[:, None]
-    ops.terminal = mdp.terminal_mask[:, None] | is_goal
+    # From the planes' masks, which enter behind mdp.opaque: the MDP's own arrays are constants
+    # when a caller's jit closes over it, and XLA would fold this reduction over them while
+    # compiling (routing_scale.py --closed: "Constant folding ... reduce_or pred[301790]").
+    has_action = ops.mask.any(0)  # [S, 1]
+    ops.terminal = ops.terminal | is_goal
     ops.dead_end = ~has_action & ~ops.terminal
     return ops
 

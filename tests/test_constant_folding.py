@@ -4,12 +4,13 @@ what it derives from them (masks, dead ends, log-probabilities) out of XLA's con
 (benchmarks/routing_scale.py --closed). The results must not change."""
 
 import jax
+import jax.extend.core as jex_core
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import maxent_jax as mj
-from conftest import make_dense, make_sparse, random_dense
+from conftest import make_dense, make_sparse, pad_to_per_action, random_dense
 
 
 def _problem(make):
@@ -53,3 +54,51 @@ def test_barrier_composes_with_forward_mode_and_vmap(x64):
     np.testing.assert_allclose(jvp, jnp.vdot(jax.grad(ll)(r), t), rtol=1e-10)
     batched = jax.vmap(ll)(jnp.stack([r, 2 * r]))
     np.testing.assert_allclose(batched, [ll(r), ll(2 * r)], rtol=1e-12)
+
+
+def _constant_reductions(jaxpr, constant_inputs, min_size):
+    """The reductions of at least ``min_size`` elements in ``jaxpr`` (and its sub-jaxprs) whose
+    inputs all derive from constants alone (``constant_inputs``: which of its inputs are), not
+    through an ``optimization_barrier``: what XLA would constant-fold while compiling."""
+    const = dict(zip(jaxpr.invars, constant_inputs))
+    const.update({v: True for v in jaxpr.constvars})
+    found = []
+    for eqn in jaxpr.eqns:
+        ins = [isinstance(x, jex_core.Literal) or const.get(x, False) for x in eqn.invars]
+        name = eqn.primitive.name
+        subs = []
+        for param in eqn.params.values():
+            for p in param if isinstance(param, (tuple, list)) else [param]:
+                if isinstance(p, jex_core.ClosedJaxpr):
+                    subs.append(p.jaxpr)
+                elif isinstance(p, jex_core.Jaxpr):
+                    subs.append(p)
+        for sub in subs:
+            found += _constant_reductions(sub, ins if len(sub.invars) == len(ins) else [False] * len(sub.invars),
+                                          min_size)
+        if (name.startswith("reduce_") or name in ("argmax", "argmin")) and all(ins) and eqn.invars \
+                and np.prod(eqn.invars[0].aval.shape) >= min_size:
+            found.append(f"{name} {eqn.invars[0].aval.str_short()}")
+        for v in eqn.outvars:
+            const[v] = name != "optimization_barrier" and all(ins)
+    return found
+
+
+@pytest.mark.parametrize("goal_batch_size", [1, None], ids=["one-goal-at-a-time", "goals-batched"])
+def test_no_reduction_over_the_closed_over_mdp(goal_batch_size):
+    """On an MDP whose backups run per action (as the 300k city's), closed over by the jit: no
+    reduction left for XLA to fold over the MDP's arrays (the regression: a goal chunk's dead ends
+    computed from ``mdp.mask``)."""
+    mdp, demos, r = _problem(make_sparse)
+    mdp = pad_to_per_action(mdp)
+    r = jnp.concatenate([r, jnp.zeros((mdp.num_states - r.shape[0], r.shape[1]), r.dtype)])
+
+    def ll(r):
+        return mj.log_likelihood(mdp, r, demos, horizon=4, method="ziebart2008", boundary="goal",
+                                 goal_batch_size=goal_batch_size)
+
+    closed = jax.make_jaxpr(jax.value_and_grad(ll))(r)
+    assert _constant_reductions(closed.jaxpr, [False], mdp.num_states) == []
+    # the checker finds one where there is one
+    folded = jax.make_jaxpr(lambda r: r.sum() + mdp.mask.any(-1).sum())(r)
+    assert f"reduce_or bool[{mdp.num_states},3]" in _constant_reductions(folded.jaxpr, [False], mdp.num_states)
