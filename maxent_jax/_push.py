@@ -17,8 +17,11 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.extend.core import Primitive
 from jax.interpreters import ad, batching, mlir
+
+from maxent_jax import _kernels
 
 Array = jax.Array
 
@@ -47,7 +50,24 @@ def plain_push(x, prob, succ):
 _push_p = Primitive("maxent_push_rows")
 _push_p.def_impl(plain_push)
 _push_p.def_abstract_eval(lambda x, prob, succ: jax.core.ShapedArray((succ.shape[-1],) + x.shape[2:], x.dtype))
-mlir.register_lowering(_push_p, mlir.lower_fun(plain_push, multiple_results=False))
+_plain_push_lowering = mlir.lower_fun(plain_push, multiple_results=False)
+mlir.register_lowering(_push_p, _plain_push_lowering)
+
+
+def _push_lowering_cpu(ctx, x, prob, succ):
+    # On CPU, one native loop (maxent_jax/_kernels) where XLA:CPU computed the updates in one
+    # loop and scattered them in another; the same order of additions, so the same sums.
+    ax, ap, asucc = ctx.avals_in
+    dtype = np.dtype(ax.dtype)
+    if (_kernels.enabled() and ax.ndim == 2 and dtype in (np.float32, np.float64) and np.dtype(ap.dtype) == dtype
+            and np.dtype(asucc.dtype) == np.int32 and ap.shape == asucc.shape and ax.shape == asucc.shape[1:]):
+        targets = _kernels.soft_backup_targets()
+        if targets is not None:
+            return jax.ffi.ffi_lowering(targets["push", "f32" if dtype == np.float32 else "f64"])(ctx, x, prob, succ)
+    return _plain_push_lowering(ctx, x, prob, succ)
+
+
+mlir.register_lowering(_push_p, _push_lowering_cpu, platform="cpu")
 
 
 def _jvp(primals, tangents):

@@ -28,7 +28,8 @@ from typing import Optional
 
 SOURCE = Path(__file__).with_name("soft_backup.cc")
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-fno-math-errno", "-shared", "-fPIC", "-w")
-TARGETS = {(kind, dtype): f"MjSoftBackup{kind.title()}{dtype.upper()}" for kind in ("value", "vjp")
+TARGETS = {(kind, dtype): f"Mj{name}{dtype.upper()}"
+           for kind, name in (("value", "SoftBackupValue"), ("vjp", "SoftBackupVjp"), ("push", "Push"))
            for dtype in ("f32", "f64")}
 
 
@@ -93,7 +94,7 @@ def _build(compiler: str) -> Path:
 
 @functools.lru_cache(maxsize=None)
 def soft_backup_targets() -> Optional[dict]:
-    """``{(kind, dtype): FFI target}`` (kind ``"value"`` or ``"vjp"``, dtype ``"f32"`` or ``"f64"``)
+    """``{(kind, dtype): FFI target}`` (kind ``"value"``, ``"vjp"`` or ``"push"``, dtype ``"f32"`` or ``"f64"``)
     of the soft-backup kernels, registered with XLA on CPU; None (after one warning) when they
     cannot be built."""
     import jax

@@ -430,6 +430,28 @@ ffi::Error VjpImpl(ffi::Buffer<DT> ct, ffi::Buffer<DT> v_next, ffi::Buffer<DT> r
   return ffi::Error::Success();
 }
 
+// The sparse forward step of the visitation (maxent_jax/_push.py, push_rows):
+// out[succ_b(a, s)] += p_b(a, s) x(a, s) over all (b, a, s), in that order (XLA's scatter's).
+template <ffi::DataType DT>
+ffi::Error PushImpl(ffi::Buffer<DT> x, ffi::Buffer<DT> prob, ffi::Buffer<ffi::S32> succ,
+                    ffi::ResultBuffer<DT> out) {
+  using T = ffi::NativeType<DT>;
+  auto sd = succ.dimensions();
+  if (sd.size() != 3 || prob.element_count() != succ.element_count() ||
+      static_cast<int64_t>(x.element_count()) != sd[1] * sd[2] ||
+      static_cast<int64_t>(out->element_count()) != sd[2])
+    return ffi::Error::InvalidArgument("push kernel: x [A, S], prob / succ [B, A, S], out [S]");
+  const int64_t B = sd[0], AS = sd[1] * sd[2], S = sd[2];
+  const T* xs = x.typed_data();
+  const T* p = prob.typed_data();
+  const int32_t* to = succ.typed_data();
+  T* o = out->typed_data();
+  for (int64_t s = 0; s < S; ++s) o[s] = 0;
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t j = 0; j < AS; ++j) o[to[b * AS + j]] += p[b * AS + j] * xs[j];
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 #define MJ_VALUE(name, DT)                                                                 \
@@ -465,3 +487,14 @@ MJ_VALUE(MjSoftBackupValueF32, ffi::F32);
 MJ_VALUE(MjSoftBackupValueF64, ffi::F64);
 MJ_VJP(MjSoftBackupVjpF32, ffi::F32);
 MJ_VJP(MjSoftBackupVjpF64, ffi::F64);
+
+#define MJ_PUSH(name, DT)                                                   \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, PushImpl<DT>,                         \
+                                ffi::Ffi::Bind()                            \
+                                    .Arg<ffi::Buffer<DT>>()       /* x */   \
+                                    .Arg<ffi::Buffer<DT>>()       /* prob */\
+                                    .Arg<ffi::Buffer<ffi::S32>>() /* succ */\
+                                    .Ret<ffi::Buffer<DT>>())
+
+MJ_PUSH(MjPushF32, ffi::F32);
+MJ_PUSH(MjPushF64, ffi::F64);
