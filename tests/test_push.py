@@ -87,3 +87,18 @@ def test_primitives_equal_the_plain_operations_under_every_transformation(x64):
     assert sorted(got) == sorted(want)
     for k in want:
         _close(got[k], want[k])
+
+
+def test_forward_step_lowers_to_the_native_kernel_on_cpu(x64, monkeypatch):
+    """On CPU with the kernels on, push_rows of plain planes is one native loop
+    (maxent_jax/_kernels): the lowered program has its custom call, and equals the loop of
+    scatters; with MAXENT_JAX_NATIVE=0 it is XLA's scatter again."""
+    from maxent_jax import _kernels
+
+    x, prob, succ = jnp.asarray(_X), jnp.asarray(_PROB), SUCC.astype(jnp.int32)
+    monkeypatch.setenv("MAXENT_JAX_NATIVE", "1")
+    native = "custom_call" in jax.jit(lambda x: P.push_rows(x, prob, succ)).lower(x).as_text()
+    assert native == (_kernels.compiler() is not None)  # a compiler builds the kernels; none: XLA
+    _close(jax.jit(lambda x: P.push_rows(x, prob, succ))(x), _loop_push(x, prob, succ))
+    monkeypatch.setenv("MAXENT_JAX_NATIVE", "0")
+    assert "custom_call" not in jax.jit(lambda x: P.push_rows(x, prob, succ)).lower(x).as_text()
