@@ -5,7 +5,7 @@ Why: XLA:CPU runs reverse mode of a per-action soft backup as ~17 loops over the
 the CPU lowering of a JAX primitive (``maxent_jax/_backup.py``) whose jnp computation stays its
 reference and its lowering on other backends and wherever the kernel cannot run.
 
-The library is compiled at first use (~10 s) into a cache directory (``$MAXENT_JAX_CACHE``, else
+The library is compiled at first use (~15-20 s on a 2-core AMD EPYC) into a cache directory (``$MAXENT_JAX_CACHE``, else
 ``$XDG_CACHE_HOME/maxent_jax`` or ``~/.cache/maxent_jax``) under a name that hashes the source,
 the compiler's flags, jaxlib's version and this CPU's instruction-set flags, so a changed machine
 or source builds a fresh copy. ``MAXENT_JAX_NATIVE=0`` turns the kernels off; without a C++
