@@ -207,12 +207,16 @@ def _log_probs_scan(ops, r_as, v_T, discount, xs, *, horizon, method, every, pol
 
     def step(v_next, x):
         s_t, a_t, m_t = x
-        b = soft_backup(ops, r_as, v_next, discount, method, v_T, inputs=inputs)
         if policy_at is None and ops.per_action:
+            # the step's value alone: the native backup where it applies, and the log-policy at
+            # the demonstrated states from V_{t+1}
             lp = log_policy_from_next(ops, inputs, v_next, discount, s_t, a_t, method)
+            v = soft_backup(ops, r_as, v_next, discount, method, v_T, inputs=inputs).v if value is None \
+                else value(v_next)
         else:
-            lp = (policy_at or log_policy_at)(ops, b, s_t, a_t)
-        return (b.v if value is None else value(v_next)), jnp.where(m_t, lp, 0.0)
+            b = soft_backup(ops, r_as, v_next, discount, method, v_T, inputs=inputs)
+            lp, v = (policy_at or log_policy_at)(ops, b, s_t, a_t), b.v
+        return v, jnp.where(m_t, lp, 0.0)
 
     return reverse_scan(step, v_T, xs, length=horizon, every=every)[1]
 
