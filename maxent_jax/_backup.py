@@ -143,7 +143,7 @@ def _native_lowering(kind, plain_lowering, split):
     def lowering(ctx, *args, causal):
         backup, more = split(ctx.avals_in)
         if kernel_runs(*backup, causal=causal, more=more):
-            targets = _kernels.soft_backup_targets()
+            targets = _kernels.targets()
             if targets is not None:
                 dtype = "f32" if np.dtype(ctx.avals_in[0].dtype) == np.float32 else "f64"
                 return jax.ffi.ffi_lowering(targets[kind, dtype])(ctx, *args, causal=np.int32(causal))

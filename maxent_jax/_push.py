@@ -61,7 +61,7 @@ def _push_lowering_cpu(ctx, x, prob, succ):
     dtype = np.dtype(ax.dtype)
     if (_kernels.enabled() and ax.ndim == 2 and dtype in (np.float32, np.float64) and np.dtype(ap.dtype) == dtype
             and np.dtype(asucc.dtype) == np.int32 and ap.shape == asucc.shape and ax.shape == asucc.shape[1:]):
-        targets = _kernels.soft_backup_targets()
+        targets = _kernels.targets()
         if targets is not None:
             return jax.ffi.ffi_lowering(targets["push", "f32" if dtype == np.float32 else "f64"])(ctx, x, prob, succ)
     return _plain_push_lowering(ctx, x, prob, succ)

@@ -195,7 +195,7 @@ def test_every_transformation_composes(native, x64, jit_mode, monkeypatch):
     close(jit_mode(jax.vmap(jax.hessian(lib), (0, None, None, None)))(rs[:2], *x[1:]),
           jax.vmap(jax.hessian(ref), (0, None, None, None))(rs[:2], *x[1:]))
     # the first-order program is the kernel's where it is on
-    assert _lowered_uses_kernel(jax.grad(lib), *x) == (native == "on" and _kernels.soft_backup_targets() is not None)
+    assert _lowered_uses_kernel(jax.grad(lib), *x) == (native == "on" and _kernels.targets() is not None)
 
 
 def test_transformations_compose_on_columns(x64):
@@ -209,7 +209,7 @@ def test_transformations_compose_on_columns(x64):
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-10, atol=1e-10)
     t = jax.tree_util.tree_map(jnp.ones_like, x)
     np.testing.assert_allclose(jax.jit(lambda *a: jax.jvp(lib, a, t)[1])(*x), jax.jvp(ref, x, t)[1], rtol=1e-10)
-    if _kernels.soft_backup_targets() is not None:
+    if _kernels.targets() is not None:
         assert _lowered_uses_kernel(jax.grad(lib), *x)
 
 
@@ -291,7 +291,7 @@ with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
     text = jax.jit(jax.grad(f)).lower(p["reward"]).as_text()
     g = jax.jit(jax.grad(f))(p["reward"])
-assert _kernels.soft_backup_targets() is None
+assert _kernels.targets() is None
 assert "custom_call" not in text
 ours = [str(w.message) for w in caught if "soft-backup kernels" in str(w.message)]
 assert len(ours) == 1 and all(issubclass(w.category, RuntimeWarning) for w in caught if str(w.message) in ours), ours

@@ -93,10 +93,10 @@ def _build(compiler: str) -> Path:
 
 
 @functools.lru_cache(maxsize=None)
-def soft_backup_targets() -> Optional[dict]:
+def targets() -> Optional[dict]:
     """``{(kind, dtype): FFI target}`` (kind ``"value"``, ``"vjp"`` or ``"push"``, dtype ``"f32"`` or ``"f64"``)
-    of the soft-backup kernels, registered with XLA on CPU; None (after one warning) when they
-    cannot be built."""
+    of the native kernels (the soft backup's and the forward step's), registered with XLA on CPU;
+    None (after one warning) when they cannot be built."""
     import jax
 
     cxx = compiler()
