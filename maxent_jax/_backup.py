@@ -1,4 +1,5 @@
-"""The value of one soft Bellman backup on a sparse MDP, per action, with a native reverse mode.
+"""One soft Bellman backup on a sparse MDP as native CPU loops: its value with a native reverse
+mode (the likelihood's step), and its value and policy (soft_value_iteration's step).
 
 ``soft_value`` computes V_t from V_{t+1} as the jnp code of ``planning.soft_backup`` does, as a
 ``jax.custom_jvp`` over three primitives that run as one native loop over the states each on CPU
@@ -9,6 +10,9 @@
   Σ_a π_a (dr_a + d · dc_a); linear in its first two arguments;
 - ``backup_vjp(ct; v_next, reward, ...)`` ``(ct_v_next [S], ct_reward [A, S])``: its transpose, the
   step of reverse mode (one loop where XLA:CPU ran the jnp form as ~17).
+
+``soft_policy`` (a fourth primitive, values ``[S]`` only) returns V_t, π_t and log π_t
+``[A, S]`` as ``planning.soft_backup`` does; only its primal is native (below).
 
 ``backup_jvp`` and ``backup_vjp`` are each other's transpose. The JVP (second order: ``hessian``,
 ``jacfwd`` of ``grad``) and batching (``vmap``) rules of all three differentiate or vmap their jnp
@@ -51,8 +55,9 @@ Array = jax.Array
 MAX_ACTIONS, MAX_SUCCESSORS = 8, 16  # soft_backup.cc: A a template argument, B a loop bound
 
 
-def plain_soft_value(v_next, reward, discount, succ, prob, pmask, terminal, *, causal):
-    """log Σ_a exp(Q_a) at non-terminal states, 0 at terminal ones, shaped as ``v_next`` (jnp)."""
+def _softmax_terms(v_next, reward, discount, succ, prob, pmask, *, causal):
+    """The backup's softmax arguments x_a, one per action, shaped as ``v_next``: Q_a where the
+    policy may take a (NEG where Q_a <= IMPOSSIBLE), -inf elsewhere (jnp)."""
     B, A, _ = succ.shape
     # [S, G] values (a batch of G columns sharing the MDP and the reward): the per-state arrays
     # broadcast along the columns
@@ -67,8 +72,37 @@ def plain_soft_value(v_next, reward, discount, succ, prob, pmask, terminal, *, c
             c = take_rows(v_next, succ[0, a])
         q = col(reward[a]) + col(discount) * c
         xs.append(jnp.where(col(pmask[a]), jnp.where(q > V.IMPOSSIBLE, q, V.NEG), -jnp.inf))
-    m, _, total = max_exps_and_total(xs)
+    return xs
+
+
+def plain_soft_value(v_next, reward, discount, succ, prob, pmask, terminal, *, causal):
+    """log Σ_a exp(Q_a) at non-terminal states, 0 at terminal ones, shaped as ``v_next`` (jnp)."""
+    m, _, total = max_exps_and_total(_softmax_terms(v_next, reward, discount, succ, prob, pmask, causal=causal))
     return jnp.where(_like(terminal, v_next), 0.0, m + jnp.log(total)).astype(v_next.dtype)
+
+
+def softmax_policy(x, m, e, total, pmask, terminal, dead_end, v_terminal):
+    """V, π and log π of a backup from its softmax over the actions (``x`` and ``e`` = exp(x - m)
+    ``[A, S, ...]``, ``m`` and ``total`` ``[S, ...]``; any layout that broadcasts): V = m + log Σ,
+    ``v_terminal`` at terminal states; π = softmax(x), uniform over the policy's actions at
+    terminal states, 0 (log: NEG) off them and at dead ends. Returns (V, π, log π, log Σ)."""
+    log_total = jnp.log(total)
+    v = jnp.where(terminal, v_terminal, m + log_total)
+    n_valid = pmask.sum(0).astype(x.dtype)
+    pi = jnp.where(terminal, jnp.where(pmask, 1.0 / n_valid, 0.0), e / total)
+    # (x - m) - log Σ: the log_softmax form keeps its precision when |q| is large in float32.
+    log_pi = jnp.where(terminal, -jnp.log(n_valid), (x - m) - log_total)
+    live = pmask & ~dead_end
+    return v, jnp.where(live, pi, 0.0), jnp.where(live, log_pi, V.NEG), log_total
+
+
+def plain_soft_policy(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, dead_end, *, causal):
+    """(V ``[S]``, π ``[A, S]``, log π ``[A, S]``) of one backup from V_{t+1} ``[S]``, as
+    ``planning.soft_backup`` computes them (jnp); ``dead_end`` bool ``[S]``."""
+    xs = _softmax_terms(v_next, reward, discount, succ, prob, pmask, causal=causal)
+    m, es, total = max_exps_and_total(xs)
+    v, pi, log_pi, _ = softmax_policy(jnp.stack(xs), m, jnp.stack(es), total, pmask, terminal, dead_end, v_terminal)
+    return [v.astype(v_next.dtype), pi.astype(v_next.dtype), log_pi.astype(v_next.dtype)]
 
 
 def _like(terminal, v):
@@ -99,15 +133,20 @@ _plain_vjp_lowering = mlir.lower_fun(_plain_vjp, multiple_results=True)
 mlir.register_lowering(_vjp_p, _plain_vjp_lowering)
 
 
+def kernels_cover(num_actions: int, num_successors: int, method: str) -> bool:
+    """Whether the native kernels take backups of these sizes: at most 8 actions and 16
+    successors (one for ``ziebart2008``), on a CPU backend. Whether they are on and built is
+    decided when a program is lowered."""
+    return (jax.default_backend() == "cpu" and num_actions <= MAX_ACTIONS
+            and (num_successors <= MAX_SUCCESSORS if method == "causal" else num_successors == 1))
+
+
 def runs_natively(mdp, method: str) -> bool:
     """Whether the likelihood's backups of ``mdp`` run on the native kernels here: a SparseMDP
-    whose backups run per action, at most 8 actions and 16 successors (one for ``ziebart2008``),
-    on CPU, the kernels on and a compiler found."""
-    if not (isinstance(mdp, SparseMDP) and backs_up_per_action(mdp)) or jax.default_backend() != "cpu":
-        return False
-    B = mdp.successors.shape[-1]
-    return (_kernels.available() and mdp.num_actions <= MAX_ACTIONS
-            and (B <= MAX_SUCCESSORS if method == "causal" else B == 1))
+    whose backups run per action, of sizes :func:`kernels_cover` takes, the kernels on and a
+    compiler found."""
+    return (isinstance(mdp, SparseMDP) and backs_up_per_action(mdp) and _kernels.available()
+            and kernels_cover(mdp.num_actions, mdp.successors.shape[-1], method))
 
 
 def _plain_value(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, *, causal):
@@ -138,23 +177,52 @@ def kernel_runs(v_next, reward, discount, succ, prob, pmask, terminal, *, causal
 
 def _native_lowering(kind, plain_lowering, split):
     """The CPU lowering of a primitive: the kernel ``kind`` where it runs, else ``plain_lowering``;
-    ``split(avals)`` -> (the backup's arguments, the other ``[S]`` ones)."""
+    ``split(avals)`` -> (the backup's arguments, the other ones shaped as ``v_next``), or None
+    where the kernel does not take these shapes."""
 
     def lowering(ctx, *args, causal):
-        backup, more = split(ctx.avals_in)
-        if kernel_runs(*backup, causal=causal, more=more):
+        parts = split(ctx.avals_in)
+        if parts is not None and kernel_runs(*parts[0], causal=causal, more=parts[1]):
             targets = _kernels.targets()
             if targets is not None:
                 dtype = "f32" if np.dtype(ctx.avals_in[0].dtype) == np.float32 else "f64"
-                return jax.ffi.ffi_lowering(targets[kind, dtype])(ctx, *args, causal=np.int32(causal))
+                attrs = {"threads": np.int32(_kernels.threads())} if kind == "policy" else {}
+                return jax.ffi.ffi_lowering(targets[kind, dtype])(ctx, *args, causal=np.int32(causal), **attrs)
         return plain_lowering(ctx, *args, causal=causal)
 
     return lowering
 
 
-# value(v_next, reward, discount, v_terminal, succ, ...); vjp(ct, v_next, reward, discount, succ, ...)
+# The step of soft_value_iteration's backward pass on a sparse MDP: V, π and log π (the
+# continuation gathers of every action, their softmax and the policy in one native loop over the
+# states, run in chunks on XLA's threads, where XLA:CPU ran a gather fusion and ~10 elementwise
+# ones per step). Only its primal runs natively: its JVP (so reverse mode too) is jnp's, primal
+# included, which keeps the derivatives of soft_value_iteration what they were.
+_policy_p = Primitive("maxent_soft_backup_policy")
+_policy_p.multiple_results = True
+_policy_p.def_impl(plain_soft_policy)
+_policy_p.def_abstract_eval(
+    lambda v, r, *_, causal: [jax.core.ShapedArray(v.shape, v.dtype), jax.core.ShapedArray(r.shape, v.dtype),
+                              jax.core.ShapedArray(r.shape, v.dtype)])
+_plain_policy_lowering = mlir.lower_fun(plain_soft_policy, multiple_results=True)
+mlir.register_lowering(_policy_p, _plain_policy_lowering)
+
+
+def soft_policy(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, dead_end, causal):
+    """(V_t ``[S]``, π_t ``[A, S]``, log π_t ``[A, S]``) from V_{t+1} ``[S]`` (see the module's
+    docstring for the arguments; ``v_terminal`` ``[S]``, ``dead_end`` bool ``[S]``)."""
+    return _policy_p.bind(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, dead_end,
+                          causal=causal)
+
+
+# value(v_next, reward, discount, v_terminal, succ, ...); vjp(ct, v_next, reward, discount, succ, ...);
+# policy(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, dead_end)
 mlir.register_lowering(_value_p, _native_lowering(
     "value", _plain_value_lowering, lambda a: ((*a[:3], *a[4:]), (a[3],))), platform="cpu")
+mlir.register_lowering(_policy_p, _native_lowering(
+    "policy", _plain_policy_lowering,
+    lambda a: ((*a[:3], *a[4:8]), (a[3],)) if a[0].ndim == 1 and a[8].shape == a[0].shape else None),
+    platform="cpu")
 mlir.register_lowering(_vjp_p, _native_lowering(
     "vjp", _plain_vjp_lowering, lambda a: (a[1:], (a[0],))), platform="cpu")
 
@@ -202,6 +270,7 @@ def _jvp_of(plain):
 
 
 ad.primitive_jvps[_value_p] = _jvp_of(_plain_value)
+ad.primitive_jvps[_policy_p] = _jvp_of(plain_soft_policy)
 ad.primitive_jvps[_jvp_p] = _jvp_of(_plain_jvp)
 ad.primitive_jvps[_vjp_p] = _jvp_of(_plain_vjp)
 
@@ -215,6 +284,7 @@ def _batch_of(plain, multiple_results):
 
 
 batching.primitive_batchers[_value_p] = _batch_of(_plain_value, False)
+batching.primitive_batchers[_policy_p] = _batch_of(plain_soft_policy, True)
 batching.primitive_batchers[_jvp_p] = _batch_of(_plain_jvp, False)
 batching.primitive_batchers[_vjp_p] = _batch_of(_plain_vjp, True)
 

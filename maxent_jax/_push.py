@@ -56,14 +56,16 @@ mlir.register_lowering(_push_p, _plain_push_lowering)
 
 def _push_lowering_cpu(ctx, x, prob, succ):
     # On CPU, one native loop (maxent_jax/_kernels) where XLA:CPU computed the updates in one
-    # loop and scattered them in another; the same order of additions, so the same sums.
+    # loop and scattered them in another: in XLA's order of additions, or, from 65,536 updates
+    # (and 16 S) on, in chunks of that order on XLA's threads, each into its own [S], added in order.
     ax, ap, asucc = ctx.avals_in
     dtype = np.dtype(ax.dtype)
     if (_kernels.enabled() and ax.ndim == 2 and dtype in (np.float32, np.float64) and np.dtype(ap.dtype) == dtype
             and np.dtype(asucc.dtype) == np.int32 and ap.shape == asucc.shape and ax.shape == asucc.shape[1:]):
         targets = _kernels.targets()
         if targets is not None:
-            return jax.ffi.ffi_lowering(targets["push", "f32" if dtype == np.float32 else "f64"])(ctx, x, prob, succ)
+            return jax.ffi.ffi_lowering(targets["push", "f32" if dtype == np.float32 else "f64"])(
+                ctx, x, prob, succ, threads=np.int32(_kernels.threads()))
     return _plain_push_lowering(ctx, x, prob, succ)
 
 

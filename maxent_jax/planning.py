@@ -210,17 +210,11 @@ def soft_backup(ops, r_as: Array, v_next: Array, discount, method: str, v_termin
     else:
         xs = jnp.where(pmask, q, -jnp.inf)
     m, es, total = _max_exps_and_total(xs)
-    log_total = jnp.log(total)
-    v = jnp.where(ops.terminal, v_terminal, m + log_total)
     x = jnp.stack(xs) if ops.per_action else xs
     q = jnp.stack(q) if ops.per_action else q
-    n_valid = pmask.sum(0).astype(q.dtype)
     e = jnp.stack(es) if ops.per_action else es
-    pi = jnp.where(ops.terminal, jnp.where(pmask, 1.0 / n_valid, 0.0), e / total)
-    # (x - m) - log Σ: the log_softmax form keeps its precision when |q| is large in float32.
-    log_pi = jnp.where(ops.terminal, -jnp.log(n_valid), (x - m) - log_total)
-    live = pmask & ~ops.dead_end
-    return Backup(q, v, jnp.where(live, pi, 0.0), jnp.where(live, log_pi, V.NEG), m, log_total)
+    v, pi, log_pi, log_total = _backup.softmax_policy(x, m, e, total, pmask, ops.terminal, ops.dead_end, v_terminal)
+    return Backup(q, v, pi, log_pi, m, log_total)
 
 
 def soft_value_per_action(ops, inputs, discount, method: str, v_terminal=0.0):
@@ -263,6 +257,38 @@ def soft_value_per_action(ops, inputs, discount, method: str, v_terminal=0.0):
         return _backup.soft_value(v_next, reward, d, v_T, succ, prob, pmask, terminal, causal)
 
     return value
+
+
+def soft_policy_step(ops, r_as: Array, discount, method: str, v_terminal):
+    """``v_next -> Backup`` of :func:`soft_backup` without ``q_max`` and ``log_total`` (None), with
+    V, π and log π from one native loop on CPU (``maxent_jax/_backup.py``, ``soft_policy``) and
+    Q from jnp (computed only where the caller uses it), for plain sparse planes (values and
+    ``v_terminal`` ``[S]``, the discount a scalar or ``[S]``) of sizes the kernels take, on CPU;
+    None elsewhere (batch or dense planes, another backend), which keeps ``soft_backup``. With the
+    kernels off or not built the primitive lowers to its jnp definition, the same arithmetic."""
+    if type(ops) is not _SparsePlanes:
+        return None
+    causal = method == "causal"
+    succ = ops.successors
+    S = ops.num_states
+    if not _backup.kernels_cover(ops.num_actions, succ.shape[0], method):
+        return None
+    d = jnp.asarray(discount, r_as.dtype)
+    v_T = jnp.asarray(v_terminal, r_as.dtype)
+    if (not causal and succ.shape[0] != 1) or d.ndim > 1 or d.size not in (1, S) or v_T.shape != (S,):
+        return None
+    inputs = backup_inputs(ops, r_as, discount, method)
+    reward = jnp.stack(inputs) if ops.per_action else inputs
+    args = (reward, jnp.reshape(d, (-1,)), v_T, succ.astype(jnp.int32), ops.probabilities.astype(r_as.dtype),
+            ops.policy_mask, ops.terminal, ops.dead_end)
+
+    def step(v_next):
+        v, pi, log_pi = _backup.soft_policy(v_next, *args, causal)
+        cont = ops.continuations(v_next, method) if ops.per_action else ops.continuation_planes(v_next, method)
+        q = _q_values(inputs, cont, discount)
+        return Backup(jnp.stack(q) if ops.per_action else q, v, pi, log_pi, None, None)
+
+    return step
 
 
 def log_policy_at(ops, b: Backup, s: Array, a: Array) -> Array:
@@ -427,8 +453,10 @@ def backward_scan(ops, r_as: Array, v_T: Array, discount, *, horizon: int, metho
     ``[T]`` axis; terminal states keep ``v_T``. Layout-generic: plain planes (``v``, ``v_T``
     ``[S]``) or batch planes (``[S, M]``)."""
 
+    native = soft_policy_step(ops, r_as, discount, method, v_T)
+
     def step(v_next, _):
-        b = soft_backup(ops, r_as, v_next, discount, method, v_T)
+        b = native(v_next) if native is not None else soft_backup(ops, r_as, v_next, discount, method, v_T)
         return b.v, b
 
     return jax.lax.scan(step, v_T, None, length=horizon, reverse=True)[1]

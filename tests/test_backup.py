@@ -48,9 +48,12 @@ def _problem(seed, S, A, B, *, causal, per_state, dtype, G=None, terminal_per_co
     terminal[1] = False
     discount = rng.uniform(0.5, 1.0, S if per_state else 1)
     v_terminal = rng.normal(size=shape)
+    # no valid action and not terminal (per state: the policy kernel's [S] layout)
+    dead_end = ~mask.any(0) & ~(terminal if terminal.ndim == 1 else terminal.any(1))
     f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
     return dict(v_next=f(v_next), reward=f(reward), discount=f(discount), v_terminal=f(v_terminal),
-                succ=jnp.asarray(succ), prob=f(prob), pmask=jnp.asarray(pmask), terminal=jnp.asarray(terminal))
+                succ=jnp.asarray(succ), prob=f(prob), pmask=jnp.asarray(pmask), terminal=jnp.asarray(terminal),
+                dead_end=jnp.asarray(dead_end))
 
 
 def _numpy_value(p, causal):
@@ -144,6 +147,141 @@ def test_kernels_match_numpy_and_jnp(S, A, B, causal, per_state, G, tcol, dtype)
         # both cotangents are finite; a masked action and a dead end get none
         assert np.all(np.isfinite(np.asarray(got_ct[0]))) and np.all(np.isfinite(np.asarray(got_ct[1])))
         assert np.all(np.asarray(got_ct[1])[~np.asarray(p["pmask"])] == 0)
+
+
+def _numpy_policy(p, causal):
+    """(V, π, log π) of the backup, one state at a time in float64 NumPy, as soft_value_iteration
+    defines them: softmax over the policy's actions; at terminal states V = the boundary and π
+    uniform over the policy's actions; π = 0 and log π = NEG off them and at dead ends."""
+    v_next, reward, discount, v_terminal = (np.asarray(p[k], np.float64)
+                                            for k in ("v_next", "reward", "discount", "v_terminal"))
+    succ, prob, pmask, terminal, dead = (np.asarray(p[k]) for k in ("succ", "prob", "pmask", "terminal", "dead_end"))
+    B, A, S = succ.shape
+    v, pi, log_pi = np.empty(S), np.zeros((A, S)), np.full((A, S), NEG)
+    for s in range(S):
+        d = discount[s] if discount.size == S else discount[0]
+        acts = [a for a in range(A) if pmask[a, s]]
+        x = {}
+        for a in acts:
+            c = sum(prob[b, a, s] * v_next[succ[b, a, s]] for b in range(B)) if causal else v_next[succ[0, a, s]]
+            q = reward[a, s] + d * c
+            x[a] = q if q > IMPOSSIBLE else NEG
+        m = max(x.values())
+        total = sum(np.exp(x[a] - m) for a in acts)
+        v[s] = v_terminal[s] if terminal[s] else m + np.log(total)
+        if dead[s]:
+            continue
+        for a in acts:
+            pi[a, s] = 1 / len(acts) if terminal[s] else np.exp(x[a] - m) / total
+            log_pi[a, s] = -np.log(len(acts)) if terminal[s] else x[a] - m - np.log(total)
+    return v, pi, log_pi
+
+
+def _policy_args(p):
+    return (p["reward"], p["discount"], p["v_terminal"], p["succ"], p["prob"], p["pmask"], p["terminal"],
+            p["dead_end"])
+
+
+POLICY_CASES = [c[:5] for c in CASES if c[5] is None] + [
+    (4100, 4, 4, True, False),  # two chunks of states on two threads, and a tail of 4 states
+]
+
+
+@needs_compiler
+@pytest.mark.parametrize("S,A,B,causal,per_state", POLICY_CASES)
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_policy_kernel_matches_numpy(S, A, B, causal, per_state, dtype, monkeypatch):
+    """soft_value_iteration's step (V, π, log π in one native loop, in chunks of states on XLA's
+    threads) against a NumPy loop; with one thread, the same numbers to the last bit."""
+    with jax.enable_x64(dtype == "float64"):
+        p = _problem(S * A + B + 1, S, A, B, causal=causal, per_state=per_state, dtype=dtype)
+        step = lambda v: _backup.soft_policy(v, *_policy_args(p), causal)  # noqa: E731
+        assert _lowered_uses_kernel(step, p["v_next"])
+        got = [np.asarray(x, np.float64) for x in jax.jit(step)(p["v_next"])]
+        want = _numpy_policy(p, causal)
+        # float32: as test_kernels_match_numpy_and_jnp (values up to |V| ~ 20, π <= 1); log π
+        # of an impossible action (NEG - m) is exact to float32's rounding of 1e30: rtol 1e-6
+        tol = dict(rtol=1e-12, atol=1e-12) if dtype == "float64" else dict(rtol=1e-6, atol=1e-5)
+        for g, w in zip(got, want):
+            np.testing.assert_allclose(g, w, **tol)
+        np.testing.assert_allclose(got[1].sum(0)[~np.asarray(p["dead_end"])], 1.0, **tol)
+        monkeypatch.setenv("MAXENT_JAX_THREADS", "1")
+        one_thread = [np.asarray(x, np.float64) for x in jax.jit(lambda v: step(v))(p["v_next"])]
+        for g, w in zip(got, one_thread):
+            np.testing.assert_array_equal(g, w)
+
+
+@pytest.mark.parametrize("native,jitted", [("on", True), ("on", False), ("off", True)])
+def test_soft_value_iteration_composes_through_the_policy_kernel(native, jitted, x64, monkeypatch):
+    """grad, jvp, hessian, jacrev(grad) and vmap(grad) of a scalar of soft_value_iteration's
+    outputs on a sparse MDP (masked actions, terminal states), the kernel on (jitted and eager)
+    and off (its jnp lowering), against the same on the equal dense MDP (XLA's dense backup:
+    another path)."""
+    monkeypatch.setenv("MAXENT_JAX_NATIVE", "1" if native == "on" else "0")
+
+    def jit_mode(f):
+        if jitted:
+            return jax.jit(f)
+
+        def eager(*args):
+            with jax.disable_jit():
+                return f(*args)
+
+        return eager
+
+    rng = np.random.default_rng(11)
+    arrays = random_dense(rng, 6, 3, num_successors=2, masked=True, terminal=True)
+    sparse, dense = make_sparse(arrays), mj.TabularMDP(**arrays)
+    r0 = jnp.asarray(rng.normal(size=(6, 3)))
+    weights = jnp.asarray(rng.normal(size=(3, 6, 3)))
+
+    def scalar_on(mdp):
+        def f(r):
+            sv = mj.soft_value_iteration(mdp, r, horizon=3)
+            live = sv.log_policy > NEG / 2
+            return (jnp.sum(jnp.sin(sv.policy) * weights) + jnp.sum(jnp.where(live, sv.log_policy, 0.0) * weights)
+                    + jnp.sum(sv.v ** 2) + jnp.sum(jnp.where(sv.q > NEG / 2, jnp.cos(sv.q), 0.0)))
+        return f
+
+    lib, ref = scalar_on(sparse), scalar_on(dense)
+    t = jnp.cos(jnp.arange(r0.size, dtype=r0.dtype)).reshape(r0.shape)
+    rs = jnp.stack([r0, 0.5 * r0, -r0])
+
+    def checks(f):
+        # every check in one program (compiling dominates; the reference's is jitted once)
+        return lambda r, t, rs: (f(r), jax.grad(f)(r), jax.jvp(f, (r,), (t,)), jax.hessian(f)(r),
+                                 jax.jacrev(jax.grad(f))(r), jax.vmap(jax.grad(f))(rs))
+
+    got, want = jit_mode(checks(lib))(r0, t, rs), jax.jit(checks(ref))(r0, t, rs)
+    for u, w in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
+        np.testing.assert_allclose(np.asarray(u), np.asarray(w), rtol=1e-10, atol=1e-10)
+    # the primal program runs the kernel where it is on
+    assert _lowered_uses_kernel(lib, r0) == (native == "on" and _kernels.targets() is not None)
+
+
+def test_soft_value_iteration_per_action_runs_the_policy_kernel(x64):
+    """A sparse MDP large enough to back up per action (one array [S] per action, the road
+    networks' layout): the kernel's V, π, log π and Q at the original states equal the dense MDP's."""
+    rng = np.random.default_rng(12)
+    arrays = random_dense(rng, 9, 3, num_successors=2, masked=True, terminal=True)
+    padded, dense = pad_to_per_action(make_sparse(arrays)), mj.TabularMDP(**arrays)
+    r = rng.normal(size=(9, 3))
+    r_padded = jnp.zeros((padded.num_states, 3)).at[:9].set(r)
+    solve = lambda m, r: mj.soft_value_iteration(m, r, horizon=5)  # noqa: E731
+    assert _lowered_uses_kernel(solve, padded, r_padded) == (_kernels.targets() is not None)
+    got, want = jax.jit(solve)(padded, r_padded), solve(dense, jnp.asarray(r))
+    for g, w in zip(got[:4], want[:4]):
+        np.testing.assert_allclose(np.asarray(g)[..., :9, :] if g.ndim == 3 else np.asarray(g)[:, :9], np.asarray(w),
+                                   rtol=1e-10, atol=1e-10)
+
+
+def test_threads_setting_is_checked(monkeypatch):
+    monkeypatch.setenv("MAXENT_JAX_THREADS", "2")
+    assert _kernels.threads() == 2
+    for bad in ("-1", "two"):
+        monkeypatch.setenv("MAXENT_JAX_THREADS", bad)
+        with pytest.raises(ValueError, match="MAXENT_JAX_THREADS"):
+            _kernels.threads()
 
 
 def test_switched_off_lowers_to_jnp(monkeypatch):

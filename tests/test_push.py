@@ -102,3 +102,22 @@ def test_forward_step_lowers_to_the_native_kernel_on_cpu(x64, monkeypatch):
     _close(jax.jit(lambda x: P.push_rows(x, prob, succ))(x), _loop_push(x, prob, succ))
     monkeypatch.setenv("MAXENT_JAX_NATIVE", "0")
     assert "custom_call" not in jax.jit(lambda x: P.push_rows(x, prob, succ)).lower(x).as_text()
+
+
+def test_forward_step_in_chunks_on_threads(x64, monkeypatch):
+    """B·A·S = 65,536 updates: two chunks on XLA's threads, each into its own [S], added in
+    order. Equal to the loop of scatters, and to the last bit to one thread's result."""
+    from maxent_jax import _kernels
+
+    rng = np.random.default_rng(3)
+    S_, A_, B_ = 512, 8, 16
+    succ = jnp.asarray(rng.integers(0, S_, size=(B_, A_, S_)), jnp.int32)
+    prob = jnp.asarray(rng.dirichlet(np.ones(B_), size=(A_, S_)).transpose(2, 0, 1))
+    x = jnp.asarray(rng.random((A_, S_)))
+    monkeypatch.setenv("MAXENT_JAX_NATIVE", "1")
+    push = lambda x: P.push_rows(x, prob, succ)  # noqa: E731
+    assert ("custom_call" in jax.jit(push).lower(x).as_text()) == (_kernels.compiler() is not None)
+    threaded = np.asarray(jax.jit(push)(x))
+    _close(threaded, _loop_push(x, prob, succ))
+    monkeypatch.setenv("MAXENT_JAX_THREADS", "1")
+    np.testing.assert_array_equal(np.asarray(jax.jit(lambda x: P.push_rows(x, prob, succ))(x)), threaded)

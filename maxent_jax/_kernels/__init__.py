@@ -1,9 +1,11 @@
 """Native CPU kernels, built from the C++ sources beside this file with the system's compiler.
 
 Why: XLA:CPU runs reverse mode of a per-action soft backup as ~17 loops over the states per step
-(benchmarks/README.md, round 5); ``soft_backup.cc`` does the same arithmetic in one pass. It is
-the CPU lowering of a JAX primitive (``maxent_jax/_backup.py``) whose jnp computation stays its
-reference and its lowering on other backends and wherever the kernel cannot run.
+(benchmarks/README.md, round 5); ``soft_backup.cc`` does the same arithmetic in one pass. Each
+kernel is the CPU lowering of a JAX primitive (``maxent_jax/_backup.py``, ``maxent_jax/_push.py``)
+whose jnp computation stays its reference and its lowering on other backends and wherever the
+kernel cannot run. Two of them (soft_value_iteration's step and the forward step) run in chunks
+on XLA's CPU threads (``MAXENT_JAX_THREADS`` caps them; round 7).
 
 The library is compiled at first use (~15-20 s on a 2-core AMD EPYC) into a cache directory (``$MAXENT_JAX_CACHE``, else
 ``$XDG_CACHE_HOME/maxent_jax`` or ``~/.cache/maxent_jax``) under a name that hashes the source,
@@ -29,13 +31,27 @@ from typing import Optional
 SOURCE = Path(__file__).with_name("soft_backup.cc")
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-fno-math-errno", "-shared", "-fPIC", "-w")
 TARGETS = {(kind, dtype): f"Mj{name}{dtype.upper()}"
-           for kind, name in (("value", "SoftBackupValue"), ("vjp", "SoftBackupVjp"), ("push", "Push"))
+           for kind, name in (("value", "SoftBackupValue"), ("vjp", "SoftBackupVjp"),
+                              ("policy", "SoftBackupPolicy"), ("push", "Push"))
            for dtype in ("f32", "f64")}
 
 
 def enabled() -> bool:
     """False when ``MAXENT_JAX_NATIVE`` is ``0`` (read at each lowering, so tests can flip it)."""
     return os.environ.get("MAXENT_JAX_NATIVE", "1") != "0"
+
+
+def threads() -> int:
+    """The most threads a native kernel that runs in chunks may use, the caller's included:
+    ``MAXENT_JAX_THREADS`` (read at each lowering), 0 (the default) for all of XLA's CPU pool."""
+    value = os.environ.get("MAXENT_JAX_THREADS", "0")
+    try:
+        n = int(value)
+    except ValueError:
+        n = -1
+    if n < 0:
+        raise ValueError(f"MAXENT_JAX_THREADS must be a whole number >= 0 (0: all of XLA's threads), got {value!r}")
+    return n
 
 
 def compiler() -> Optional[str]:
@@ -94,8 +110,9 @@ def _build(compiler: str) -> Path:
 
 @functools.lru_cache(maxsize=None)
 def targets() -> Optional[dict]:
-    """``{(kind, dtype): FFI target}`` (kind ``"value"``, ``"vjp"`` or ``"push"``, dtype ``"f32"`` or ``"f64"``)
-    of the native kernels (the soft backup's and the forward step's), registered with XLA on CPU;
+    """``{(kind, dtype): FFI target}`` (kind ``"value"``, ``"vjp"``, ``"policy"`` or ``"push"``, dtype
+    ``"f32"`` or ``"f64"``) of the native kernels (the soft backup's and the forward step's),
+    registered with XLA on CPU;
     None (after one warning) when they cannot be built."""
     import jax
 

@@ -12,16 +12,23 @@
 //   g_a(s) = pi_a(s) ct(s) [q_a > IMPOSSIBLE],   pi = softmax_a(x),   ct_r_a(s) = g_a(s),
 //   ct_v'[succ_b(a, s)] += d(s) p_b(a, s) g_a(s)   (p = 1 for ziebart2008),
 // with g = 0 at terminal states. XLA:CPU runs the jnp form of the reverse step as ~17 loops over
-// the states; here it is one loop (gathers, softmax, g) and one scatter loop. float32 runs eight
-// states at a time in vector registers (GCC / Clang vector extensions; GCC's auto-vectoriser left
-// the plain loop scalar), with exp and log by polynomials; float64 runs the plain loop with
-// std::exp / std::log. maxent_jax/_kernels/__init__.py builds this file and maxent_jax/_backup.py
-// registers it as the CPU lowering of two JAX primitives whose jnp definitions are the reference.
+// the states; here it is one loop (gathers, softmax, g) and one scatter loop. MjSoftBackupPolicy*
+// returns v with pi and log pi (soft_value_iteration's step), in chunks of states on XLA's
+// threads; MjPush* is the visitation's forward step. float32 runs eight states at a time in vector
+// registers (GCC / Clang vector extensions; GCC's auto-vectoriser left the plain loop scalar),
+// with exp and log by polynomials; float64 runs the plain loop with std::exp / std::log.
+// maxent_jax/_kernels/__init__.py builds this file; maxent_jax/_backup.py and maxent_jax/_push.py
+// register it as the CPU lowering of JAX primitives whose jnp definitions are the reference.
 
+#include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <limits>
+#include <memory>
+#include <thread>
 #include <type_traits>
+#include <vector>
 
 #include "xla/ffi/api/ffi.h"
 
@@ -31,6 +38,57 @@ namespace {
 
 constexpr double kNeg = -1e30;         // maxent_jax._validation.NEG
 constexpr double kImpossible = -1e24;  // maxent_jax._validation.IMPOSSIBLE
+
+// f(c) for every chunk c in [0, n), on the calling thread and on XLA's intra-op pool. The pool
+// may run a task late, on the caller's thread, or never before this returns (its contract), so
+// the caller takes chunks too and waits only for chunks another thread has taken (and is
+// running); a task that starts after the last chunk was taken does nothing. Which thread runs a
+// chunk never changes the result: the chunks write disjoint outputs.
+// `threads` caps the threads (the caller's included; 0: no cap).
+template <typename F>
+void parallel_chunks(ffi::ThreadPool& pool, int32_t threads, int64_t n, const F& f) {
+  struct State {
+    std::atomic<int64_t> next{0}, done{0};
+    int64_t n = 0;
+    const F* f = nullptr;
+  };
+  int64_t helpers = n > 1 ? std::min<int64_t>(pool.num_threads(), n - 1) : 0;
+  if (threads > 0) helpers = std::min<int64_t>(helpers, threads - 1);
+  if (helpers <= 0) {
+    for (int64_t c = 0; c < n; ++c) f(c);
+    return;
+  }
+  auto state = std::make_shared<State>();
+  state->n = n;
+  state->f = &f;
+  auto work = [](State* st) {
+    for (int64_t c; (c = st->next.fetch_add(1, std::memory_order_relaxed)) < st->n;) {
+      (*st->f)(c);
+      st->done.fetch_add(1, std::memory_order_release);
+    }
+  };
+  for (int64_t h = 0; h < helpers; ++h) pool.Schedule([state, work] { work(state.get()); });
+  work(state.get());
+  // Spin a few tens of microseconds (a chunk's length), then yield: a helper that the OS put on
+  // this thread's core runs only when this thread lets it.
+  for (int spins = 0; state->done.load(std::memory_order_acquire) < n; ++spins) {
+    if (spins < 1024) {
+#if defined(__x86_64__) || defined(__i386__)
+      __builtin_ia32_pause();
+#endif
+    } else {
+      std::this_thread::yield();
+    }
+  }
+}
+
+// Chunks of a loop over n items: at least `grain` items each (a chunk costs a task), at most 16,
+// a multiple of `align` items each. Depends on n only, never on the number of threads.
+inline int64_t chunk_size(int64_t n, int64_t grain, int64_t align) {
+  int64_t chunks = std::max<int64_t>(1, std::min<int64_t>(16, n / grain));
+  int64_t size = (n + chunks - 1) / chunks;
+  return (size + align - 1) / align * align;
+}
 
 template <typename T>
 struct Backup {
@@ -61,6 +119,7 @@ struct Scalar {
   static T sum(V x) { return x; }
   static M greater(V a, T b) { return a > b; }
   static V select(M c, V a, V b) { return c ? a : b; }
+  static M and_not(M a, M b) { return a && !b; }
   static V splat(T x) { return x; }
   static V max(V a, V b) { return a > b ? a : b; }
   static V exp_nonpositive(V x) { return std::exp(x); }
@@ -100,6 +159,7 @@ struct Vec8 {
   static float sum(V x) { return ((x[0] + x[1]) + (x[2] + x[3])) + ((x[4] + x[5]) + (x[6] + x[7])); }
   static M greater(V a, float b) { return a > b; }
   static V select(M c, V a, V b) { return c ? a : b; }
+  static M and_not(M a, M b) { return a & ~b; }
   static V splat(float x) { return V{x, x, x, x, x, x, x, x}; }
   static V max(V a, V b) { return a > b ? a : b; }
   // exp(x), x <= 0: x = n ln 2 + r, |r| <= ln 2 / 2; exp(r) by its degree-7 Taylor polynomial
@@ -151,10 +211,11 @@ struct Vec8 {
   static float lane(V x, int j) { return x[j]; }
 };
 
-// The softmax at Ops::kWidth states from s: q_a, exp(x_a - m) and their total, and m.
+// The softmax at Ops::kWidth states from s: q_a, exp(x_a - m) and their total, and m (and x_a
+// itself where x is given).
 template <typename Ops, typename T, int A, bool kCausal>
 inline void softmax(const Backup<T>& k, int64_t s, typename Ops::V* q, typename Ops::V* e,
-                    typename Ops::V& m, typename Ops::V& total) {
+                    typename Ops::V& m, typename Ops::V& total, typename Ops::V* x = nullptr) {
   using V = typename Ops::V;
   const int64_t S = k.S;
   const V d = k.per_state_discount ? Ops::load(k.discount + s) : Ops::splat(k.discount[0]);
@@ -179,6 +240,7 @@ inline void softmax(const Backup<T>& k, int64_t s, typename Ops::V* q, typename 
   }
   total = Ops::splat(0);
   for (int a = 0; a < A; ++a) {
+    if (x) x[a] = e[a];
     e[a] = Ops::exp_nonpositive(e[a] - m);
     total = total + e[a];
   }
@@ -241,6 +303,48 @@ struct Kernels {
     const int64_t full = k.S - k.S % Ops::kWidth;
     for (int64_t s = 0; s < full; s += Ops::kWidth) value_at<Ops>(k, v_terminal, s, v);
     for (int64_t s = full; s < k.S; ++s) value_at<Scalar<T>>(k, v_terminal, s, v);
+  }
+
+  // V, pi and log pi at Ops::kWidth states from s, as planning.soft_backup computes them:
+  // uniform over the policy's actions at terminal states, 0 (log: NEG) off them and at dead ends.
+  template <typename Ops>
+  static void policy_at(const Backup<T>& k, const T* v_terminal, const bool* dead_end, int64_t s,
+                        T* v, T* pi, T* log_pi) {
+    using V = typename Ops::V;
+    using M = typename Ops::M;
+    V q[A], x[A], e[A], m, total;
+    softmax<Ops, T, A, kCausal>(k, s, q, e, m, total, x);
+    const int64_t S = k.S;
+    const M terminal = Ops::mask(k.terminal + s);
+    const M dead = Ops::mask(dead_end + s);
+    const V zero = Ops::splat(0), one = Ops::splat(1);
+    const V log_total = Ops::log_total(total);
+    Ops::store(v + s, Ops::select(terminal, Ops::load(v_terminal + s), m + log_total));
+    M pm[A];
+    V n_valid = zero;
+    for (int a = 0; a < A; ++a) {
+      pm[a] = Ops::mask(k.pmask + a * S + s);
+      n_valid = n_valid + Ops::select(pm[a], one, zero);
+    }
+    // every state keeps one policy action (n_valid >= 1; maxent_jax.mdp.Planes.policy_mask)
+    const V uniform = one / n_valid, log_uniform = zero - Ops::log_total(n_valid);
+    const V neg = Ops::splat(static_cast<T>(kNeg));
+    for (int a = 0; a < A; ++a) {
+      const M live = Ops::and_not(pm[a], dead);
+      const V p = Ops::select(terminal, Ops::select(pm[a], uniform, zero), e[a] / total);
+      const V lp = Ops::select(terminal, log_uniform, (x[a] - m) - log_total);
+      Ops::store(pi + a * S + s, Ops::select(live, p, zero));
+      Ops::store(log_pi + a * S + s, Ops::select(live, lp, neg));
+    }
+  }
+
+  // States [lo, hi) (lo a multiple of the vector width).
+  static void policy(const Backup<T>& k, const T* v_terminal, const bool* dead_end, int64_t lo,
+                     int64_t hi, T* v, T* pi, T* log_pi) {
+    using Ops = Fast<T>;
+    const int64_t full = lo + (hi - lo) - (hi - lo) % Ops::kWidth;
+    for (int64_t s = lo; s < full; s += Ops::kWidth) policy_at<Ops>(k, v_terminal, dead_end, s, v, pi, log_pi);
+    for (int64_t s = full; s < hi; ++s) policy_at<Scalar<T>>(k, v_terminal, dead_end, s, v, pi, log_pi);
   }
 
   template <typename Ops>
@@ -367,6 +471,21 @@ struct RunVjp {
   }
 };
 
+template <typename T>
+struct RunPolicy {
+  const Backup<T>& k;
+  const T* v_terminal;
+  const bool* dead_end;
+  int64_t lo, hi;
+  T* v;
+  T* pi;
+  T* log_pi;
+  template <typename K>
+  void run() {
+    K::policy(k, v_terminal, dead_end, lo, hi, v, pi, log_pi);
+  }
+};
+
 template <ffi::DataType DT>
 ffi::Error make_backup(ffi::Buffer<DT>& v_next, ffi::Buffer<DT>& reward, ffi::Buffer<DT>& discount,
                        ffi::Buffer<ffi::S32>& succ, ffi::Buffer<DT>& prob,
@@ -430,11 +549,60 @@ ffi::Error VjpImpl(ffi::Buffer<DT> ct, ffi::Buffer<DT> v_next, ffi::Buffer<DT> r
   return ffi::Error::Success();
 }
 
-// The sparse forward step of the visitation (maxent_jax/_push.py, push_rows):
-// out[succ_b(a, s)] += p_b(a, s) x(a, s) over all (b, a, s), in that order (XLA's scatter's).
+// dst[to[j]] += p[j] x[j] for j in [j0, j1), in that order; float32 forms eight products at a
+// time in a vector register (the scalar loop, which GCC left scalar, took ~30 % longer).
+template <typename T>
+inline void push_row(const T* p, const int32_t* to, const T* x, int64_t j0, int64_t j1, T* dst) {
+  int64_t j = j0;
+  if constexpr (std::is_same_v<T, float>) {
+    for (; j + Vec8::kWidth <= j1; j += Vec8::kWidth) {
+      const v8f u = Vec8::load(p + j) * Vec8::load(x + j);
+      for (int l = 0; l < Vec8::kWidth; ++l) dst[to[j + l]] += u[l];
+    }
+  }
+  for (; j < j1; ++j) {
+    const T u = p[j] * x[j];
+    dst[to[j]] += u;
+  }
+}
+
+// V_t, pi_t and log pi_t [A, S] from V_{t+1} [S] (maxent_jax/_backup.py, soft_policy: the step of
+// soft_value_iteration's backward pass), the states in chunks on XLA's threads.
 template <ffi::DataType DT>
-ffi::Error PushImpl(ffi::Buffer<DT> x, ffi::Buffer<DT> prob, ffi::Buffer<ffi::S32> succ,
-                    ffi::ResultBuffer<DT> out) {
+ffi::Error PolicyImpl(ffi::ThreadPool pool, ffi::Buffer<DT> v_next, ffi::Buffer<DT> reward,
+                      ffi::Buffer<DT> discount, ffi::Buffer<DT> v_terminal, ffi::Buffer<ffi::S32> succ,
+                      ffi::Buffer<DT> prob, ffi::Buffer<ffi::PRED> pmask, ffi::Buffer<ffi::PRED> terminal,
+                      ffi::Buffer<ffi::PRED> dead_end, int32_t causal, int32_t threads, ffi::ResultBuffer<DT> v,
+                      ffi::ResultBuffer<DT> pi, ffi::ResultBuffer<DT> log_pi) {
+  using T = ffi::NativeType<DT>;
+  Backup<T> k;
+  int a;
+  ffi::Error err = make_backup<DT>(v_next, reward, discount, succ, prob, pmask, terminal, causal, &k, &a);
+  if (err.failure()) return err;
+  if (k.G != 1 || static_cast<int64_t>(v_terminal.element_count()) != k.S ||
+      static_cast<int64_t>(dead_end.element_count()) != k.S ||
+      static_cast<int64_t>(pi->element_count()) != a * k.S)
+    return ffi::Error::InvalidArgument("soft policy kernel: v_next, v_terminal, dead_end [S]; pi [A, S]");
+  // ~2048 states of A x B gathers and A exps per chunk: tens of microseconds each
+  const int64_t size = chunk_size(k.S, std::max<int64_t>(64, 32768 / (a * k.B)), 8);
+  const int64_t chunks = (k.S + size - 1) / size;
+  const T* vt = v_terminal.typed_data();
+  const bool* dead = dead_end.typed_data();
+  T *out_v = v->typed_data(), *out_pi = pi->typed_data(), *out_log_pi = log_pi->typed_data();
+  parallel_chunks(pool, threads, chunks, [&](int64_t c) {
+    RunPolicy<T> f{k, vt, dead, c * size, std::min(k.S, (c + 1) * size), out_v, out_pi, out_log_pi};
+    dispatch<T, 1>(a, causal != 0, f);
+  });
+  return ffi::Error::Success();
+}
+
+// The sparse forward step of the visitation (maxent_jax/_push.py, push_rows):
+// out[succ_b(a, s)] += p_b(a, s) x(a, s) over all (b, a, s), in that order (XLA's scatter's),
+// in chunks of that order on XLA's threads: each chunk adds into its own [S] (the first into out),
+// and the chunks' sums are added in their order, so the result does not depend on the threads.
+template <ffi::DataType DT>
+ffi::Error PushImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> prob, ffi::Buffer<ffi::S32> succ,
+                    int32_t threads, ffi::ResultBuffer<DT> out) {
   using T = ffi::NativeType<DT>;
   auto sd = succ.dimensions();
   if (sd.size() != 3 || prob.element_count() != succ.element_count() ||
@@ -446,54 +614,80 @@ ffi::Error PushImpl(ffi::Buffer<DT> x, ffi::Buffer<DT> prob, ffi::Buffer<ffi::S3
   const T* p = prob.typed_data();
   const int32_t* to = succ.typed_data();
   T* o = out->typed_data();
-  for (int64_t s = 0; s < S; ++s) o[s] = 0;
-  for (int64_t b = 0; b < B; ++b)
-    for (int64_t j = 0; j < AS; ++j) o[to[b * AS + j]] += p[b * AS + j] * xs[j];
+  // a chunk's own [S] costs S writes and S adds: chunks of at least 8 S updates
+  const int64_t N = B * AS, size = chunk_size(N, std::max<int64_t>(32768, 8 * S), 1);
+  const int64_t chunks = (N + size - 1) / size;
+  std::vector<T> partial((chunks - 1) * S);
+  parallel_chunks(pool, threads, chunks, [&](int64_t c) {
+    T* dst = c == 0 ? o : partial.data() + (c - 1) * S;
+    for (int64_t s = 0; s < S; ++s) dst[s] = 0;
+    const int64_t lo = c * size, hi = std::min(N, lo + size);
+    for (int64_t b = lo / AS; b < B && b * AS < hi; ++b) {
+      const int64_t j0 = std::max<int64_t>(lo - b * AS, 0), j1 = std::min(hi - b * AS, AS);
+      push_row(p + b * AS, to + b * AS, xs, j0, j1, dst);
+    }
+  });
+  for (int64_t c = 1; c < chunks; ++c) {
+    const T* src = partial.data() + (c - 1) * S;
+    for (int64_t s = 0; s < S; ++s) o[s] += src[s];
+  }
   return ffi::Error::Success();
 }
 
 }  // namespace
 
-#define MJ_VALUE(name, DT)                                                                 \
-  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, ValueImpl<DT>,                                       \
-                                ffi::Ffi::Bind()                                           \
-                                    .Arg<ffi::Buffer<DT>>()          /* v_next */          \
-                                    .Arg<ffi::Buffer<DT>>()          /* reward */          \
-                                    .Arg<ffi::Buffer<DT>>()          /* discount */        \
-                                    .Arg<ffi::Buffer<DT>>()          /* v_terminal */      \
-                                    .Arg<ffi::Buffer<ffi::S32>>()    /* successors */      \
-                                    .Arg<ffi::Buffer<DT>>()          /* probabilities */   \
-                                    .Arg<ffi::Buffer<ffi::PRED>>()   /* policy mask */     \
-                                    .Arg<ffi::Buffer<ffi::PRED>>()   /* terminal */        \
-                                    .Attr<int32_t>("causal")                               \
+// The arguments the backup kernels share: V_{t+1}, the reward and the discount (with the boundary
+// values where the kernel returns V), then the MDP's successors, probabilities, policy mask and
+// terminal states.
+#define MJ_STEP_ARGS(DT) \
+  .Arg<ffi::Buffer<DT>>() /* v_next */ .Arg<ffi::Buffer<DT>>() /* reward */ .Arg<ffi::Buffer<DT>>() /* discount */
+#define MJ_MDP_ARGS(DT)                                                                        \
+  .Arg<ffi::Buffer<ffi::S32>>() /* successors */ .Arg<ffi::Buffer<DT>>() /* probabilities */ \
+      .Arg<ffi::Buffer<ffi::PRED>>() /* policy mask */ .Arg<ffi::Buffer<ffi::PRED>>() /* terminal */
+
+#define MJ_VALUE(name, DT)                                                                  \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, ValueImpl<DT>,                                        \
+                                ffi::Ffi::Bind() MJ_STEP_ARGS(DT)                           \
+                                    .Arg<ffi::Buffer<DT>>() /* v_terminal */ MJ_MDP_ARGS(DT) \
+                                    .Attr<int32_t>("causal")                                \
                                     .Ret<ffi::Buffer<DT>>())
 
-#define MJ_VJP(name, DT)                                                                   \
-  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, VjpImpl<DT>,                                         \
-                                ffi::Ffi::Bind()                                           \
-                                    .Arg<ffi::Buffer<DT>>()          /* ct */              \
-                                    .Arg<ffi::Buffer<DT>>()          /* v_next */          \
-                                    .Arg<ffi::Buffer<DT>>()          /* reward */          \
-                                    .Arg<ffi::Buffer<DT>>()          /* discount */        \
-                                    .Arg<ffi::Buffer<ffi::S32>>()    /* successors */      \
-                                    .Arg<ffi::Buffer<DT>>()          /* probabilities */   \
-                                    .Arg<ffi::Buffer<ffi::PRED>>()   /* policy mask */     \
-                                    .Arg<ffi::Buffer<ffi::PRED>>()   /* terminal */        \
-                                    .Attr<int32_t>("causal")                               \
-                                    .Ret<ffi::Buffer<DT>>()          /* ct_v_next */       \
-                                    .Ret<ffi::Buffer<DT>>())         /* ct_reward */
+#define MJ_VJP(name, DT)                                                      \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, VjpImpl<DT>,                            \
+                                ffi::Ffi::Bind()                              \
+                                    .Arg<ffi::Buffer<DT>>() /* ct */          \
+                                    MJ_STEP_ARGS(DT) MJ_MDP_ARGS(DT)          \
+                                    .Attr<int32_t>("causal")                  \
+                                    .Ret<ffi::Buffer<DT>>() /* ct_v_next */   \
+                                    .Ret<ffi::Buffer<DT>>()) /* ct_reward */
+
+#define MJ_POLICY(name, DT)                                                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, PolicyImpl<DT>,                                       \
+                                ffi::Ffi::Bind()                                            \
+                                    .Ctx<ffi::ThreadPool>() MJ_STEP_ARGS(DT)                \
+                                    .Arg<ffi::Buffer<DT>>() /* v_terminal */ MJ_MDP_ARGS(DT) \
+                                    .Arg<ffi::Buffer<ffi::PRED>>() /* dead end */           \
+                                    .Attr<int32_t>("causal")                                \
+                                    .Attr<int32_t>("threads")                               \
+                                    .Ret<ffi::Buffer<DT>>() /* v */                         \
+                                    .Ret<ffi::Buffer<DT>>() /* pi */                        \
+                                    .Ret<ffi::Buffer<DT>>()) /* log pi */
 
 MJ_VALUE(MjSoftBackupValueF32, ffi::F32);
 MJ_VALUE(MjSoftBackupValueF64, ffi::F64);
 MJ_VJP(MjSoftBackupVjpF32, ffi::F32);
 MJ_VJP(MjSoftBackupVjpF64, ffi::F64);
+MJ_POLICY(MjSoftBackupPolicyF32, ffi::F32);
+MJ_POLICY(MjSoftBackupPolicyF64, ffi::F64);
 
 #define MJ_PUSH(name, DT)                                                   \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(name, PushImpl<DT>,                         \
                                 ffi::Ffi::Bind()                            \
+                                    .Ctx<ffi::ThreadPool>()                 \
                                     .Arg<ffi::Buffer<DT>>()       /* x */   \
                                     .Arg<ffi::Buffer<DT>>()       /* prob */\
                                     .Arg<ffi::Buffer<ffi::S32>>() /* succ */\
+                                    .Attr<int32_t>("threads")               \
                                     .Ret<ffi::Buffer<DT>>())
 
 MJ_PUSH(MjPushF32, ffi::F32);
