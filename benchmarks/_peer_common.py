@@ -355,16 +355,25 @@ def compile_fn(fn, args):
     return compiled, time.perf_counter() - t0
 
 
-def time_calls(compiled, args, *, reps: int, warmup: int = 1):
+def time_calls(compiled, args, *, reps: int, warmup: int = 1, min_seconds: float = 0.0, max_reps: int = 101):
     """`warmup` untimed calls, then the median wall time of `reps` calls (each blocked until
-    ready). Returns (median_s, min_s, out)."""
+    ready), or of as many more as fill `min_seconds` (at most `max_reps`; the warm-up is then as
+    long as a quarter of that, too). Returns (median_s, min_s, out).
+
+    Why `min_seconds`: calls of a few milliseconds on a shared 2-core machine vary by 2x from
+    one to the next, and the first ones after compiling are the slowest (the median of five after
+    one warm-up was 9.7 ms where the same pass ran 5-6 ms from the tenth call on)."""
     import jax
 
     out = None
-    for _ in range(warmup):
+    t_start = time.perf_counter()
+    n = 0
+    while n < warmup or (time.perf_counter() - t_start < min_seconds / 4 and n < max_reps):
         out = jax.block_until_ready(compiled(*args))
+        n += 1
     times = []
-    for _ in range(reps):
+    t_start = time.perf_counter()
+    while len(times) < reps or (time.perf_counter() - t_start < min_seconds and len(times) < max_reps):
         t0 = time.perf_counter()
         out = jax.block_until_ready(compiled(*args))
         times.append(time.perf_counter() - t0)

@@ -5,7 +5,8 @@
     python3 benchmarks/peers.py --quick     # smaller suite (~3 min)
     python3 benchmarks/peers.py --full      # peers at T = 200 on S = 4096 too, more repetitions
 
-Work timed (median of several runs after a warm-up; compile time apart):
+Work timed (median of several runs after a warm-up, maxent_jax's as many as fill a second;
+compile time apart):
   pass = one backward (soft value iteration, causal, boundary "fixed") + forward (state
          visitation) pass; grad = one gradient of the demonstrations' log-likelihood w.r.t. the
          state reward (imitation: the work of one MCEIRL training step with a tabular reward).
@@ -89,11 +90,14 @@ def run_jax_case(spec) -> dict:
     del visitation, vis, ref
 
     reps, warmup = spec["reps"], spec.get("warmup", 1)
-    res["pass_s"], res["pass_min_s"], _ = pc.time_calls(pass_c, (mdp, reward), reps=reps, warmup=warmup)
+    # calls of milliseconds: as many as fill a second (the peers' calls take seconds each)
+    res["pass_s"], res["pass_min_s"], _ = pc.time_calls(pass_c, (mdp, reward), reps=reps, warmup=warmup,
+                                                        min_seconds=1.0)
     del pass_c
     if spec.get("grad", True):
         grad_c, res["grad_compile_s"] = pc.compile_fn(grad_fn, (mdp, reward, demo))
-        res["grad_s"], res["grad_min_s"], g = pc.time_calls(grad_c, (mdp, reward, demo), reps=reps, warmup=warmup)
+        res["grad_s"], res["grad_min_s"], g = pc.time_calls(grad_c, (mdp, reward, demo), reps=reps,
+                                                            warmup=warmup, min_seconds=1.0)
         res["grad_finite"] = bool(np.all(np.isfinite(np.asarray(g))))
     res["maxrss_bytes"] = pc.maxrss_bytes()
     return res
