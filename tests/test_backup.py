@@ -213,10 +213,10 @@ def test_policy_kernel_matches_numpy(S, A, B, causal, per_state, dtype, monkeypa
 
 @pytest.mark.parametrize("native,jitted", [("on", True), ("on", False), ("off", True)])
 def test_soft_value_iteration_composes_through_the_policy_kernel(native, jitted, x64, monkeypatch):
-    """grad, jvp, hessian, jacrev(grad) and vmap(grad) of a scalar of soft_value_iteration's
-    outputs on a sparse MDP (masked actions, terminal states), the kernel on (jitted and eager)
-    and off (its jnp lowering), against the same on the equal dense MDP (XLA's dense backup:
-    another path)."""
+    """grad, jvp, vmap(grad), and jitted also hessian and jacrev(grad), of a scalar of
+    soft_value_iteration's outputs on a sparse MDP (masked actions, terminal states), the kernel
+    on (jitted and eager) and off (its jnp lowering), against the same on the equal dense MDP
+    (XLA's dense backup: another path)."""
     monkeypatch.setenv("MAXENT_JAX_NATIVE", "1" if native == "on" else "0")
 
     def jit_mode(f):
@@ -248,9 +248,12 @@ def test_soft_value_iteration_composes_through_the_policy_kernel(native, jitted,
     rs = jnp.stack([r0, 0.5 * r0, -r0])
 
     def checks(f):
-        # every check in one program (compiling dominates; the reference's is jitted once)
-        return lambda r, t, rs: (f(r), jax.grad(f)(r), jax.jvp(f, (r,), (t,)), jax.hessian(f)(r),
-                                 jax.jacrev(jax.grad(f))(r), jax.vmap(jax.grad(f))(rs))
+        # every check in one program (compiling dominates; the reference's is jitted once);
+        # eagerly, where each op compiles on its own, the second order is left to the jitted run
+        def run(r, t, rs):
+            first = (f(r), jax.grad(f)(r), jax.jvp(f, (r,), (t,)), jax.vmap(jax.grad(f))(rs))
+            return first + ((jax.hessian(f)(r), jax.jacrev(jax.grad(f))(r)) if jitted else ())
+        return run
 
     got, want = jit_mode(checks(lib))(r0, t, rs), jax.jit(checks(ref))(r0, t, rs)
     for u, w in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
