@@ -275,7 +275,7 @@ def soft_policy_step(ops, r_as: Array, discount, method: str, v_terminal):
         return None
     d = jnp.asarray(discount, r_as.dtype)
     v_T = jnp.asarray(v_terminal, r_as.dtype)
-    if (not causal and succ.shape[0] != 1) or d.ndim > 1 or d.size not in (1, S) or v_T.shape != (S,):
+    if d.ndim > 1 or d.size not in (1, S) or v_T.shape != (S,):
         return None
     inputs = backup_inputs(ops, r_as, discount, method)
     reward = jnp.stack(inputs) if ops.per_action else inputs

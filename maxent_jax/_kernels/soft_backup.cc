@@ -211,31 +211,22 @@ struct Vec8 {
   static float lane(V x, int j) { return x[j]; }
 };
 
-// The softmax at Ops::kWidth states from s: q_a, exp(x_a - m) and their total, and m (and x_a
-// itself where x is given).
-template <typename Ops, typename T, int A, bool kCausal>
-inline void softmax(const Backup<T>& k, int64_t s, typename Ops::V* q, typename Ops::V* e,
-                    typename Ops::V& m, typename Ops::V& total, typename Ops::V* x = nullptr) {
+// The softmax of a backup at Ops::kWidth lanes: q_a, exp(x_a - m) and their total, and m (and
+// x_a itself where x is given). `at` reads, per action, the continuation, the reward and the
+// policy mask at those lanes, and the discount: Ops::kWidth states (StatesAt), or the columns of
+// one state's [S, G] values (ColumnsAt).
+template <typename Ops, typename T, int A, typename At>
+inline void softmax_at(const At& at, typename Ops::V* q, typename Ops::V* e, typename Ops::V& m,
+                       typename Ops::V& total, typename Ops::V* x = nullptr) {
   using V = typename Ops::V;
-  const int64_t S = k.S;
-  const V d = k.per_state_discount ? Ops::load(k.discount + s) : Ops::splat(k.discount[0]);
+  const V d = at.discount();
   const V neg = Ops::splat(static_cast<T>(kNeg));
   const V minus_inf = Ops::splat(-std::numeric_limits<T>::infinity());
   m = minus_inf;
   for (int a = 0; a < A; ++a) {
-    V c;
-    if (kCausal) {
-      c = Ops::splat(0);
-      for (int b = 0; b < k.B; ++b) {
-        const int64_t i = (static_cast<int64_t>(b) * A + a) * S + s;
-        c = c + Ops::load(k.prob + i) * Ops::gather(k.v_next, k.succ + i);
-      }
-    } else {
-      c = Ops::gather(k.v_next, k.succ + a * S + s);
-    }
-    q[a] = Ops::load(k.reward + a * S + s) + d * c;
+    q[a] = at.reward(a) + d * at.continuation(a);
     const V kept = Ops::select(Ops::greater(q[a], static_cast<T>(kImpossible)), q[a], neg);
-    e[a] = Ops::select(Ops::mask(k.pmask + a * S + s), kept, minus_inf);
+    e[a] = Ops::select(at.policy_mask(a), kept, minus_inf);
     m = Ops::max(m, e[a]);
   }
   total = Ops::splat(0);
@@ -246,38 +237,57 @@ inline void softmax(const Backup<T>& k, int64_t s, typename Ops::V* q, typename 
   }
 }
 
-// The softmax at state s of columns [c, c + Ops::kWidth) of [S, G] values: one contiguous row
-// of each successor's values per gather, the MDP's arrays read once for all G columns.
+// Ops::kWidth states from s, one value each: a gather per successor slot.
+template <typename Ops, typename T, int A, bool kCausal>
+struct StatesAt {
+  using V = typename Ops::V;
+  const Backup<T>& k;
+  int64_t s;
+  V discount() const { return k.per_state_discount ? Ops::load(k.discount + s) : Ops::splat(k.discount[0]); }
+  V reward(int a) const { return Ops::load(k.reward + a * k.S + s); }
+  typename Ops::M policy_mask(int a) const { return Ops::mask(k.pmask + a * k.S + s); }
+  V continuation(int a) const {
+    if (!kCausal) return Ops::gather(k.v_next, k.succ + a * k.S + s);
+    V c = Ops::splat(0);
+    for (int b = 0; b < k.B; ++b) {
+      const int64_t i = (static_cast<int64_t>(b) * A + a) * k.S + s;
+      c = c + Ops::load(k.prob + i) * Ops::gather(k.v_next, k.succ + i);
+    }
+    return c;
+  }
+};
+
+// Columns [c, c + Ops::kWidth) of state s's [S, G] values: one contiguous row of each
+// successor's values per load, the MDP's arrays read once for all G columns.
+template <typename Ops, typename T, int A, bool kCausal>
+struct ColumnsAt {
+  using V = typename Ops::V;
+  const Backup<T>& k;
+  int64_t s, c;
+  V discount() const { return Ops::splat(k.per_state_discount ? k.discount[s] : k.discount[0]); }
+  V reward(int a) const { return Ops::splat(k.reward[a * k.S + s]); }
+  typename Ops::M policy_mask(int a) const { return Ops::splat_mask(k.pmask[a * k.S + s]); }
+  V continuation(int a) const {
+    if (!kCausal) return Ops::load(k.v_next + k.succ[a * k.S + s] * k.G + c);
+    V cont = Ops::splat(0);
+    for (int b = 0; b < k.B; ++b) {
+      const int64_t i = (static_cast<int64_t>(b) * A + a) * k.S + s;
+      cont = cont + Ops::splat(k.prob[i]) * Ops::load(k.v_next + k.succ[i] * k.G + c);
+    }
+    return cont;
+  }
+};
+
+template <typename Ops, typename T, int A, bool kCausal>
+inline void softmax(const Backup<T>& k, int64_t s, typename Ops::V* q, typename Ops::V* e,
+                    typename Ops::V& m, typename Ops::V& total, typename Ops::V* x = nullptr) {
+  softmax_at<Ops, T, A>(StatesAt<Ops, T, A, kCausal>{k, s}, q, e, m, total, x);
+}
+
 template <typename Ops, typename T, int A, bool kCausal>
 inline void softmax_columns(const Backup<T>& k, int64_t s, int64_t c, typename Ops::V* q,
                             typename Ops::V* e, typename Ops::V& m, typename Ops::V& total) {
-  using V = typename Ops::V;
-  const int64_t S = k.S, G = k.G;
-  const V d = Ops::splat(k.per_state_discount ? k.discount[s] : k.discount[0]);
-  const V neg = Ops::splat(static_cast<T>(kNeg));
-  const V minus_inf = Ops::splat(-std::numeric_limits<T>::infinity());
-  m = minus_inf;
-  for (int a = 0; a < A; ++a) {
-    V cont;
-    if (kCausal) {
-      cont = Ops::splat(0);
-      for (int b = 0; b < k.B; ++b) {
-        const int64_t i = (static_cast<int64_t>(b) * A + a) * S + s;
-        cont = cont + Ops::splat(k.prob[i]) * Ops::load(k.v_next + k.succ[i] * G + c);
-      }
-    } else {
-      cont = Ops::load(k.v_next + k.succ[a * S + s] * G + c);
-    }
-    q[a] = Ops::splat(k.reward[a * S + s]) + d * cont;
-    const V kept = Ops::select(Ops::greater(q[a], static_cast<T>(kImpossible)), q[a], neg);
-    e[a] = k.pmask[a * S + s] ? kept : minus_inf;
-    m = Ops::max(m, e[a]);
-  }
-  total = Ops::splat(0);
-  for (int a = 0; a < A; ++a) {
-    e[a] = Ops::exp_nonpositive(e[a] - m);
-    total = total + e[a];
-  }
+  softmax_at<Ops, T, A>(ColumnsAt<Ops, T, A, kCausal>{k, s, c}, q, e, m, total);
 }
 
 template <typename Ops, typename T>
