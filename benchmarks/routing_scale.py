@@ -211,7 +211,7 @@ def main(argv=None):
         try:
             fn = (lambda th: jax.value_and_grad(objective)(th, mdp)) if args.closed else (
                 lambda th, m: jax.value_and_grad(objective)(th, m))
-            t, c = time.perf_counter(), time.process_time()
+            t = time.perf_counter()
             xla_step = jax.jit(fn).lower(*call_args).compile()
             rows.append(("kernels off: compile, wall [s]", time.perf_counter() - t))
         finally:
@@ -223,9 +223,9 @@ def main(argv=None):
         xla_out = jax.block_until_ready(xla_step(*call_args))
         cpu = {"on": [], "off": []}
         for i in range(max(args.repeats, 2)):
-            for name, fn in ((("on", step), ("off", xla_step)) if i % 2 == 0 else (("off", xla_step), ("on", step))):
+            for name, f in ((("on", step), ("off", xla_step)) if i % 2 == 0 else (("off", xla_step), ("on", step))):
                 c = time.process_time()
-                jax.block_until_ready(fn(*call_args))
+                jax.block_until_ready(f(*call_args))
                 cpu[name].append(time.process_time() - c)
         on, off = float(np.median(cpu["on"])), float(np.median(cpu["off"]))
         rows.append((f"kernels off (XLA): gradient step, process CPU (median of {len(cpu['off'])}, "

@@ -112,8 +112,7 @@ def _build(compiler: str) -> Path:
 def targets() -> Optional[dict]:
     """``{(kind, dtype): FFI target}`` (kind ``"value"``, ``"vjp"``, ``"policy"`` or ``"push"``, dtype
     ``"f32"`` or ``"f64"``) of the native kernels (the soft backup's and the forward step's),
-    registered with XLA on CPU;
-    None (after one warning) when they cannot be built."""
+    registered with XLA on CPU; None (after one warning) when they cannot be built."""
     import jax
 
     cxx = compiler()
