@@ -311,30 +311,44 @@ def _scalar(fn, p):
     return f
 
 
+def _transformations(f, first_order_only=False):
+    """grad, jvp and vmap(grad) of ``f(r, d, vt, prob)``, and (unless ``first_order_only``)
+    hessian, jacrev(grad), jacfwd(grad) and vmap(hessian), as one function of
+    ``(x, t, rs)``: the arguments, a tangent of each, and a batch of rewards."""
+
+    def run(x, t, rs):
+        out = (jax.grad(f, (0, 1, 2, 3))(*x), jax.jvp(f, x, t), jax.vmap(jax.grad(f), (0, None, None, None))(rs, *x[1:]))
+        if first_order_only:
+            return out
+        return out + (jax.hessian(f, (0, 1))(*x), jax.jacrev(jax.grad(f))(*x), jax.jacfwd(jax.grad(f, 2), 2)(*x),
+                      jax.vmap(jax.hessian(f), (0, None, None, None))(rs[:2], *x[1:]))
+
+    return run
+
+
+def _assert_trees_close(got, want, tol=1e-10):
+    for u, w in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want), strict=True):
+        np.testing.assert_allclose(np.asarray(u), np.asarray(w), rtol=tol, atol=tol)
+
+
 @pytest.mark.parametrize("native", ["on", "off"])
 def test_every_transformation_composes(native, x64, jit_mode, monkeypatch):
+    """Every transformation of a scalar of two backups, against the jnp reference (jitted: one
+    program; compiling dominates). Eagerly, where each op compiles on its own, the first order and
+    the hessian; the rest of the second order is the jitted run's."""
     monkeypatch.setenv("MAXENT_JAX_NATIVE", "1" if native == "on" else "0")
     p = _problem(3, 19, 3, 2, causal=True, per_state=True, dtype="float64")
     lib = _scalar(lambda v, r, *a: _backup.soft_value(v, r, *a, True), p)
     ref = _scalar(lambda v, r, *a: _jnp_value(v, r, *a, True), p)
     x = (p["reward"], p["discount"], p["v_terminal"], p["prob"])
     t = jax.tree_util.tree_map(lambda a: jnp.cos(jnp.arange(a.size, dtype=a.dtype)).reshape(a.shape), x)
-
-    def close(a, b):
-        for u, w in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
-            np.testing.assert_allclose(np.asarray(u), np.asarray(w), rtol=1e-10, atol=1e-10)
-
-    argnums = (0, 1, 2, 3)
-    close(jit_mode(jax.grad(lib, argnums))(*x), jax.grad(ref, argnums)(*x))
-    close(jit_mode(lambda *a: jax.jvp(lib, a, t))(*x), jax.jvp(ref, x, t))
-    close(jit_mode(jax.hessian(lib, (0, 1)))(*x), jax.hessian(ref, (0, 1))(*x))
-    close(jit_mode(jax.jacrev(jax.grad(lib)))(*x), jax.jacrev(jax.grad(ref))(*x))
-    close(jit_mode(jax.jacfwd(jax.grad(lib, 2), 2))(*x), jax.jacfwd(jax.grad(ref, 2), 2)(*x))
     rs = jnp.stack([x[0], 0.5 * x[0], -x[0]])
-    close(jit_mode(jax.vmap(jax.grad(lib), (0, None, None, None)))(rs, *x[1:]),
-          jax.vmap(jax.grad(ref), (0, None, None, None))(rs, *x[1:]))
-    close(jit_mode(jax.vmap(jax.hessian(lib), (0, None, None, None)))(rs[:2], *x[1:]),
-          jax.vmap(jax.hessian(ref), (0, None, None, None))(rs[:2], *x[1:]))
+    eager = jit_mode is not jax.jit
+    got = jit_mode(_transformations(lib, first_order_only=eager))(x, t, rs)
+    want = jax.jit(_transformations(ref, first_order_only=eager))(x, t, rs)
+    _assert_trees_close(got, want)
+    if eager:
+        _assert_trees_close(jit_mode(jax.hessian(lib, (0, 1)))(*x), jax.jit(jax.hessian(ref, (0, 1)))(*x))
     # the first-order program is the kernel's where it is on
     assert _lowered_uses_kernel(jax.grad(lib), *x) == (native == "on" and _kernels.targets() is not None)
 
@@ -345,11 +359,9 @@ def test_transformations_compose_on_columns(x64):
     lib = _scalar(lambda v, r, *a: _backup.soft_value(v, r, *a, True), p)
     ref = _scalar(lambda v, r, *a: _jnp_value(v, r, *a, True), p)
     x = (p["reward"], p["discount"], p["v_terminal"], p["prob"])
-    for transform in (jax.grad, jax.hessian, lambda f: jax.jacrev(jax.grad(f))):
-        got, want = jax.jit(transform(lib))(*x), transform(ref)(*x)
-        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-10, atol=1e-10)
     t = jax.tree_util.tree_map(jnp.ones_like, x)
-    np.testing.assert_allclose(jax.jit(lambda *a: jax.jvp(lib, a, t)[1])(*x), jax.jvp(ref, x, t)[1], rtol=1e-10)
+    rs = jnp.stack([x[0], -x[0]])
+    _assert_trees_close(jax.jit(_transformations(lib))(x, t, rs), jax.jit(_transformations(ref))(x, t, rs))
     if _kernels.targets() is not None:
         assert _lowered_uses_kernel(jax.grad(lib), *x)
 
