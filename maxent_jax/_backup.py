@@ -44,6 +44,7 @@ import numpy as np
 from jax.custom_derivatives import SymbolicZero
 from jax.extend.core import Primitive
 from jax.interpreters import ad, batching, mlir
+from jax.interpreters import partial_eval as pe
 
 from maxent_jax import _kernels
 from maxent_jax import _validation as V
@@ -96,13 +97,15 @@ def softmax_policy(x, m, e, total, pmask, terminal, dead_end, v_terminal):
     return v, jnp.where(live, pi, 0.0), jnp.where(live, log_pi, V.NEG), log_total
 
 
-def plain_soft_policy(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, dead_end, *, causal):
-    """(V ``[S]``, π ``[A, S]``, log π ``[A, S]``) of one backup from V_{t+1} ``[S]``, as
-    ``planning.soft_backup`` computes them (jnp); ``dead_end`` bool ``[S]``."""
+def plain_soft_policy(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, dead_end, *, causal,
+                      keep=(True, True)):
+    """[V ``[S]``, π ``[A, S]``, log π ``[A, S]``] of one backup from V_{t+1} ``[S]``, as
+    ``planning.soft_backup`` computes them (jnp); ``dead_end`` bool ``[S]``. ``keep``: whether π
+    and log π are among the outputs (V always is)."""
     xs = _softmax_terms(v_next, reward, discount, succ, prob, pmask, causal=causal)
     m, es, total = max_exps_and_total(xs)
     v, pi, log_pi, _ = softmax_policy(jnp.stack(xs), m, jnp.stack(es), total, pmask, terminal, dead_end, v_terminal)
-    return [v.astype(v_next.dtype), pi.astype(v_next.dtype), log_pi.astype(v_next.dtype)]
+    return [x.astype(v_next.dtype) for x, k in zip((v, pi, log_pi), (True, *keep)) if k]
 
 
 def _like(terminal, v):
@@ -180,17 +183,28 @@ def _native_lowering(kind, plain_lowering, split):
     ``split(avals)`` -> (the backup's arguments, the other ones shaped as ``v_next``), or None
     where the kernel does not take these shapes."""
 
-    def lowering(ctx, *args, causal):
+    def lowering(ctx, *args, causal, **params):
         parts = split(ctx.avals_in)
         if parts is not None and kernel_runs(*parts[0], causal=causal, more=parts[1]):
             targets = _kernels.targets()
             if targets is not None:
                 dtype = "f32" if np.dtype(ctx.avals_in[0].dtype) == np.float32 else "f64"
-                attrs = {"threads": np.int32(_kernels.threads())} if kind == "policy" else {}
-                return jax.ffi.ffi_lowering(targets[kind, dtype])(ctx, *args, causal=np.int32(causal), **attrs)
-        return plain_lowering(ctx, *args, causal=causal)
+                if kind == "policy":
+                    return _policy_kernel_lowering(targets[kind, dtype], ctx, args, causal=causal, **params)
+                return jax.ffi.ffi_lowering(targets[kind, dtype])(ctx, *args, causal=np.int32(causal))
+        return plain_lowering(ctx, *args, causal=causal, **params)
 
     return lowering
+
+
+def _policy_kernel_lowering(target, ctx, args, *, causal, keep):
+    # The kernel always returns three buffers: an output the program does not use (``keep``) is
+    # a [0] one, which the kernel leaves alone.
+    v, r = ctx.avals_in[:2]
+    avals = [v] + [jax.core.ShapedArray(r.shape if k else (0,), v.dtype) for k in keep]
+    outs = jax.ffi.ffi_lowering(target)(ctx.replace(avals_out=avals), *args, causal=np.int32(causal),
+                                        threads=np.int32(_kernels.threads()))
+    return [outs[0]] + [o for o, k in zip(outs[1:], keep) if k]
 
 
 # The step of soft_value_iteration's backward pass on a sparse MDP: V, π and log π (the
@@ -201,18 +215,49 @@ def _native_lowering(kind, plain_lowering, split):
 _policy_p = Primitive("maxent_soft_backup_policy")
 _policy_p.multiple_results = True
 _policy_p.def_impl(plain_soft_policy)
-_policy_p.def_abstract_eval(
-    lambda v, r, *_, causal: [jax.core.ShapedArray(v.shape, v.dtype), jax.core.ShapedArray(r.shape, v.dtype),
-                              jax.core.ShapedArray(r.shape, v.dtype)])
+
+
+def _policy_abstract_eval(v, r, *_, causal, keep):
+    del causal
+    return [jax.core.ShapedArray(v.shape, v.dtype)] + [jax.core.ShapedArray(r.shape, v.dtype) for k in keep if k]
+
+
+_policy_p.def_abstract_eval(_policy_abstract_eval)
 _plain_policy_lowering = mlir.lower_fun(plain_soft_policy, multiple_results=True)
 mlir.register_lowering(_policy_p, _plain_policy_lowering)
 
 
 def soft_policy(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, dead_end, causal):
     """(V_t ``[S]``, π_t ``[A, S]``, log π_t ``[A, S]``) from V_{t+1} ``[S]`` (see the module's
-    docstring for the arguments; ``v_terminal`` ``[S]``, ``dead_end`` bool ``[S]``)."""
+    docstring for the arguments; ``v_terminal`` ``[S]``, ``dead_end`` bool ``[S]``). Where a
+    program uses only some of them, the kernel computes only those (:func:`_policy_dce`)."""
     return _policy_p.bind(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, dead_end,
-                          causal=causal)
+                          causal=causal, keep=(True, True))
+
+
+def _policy_dce(used_outputs, eqn):
+    """Dead-code elimination of ``soft_policy``'s outputs (jit runs it on every program before
+    lowering): π or log π that nothing reads leaves the equation (V stays, the scan's carry), so
+    the kernel skips it (at S = 4096, A = 4, B = 4: -17 % of the kernel's time without log π,
+    -32 % with V alone, in a standalone C++ loop)."""
+    if not any(used_outputs):
+        return [False] * len(eqn.invars), None
+    keep, used, present = eqn.params["keep"], iter(used_outputs[1:]), iter(eqn.outvars[1:])
+    now = tuple(k and next(used) for k in keep)  # (π, log π) still computed
+    outvars = [eqn.outvars[0]]
+    for k, n in zip(keep, now):
+        if k:
+            o = next(present)
+            if n:
+                outvars.append(o)
+    params = dict(eqn.params, keep=now)
+    new = eqn.replace(params=params, outvars=outvars) if hasattr(eqn, "replace") else eqn._replace(
+        params=params, outvars=outvars)
+    return [True] * len(eqn.invars), new
+
+
+if hasattr(pe, "dce_rules"):  # older JAX: no rule, every output computed
+    pe.dce_rules[_policy_p] = _policy_dce
 
 
 # value(v_next, reward, discount, v_terminal, succ, ...); vjp(ct, v_next, reward, discount, succ, ...);
@@ -254,14 +299,14 @@ def _differentiable(x):
 def _jvp_of(plain):
     """A JVP rule that differentiates the primitive's jnp definition (second-order derivatives)."""
 
-    def rule(primals, tangents, *, causal):
+    def rule(primals, tangents, **params):
         idx = [i for i, x in enumerate(primals) if _differentiable(x)]
 
         def f(*xs):
             args = list(primals)
             for i, x in zip(idx, xs):
                 args[i] = x
-            return plain(*args, causal=causal)
+            return plain(*args, **params)
 
         ts = [ad.instantiate_zeros(tangents[i]) for i in idx]
         return jax.jvp(f, [primals[i] for i in idx], ts)
@@ -276,8 +321,8 @@ ad.primitive_jvps[_vjp_p] = _jvp_of(_plain_vjp)
 
 
 def _batch_of(plain, multiple_results):
-    def rule(args, dims, *, causal):
-        out = jax.vmap(functools.partial(plain, causal=causal), in_axes=tuple(dims))(*args)
+    def rule(args, dims, **params):
+        out = jax.vmap(functools.partial(plain, **params), in_axes=tuple(dims))(*args)
         return (out, [0] * len(out)) if multiple_results else (out, 0)
 
     return rule

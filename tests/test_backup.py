@@ -8,6 +8,7 @@ switch ``MAXENT_JAX_NATIVE`` acts when a program is lowered: each variant is a f
 
 from __future__ import annotations
 
+import re
 import shutil
 
 import jax
@@ -209,6 +210,42 @@ def test_policy_kernel_matches_numpy(S, A, B, causal, per_state, dtype, monkeypa
         one_thread = [np.asarray(x, np.float64) for x in jax.jit(lambda v: step(v))(p["v_next"])]
         for g, w in zip(got, one_thread):
             np.testing.assert_array_equal(g, w)
+
+
+def _policy_kernel_outputs(fn, *args):
+    """The shapes of the policy kernel's three outputs in ``fn``'s compiled program."""
+    calls = [line for line in jax.jit(fn).lower(*args).compile().as_text().splitlines()
+             if "custom-call(" in line and "SoftBackupPolicy" in line]
+    assert len(calls) == 1, calls
+    return re.findall(r"f(?:32|64)\[([\d,]*)\]", calls[0].split("custom-call(")[0])
+
+
+@needs_compiler
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_policy_kernel_computes_only_the_outputs_a_program_reads(dtype):
+    """π or log π that nothing reads is left out of the kernel's work (a [0] output, by the
+    primitive's dead-code rule), in the step itself and through soft_value_iteration's scan; the
+    outputs that are read are bitwise those of the full step."""
+    with jax.enable_x64(dtype == "float64"):
+        p = _problem(40, 37, 3, 2, causal=True, per_state=True, dtype=dtype)
+        step = lambda v: _backup.soft_policy(v, *_policy_args(p), True)  # noqa: E731
+        full = jax.jit(step)(p["v_next"])
+        S, A = 37, 3
+        for pick, shapes in (((0,), ["37", "0", "0"]), ((0, 1), ["37", "3,37", "0"]),
+                             ((2,), ["37", "0", "3,37"]), ((0, 1, 2), ["37", "3,37", "3,37"])):
+            part = lambda v, pick=pick: [x for i, x in enumerate(step(v)) if i in pick]  # noqa: E731
+            assert _policy_kernel_outputs(part, p["v_next"]) == shapes
+            for i, got in zip(pick, jax.jit(part)(p["v_next"])):
+                np.testing.assert_array_equal(np.asarray(got), np.asarray(full[i]))
+        rng = np.random.default_rng(3)
+        mdp = make_sparse(random_dense(rng, S, A, num_successors=2, masked=True, terminal=True))
+        r = jnp.asarray(rng.normal(size=(S, A)), dtype)
+        solve = lambda r: mj.soft_value_iteration(mdp, r, horizon=4)  # noqa: E731
+        assert _policy_kernel_outputs(lambda r: solve(r).policy, r) == [str(S), f"{A},{S}", "0"]
+        assert _policy_kernel_outputs(lambda r: solve(r).v, r) == [str(S), "0", "0"]
+        every = jax.jit(solve)(r)
+        np.testing.assert_array_equal(np.asarray(jax.jit(lambda r: solve(r).policy)(r)), np.asarray(every.policy))
+        np.testing.assert_array_equal(np.asarray(jax.jit(lambda r: solve(r).v)(r)), np.asarray(every.v))
 
 
 @pytest.mark.parametrize("native,jitted", [("on", True), ("on", False), ("off", True)])

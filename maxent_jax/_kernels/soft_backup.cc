@@ -120,6 +120,7 @@ struct Scalar {
   static M greater(V a, T b) { return a > b; }
   static V select(M c, V a, V b) { return c ? a : b; }
   static M and_not(M a, M b) { return a && !b; }
+  static bool any(M a) { return a; }
   static V splat(T x) { return x; }
   static V max(V a, V b) { return a > b ? a : b; }
   static V exp_nonpositive(V x) { return std::exp(x); }
@@ -160,6 +161,11 @@ struct Vec8 {
   static M greater(V a, float b) { return a > b; }
   static V select(M c, V a, V b) { return c ? a : b; }
   static M and_not(M a, M b) { return a & ~b; }
+  static bool any(M a) {
+    bool r = false;
+    for (int l = 0; l < kWidth; ++l) r |= a[l] != 0;
+    return r;
+  }
   static V splat(float x) { return V{x, x, x, x, x, x, x, x}; }
   static V max(V a, V b) { return a > b ? a : b; }
   // exp(x), x <= 0: x = n ln 2 + r, |r| <= ln 2 / 2; exp(r) by its degree-7 Taylor polynomial
@@ -317,6 +323,7 @@ struct Kernels {
 
   // V, pi and log pi at Ops::kWidth states from s, as planning.soft_backup computes them:
   // uniform over the policy's actions at terminal states, 0 (log: NEG) off them and at dead ends.
+  // pi or log_pi null: not computed (soft_policy's outputs that a program does not use).
   template <typename Ops>
   static void policy_at(const Backup<T>& k, const T* v_terminal, const bool* dead_end, int64_t s,
                         T* v, T* pi, T* log_pi) {
@@ -326,25 +333,34 @@ struct Kernels {
     softmax<Ops, T, A, kCausal>(k, s, q, e, m, total, x);
     const int64_t S = k.S;
     const M terminal = Ops::mask(k.terminal + s);
-    const M dead = Ops::mask(dead_end + s);
     const V zero = Ops::splat(0), one = Ops::splat(1);
     const V log_total = Ops::log_total(total);
     Ops::store(v + s, Ops::select(terminal, Ops::load(v_terminal + s), m + log_total));
+    if (!pi && !log_pi) return;
+    const M dead = Ops::mask(dead_end + s);
     M pm[A];
-    V n_valid = zero;
-    for (int a = 0; a < A; ++a) {
-      pm[a] = Ops::mask(k.pmask + a * S + s);
-      n_valid = n_valid + Ops::select(pm[a], one, zero);
+    for (int a = 0; a < A; ++a) pm[a] = Ops::mask(k.pmask + a * S + s);
+    // the uniform policy of terminal states, where any of these lanes is one (every state keeps
+    // one policy action: n_valid >= 1; maxent_jax.mdp.Planes.policy_mask)
+    V uniform = zero, log_uniform = zero;
+    if (Ops::any(terminal)) {
+      V n_valid = zero;
+      for (int a = 0; a < A; ++a) n_valid = n_valid + Ops::select(pm[a], one, zero);
+      uniform = one / n_valid;
+      log_uniform = zero - Ops::log_total(n_valid);
     }
-    // every state keeps one policy action (n_valid >= 1; maxent_jax.mdp.Planes.policy_mask)
-    const V uniform = one / n_valid, log_uniform = zero - Ops::log_total(n_valid);
+    const V inv_total = one / total;  // one division for the A probabilities
     const V neg = Ops::splat(static_cast<T>(kNeg));
     for (int a = 0; a < A; ++a) {
       const M live = Ops::and_not(pm[a], dead);
-      const V p = Ops::select(terminal, Ops::select(pm[a], uniform, zero), e[a] / total);
-      const V lp = Ops::select(terminal, log_uniform, (x[a] - m) - log_total);
-      Ops::store(pi + a * S + s, Ops::select(live, p, zero));
-      Ops::store(log_pi + a * S + s, Ops::select(live, lp, neg));
+      if (pi) {
+        const V p = Ops::select(terminal, Ops::select(pm[a], uniform, zero), e[a] * inv_total);
+        Ops::store(pi + a * S + s, Ops::select(live, p, zero));
+      }
+      if (log_pi) {
+        const V lp = Ops::select(terminal, log_uniform, (x[a] - m) - log_total);
+        Ops::store(log_pi + a * S + s, Ops::select(live, lp, neg));
+      }
     }
   }
 
@@ -589,16 +605,21 @@ ffi::Error PolicyImpl(ffi::ThreadPool pool, ffi::Buffer<DT> v_next, ffi::Buffer<
   int a;
   ffi::Error err = make_backup<DT>(v_next, reward, discount, succ, prob, pmask, terminal, causal, &k, &a);
   if (err.failure()) return err;
+  // pi or log pi shaped [0]: an output the program does not use, not computed
+  const int64_t n_pi = static_cast<int64_t>(pi->element_count());
+  const int64_t n_log_pi = static_cast<int64_t>(log_pi->element_count());
   if (k.G != 1 || static_cast<int64_t>(v_terminal.element_count()) != k.S ||
-      static_cast<int64_t>(dead_end.element_count()) != k.S ||
-      static_cast<int64_t>(pi->element_count()) != a * k.S)
-    return ffi::Error::InvalidArgument("soft policy kernel: v_next, v_terminal, dead_end [S]; pi [A, S]");
+      static_cast<int64_t>(dead_end.element_count()) != k.S || (n_pi != 0 && n_pi != a * k.S) ||
+      (n_log_pi != 0 && n_log_pi != a * k.S))
+    return ffi::Error::InvalidArgument("soft policy kernel: v_next, v_terminal, dead_end [S]; pi, log pi [A, S] or [0]");
   // ~2048 states of A x B gathers and A exps per chunk: tens of microseconds each
   const int64_t size = chunk_size(k.S, std::max<int64_t>(64, 32768 / (a * k.B)), 8);
   const int64_t chunks = (k.S + size - 1) / size;
   const T* vt = v_terminal.typed_data();
   const bool* dead = dead_end.typed_data();
-  T *out_v = v->typed_data(), *out_pi = pi->typed_data(), *out_log_pi = log_pi->typed_data();
+  T* out_v = v->typed_data();
+  T* out_pi = n_pi ? pi->typed_data() : nullptr;
+  T* out_log_pi = n_log_pi ? log_pi->typed_data() : nullptr;
   parallel_chunks(pool, threads, chunks, [&](int64_t c) {
     RunPolicy<T> f{k, vt, dead, c * size, std::min(k.S, (c + 1) * size), out_v, out_pi, out_log_pi};
     dispatch<T, 1>(a, causal != 0, f);
