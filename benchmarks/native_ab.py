@@ -12,6 +12,13 @@ Both switches act when a program is lowered, so each variant is lowered afresh (
 in between). The variants run in turn, call after call, so that the shared machine's slow and fast
 spells fall on all of them alike; medians and ratios to `xla` are printed, with the largest
 difference of each variant's visitation from xla's (float32 roundings only).
+
+    python3 benchmarks/native_ab.py --outputs       # what reading fewer outputs saves
+
+--outputs times soft_value_iteration alone (the same MDP, kernels on) in programs that read its V
+or its policy, each lowered with the policy kernel's dead-code rule (only the outputs read are
+computed: `maxent_jax/_backup.py`, `_policy_dce`) and without it (V, π and log π computed, the
+unread ones dropped afterwards), calls alternating; the outputs must be bitwise equal.
 """
 
 from __future__ import annotations
@@ -36,7 +43,10 @@ def main(argv=None):
     ap.add_argument("--size", type=int, default=4096, help="S")
     ap.add_argument("--horizon", type=int, default=50)
     ap.add_argument("--calls", type=int, default=41, help="timed calls per variant")
+    ap.add_argument("--outputs", action="store_true", help="the dead-code rule's A/B instead (see above)")
     args = ap.parse_args(argv)
+    if args.outputs:
+        return outputs_ab(args)
 
     import jax
     import jax.numpy as jnp
@@ -69,6 +79,57 @@ def main(argv=None):
         diff = np.abs(np.asarray(compiled[name](case.mdp, case.reward)) - ref).max()
         print(f"{name:8s} median {np.median(ts) * 1e3:7.3f} ms  min {np.min(ts) * 1e3:7.3f} ms  "
               f"{np.median(ts) / base:5.2f}x xla's  visitation differs by {diff:.1e}")
+
+
+def _alternate(compiled, call, calls):
+    """Median seconds per call of each compiled function, the calls alternating."""
+    import jax
+
+    for f in compiled.values():
+        for _ in range(3):
+            jax.block_until_ready(call(f))
+    times = {name: [] for name in compiled}
+    order = list(compiled)
+    for i in range(calls):
+        for name in order if i % 2 else order[::-1]:
+            t0 = time.perf_counter()
+            jax.block_until_ready(call(compiled[name]))
+            times[name].append(time.perf_counter() - t0)
+    return {name: float(np.median(ts)) for name, ts in times.items()}
+
+
+def outputs_ab(args):
+    import jax
+    import jax.numpy as jnp
+    from jax.interpreters import partial_eval as pe
+
+    import maxent_jax as mj
+    from maxent_jax import _backup
+
+    case = pc.jax_case("sparse", args.size, horizon=args.horizon, dtype=jnp.float32)
+    reads = {"v": lambda sv: sv.v, "policy": lambda sv: sv.policy}
+    rule = pe.dce_rules[_backup._policy_p]
+    compiled = {}
+    for dce in (True, False):
+        if dce:
+            pe.dce_rules[_backup._policy_p] = rule
+        else:
+            del pe.dce_rules[_backup._policy_p]
+        jax.clear_caches()
+        for name, read in reads.items():
+            fn = lambda m, r, read=read: read(mj.soft_value_iteration(m, r, horizon=args.horizon))  # noqa: E731
+            compiled[name, dce] = jax.jit(fn).lower(case.mdp, case.reward).compile()
+    pe.dce_rules[_backup._policy_p] = rule
+    for name in reads:
+        a, b = (np.asarray(compiled[name, dce](case.mdp, case.reward)) for dce in (True, False))
+        assert np.array_equal(a, b), f"{name}: the dead-code rule changed the result"
+    med = _alternate(compiled, lambda f: f(case.mdp, case.reward), args.calls)
+    print(f"soft_value_iteration alone, S = {args.size}, A = 4, B = 4, T = {args.horizon}, float32, kernels on; "
+          f"{args.calls} calls each, alternating; {pc.load_note()}")
+    for name in reads:
+        on, off = med[name, True], med[name, False]
+        print(f"reads {name:7s} only what is read {on * 1e3:7.3f} ms   V, π and log π {off * 1e3:7.3f} ms   "
+              f"{on / off:5.2f}x")
 
 
 if __name__ == "__main__":
