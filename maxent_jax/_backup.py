@@ -191,7 +191,8 @@ def _native_lowering(kind, plain_lowering, split):
                 dtype = "f32" if np.dtype(ctx.avals_in[0].dtype) == np.float32 else "f64"
                 if kind == "policy":
                     return _policy_kernel_lowering(targets[kind, dtype], ctx, args, causal=causal, **params)
-                return jax.ffi.ffi_lowering(targets[kind, dtype])(ctx, *args, causal=np.int32(causal))
+                attrs = {"threads": np.int32(_kernels.threads())} if kind == "value" else {}
+                return jax.ffi.ffi_lowering(targets[kind, dtype])(ctx, *args, causal=np.int32(causal), **attrs)
         return plain_lowering(ctx, *args, causal=causal, **params)
 
     return lowering

@@ -150,6 +150,25 @@ def test_kernels_match_numpy_and_jnp(S, A, B, causal, per_state, G, tcol, dtype)
         assert np.all(np.asarray(got_ct[1])[~np.asarray(p["pmask"])] == 0)
 
 
+@needs_compiler
+@pytest.mark.parametrize("S,A,B,G", [(8196, 4, 4, None), (3001, 3, 2, 11)])
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_value_kernel_in_chunks_on_threads(S, A, B, G, dtype, monkeypatch):
+    """The likelihood's step in chunks of states on XLA's threads (4 chunks and a 4-state tail on
+    [S] values; 6 chunks on [S, 11] columns) against the NumPy loop, and with one thread the same
+    numbers to the last bit (each chunk writes its own states)."""
+    with jax.enable_x64(dtype == "float64"):
+        p = _problem(S + B, S, A, B, causal=True, per_state=True, dtype=dtype, G=G, terminal_per_column=G is not None)
+        value = lambda v: _native(p, True)(v, p["reward"])  # noqa: E731
+        assert _lowered_uses_kernel(value, p["v_next"])
+        got = np.asarray(jax.jit(value)(p["v_next"]), np.float64)
+        # as test_kernels_match_numpy_and_jnp
+        tol = dict(rtol=1e-12, atol=1e-12) if dtype == "float64" else dict(rtol=1e-6, atol=1e-5)
+        np.testing.assert_allclose(got, _numpy_value(p, True), **tol)
+        monkeypatch.setenv("MAXENT_JAX_THREADS", "1")
+        np.testing.assert_array_equal(np.asarray(jax.jit(lambda v: value(v))(p["v_next"]), np.float64), got)
+
+
 def _numpy_policy(p, causal):
     """(V, π, log π) of the backup, one state at a time in float64 NumPy, as soft_value_iteration
     defines them: softmax over the policy's actions; at terminal states V = the boundary and π

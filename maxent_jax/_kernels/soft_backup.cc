@@ -314,11 +314,12 @@ struct Kernels {
                                   m + Ops::log_total(total)));
   }
 
-  static void value(const Backup<T>& k, const T* v_terminal, T* v) {
+  // States [lo, hi) (lo a multiple of the vector width).
+  static void value(const Backup<T>& k, const T* v_terminal, int64_t lo, int64_t hi, T* v) {
     using Ops = Fast<T>;
-    const int64_t full = k.S - k.S % Ops::kWidth;
-    for (int64_t s = 0; s < full; s += Ops::kWidth) value_at<Ops>(k, v_terminal, s, v);
-    for (int64_t s = full; s < k.S; ++s) value_at<Scalar<T>>(k, v_terminal, s, v);
+    const int64_t full = lo + (hi - lo) - (hi - lo) % Ops::kWidth;
+    for (int64_t s = lo; s < full; s += Ops::kWidth) value_at<Ops>(k, v_terminal, s, v);
+    for (int64_t s = full; s < hi; ++s) value_at<Scalar<T>>(k, v_terminal, s, v);
   }
 
   // V, pi and log pi at Ops::kWidth states from s, as planning.soft_backup computes them:
@@ -415,10 +416,10 @@ struct Kernels {
                                   m + Ops::log_total(total)));
   }
 
-  static void value_columns(const Backup<T>& k, const T* v_terminal, T* v) {
+  static void value_columns(const Backup<T>& k, const T* v_terminal, int64_t lo, int64_t hi, T* v) {
     using Ops = Fast<T>;
     const int64_t full = k.G - k.G % Ops::kWidth;
-    for (int64_t s = 0; s < k.S; ++s) {
+    for (int64_t s = lo; s < hi; ++s) {
       for (int64_t c = 0; c < full; c += Ops::kWidth) value_columns_at<Ops>(k, v_terminal, s, c, v);
       for (int64_t c = full; c < k.G; ++c) value_columns_at<Scalar<T>>(k, v_terminal, s, c, v);
     }
@@ -476,11 +477,12 @@ template <typename T>
 struct RunValue {
   const Backup<T>& k;
   const T* v_terminal;
+  int64_t lo, hi;
   T* v;
   template <typename K>
   void run() {
-    if (k.G == 1) K::value(k, v_terminal, v);
-    else K::value_columns(k, v_terminal, v);
+    if (k.G == 1) K::value(k, v_terminal, lo, hi, v);
+    else K::value_columns(k, v_terminal, lo, hi, v);
   }
 };
 
@@ -541,11 +543,13 @@ ffi::Error make_backup(ffi::Buffer<DT>& v_next, ffi::Buffer<DT>& reward, ffi::Bu
   return ffi::Error::Success();
 }
 
+// V_t [S] or [S, G] from V_{t+1} (the likelihood's step), the states in chunks on XLA's threads:
+// each chunk writes its own states' values, so the result does not depend on the threads.
 template <ffi::DataType DT>
-ffi::Error ValueImpl(ffi::Buffer<DT> v_next, ffi::Buffer<DT> reward, ffi::Buffer<DT> discount,
-                     ffi::Buffer<DT> v_terminal, ffi::Buffer<ffi::S32> succ, ffi::Buffer<DT> prob,
-                     ffi::Buffer<ffi::PRED> pmask, ffi::Buffer<ffi::PRED> terminal,
-                     int32_t causal, ffi::ResultBuffer<DT> v) {
+ffi::Error ValueImpl(ffi::ThreadPool pool, ffi::Buffer<DT> v_next, ffi::Buffer<DT> reward,
+                     ffi::Buffer<DT> discount, ffi::Buffer<DT> v_terminal, ffi::Buffer<ffi::S32> succ,
+                     ffi::Buffer<DT> prob, ffi::Buffer<ffi::PRED> pmask, ffi::Buffer<ffi::PRED> terminal,
+                     int32_t causal, int32_t threads, ffi::ResultBuffer<DT> v) {
   using T = ffi::NativeType<DT>;
   Backup<T> k;
   int a;
@@ -553,8 +557,16 @@ ffi::Error ValueImpl(ffi::Buffer<DT> v_next, ffi::Buffer<DT> reward, ffi::Buffer
   if (err.failure()) return err;
   if (static_cast<int64_t>(v_terminal.element_count()) != k.S * k.G)
     return ffi::Error::InvalidArgument("soft backup kernel: v_terminal must be shaped as v_next");
-  RunValue<T> f{k, v_terminal.typed_data(), v->typed_data()};
-  dispatch<T, 1>(a, causal != 0, f);
+  // chunks of ~32,768 gathers (tens of microseconds), states a multiple of 8 where the vectors
+  // run along them ([S] values)
+  const int64_t size = chunk_size(k.S, std::max<int64_t>(8, 32768 / (a * k.B * k.G)), k.G == 1 ? 8 : 1);
+  const int64_t chunks = (k.S + size - 1) / size;
+  const T* vt = v_terminal.typed_data();
+  T* out = v->typed_data();
+  parallel_chunks(pool, threads, chunks, [&](int64_t c) {
+    RunValue<T> f{k, vt, c * size, std::min(k.S, (c + 1) * size), out};
+    dispatch<T, 1>(a, causal != 0, f);
+  });
   return ffi::Error::Success();
 }
 
@@ -678,9 +690,11 @@ ffi::Error PushImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> pro
 
 #define MJ_VALUE(name, DT)                                                                  \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(name, ValueImpl<DT>,                                        \
-                                ffi::Ffi::Bind() MJ_STEP_ARGS(DT)                           \
+                                ffi::Ffi::Bind()                                            \
+                                    .Ctx<ffi::ThreadPool>() MJ_STEP_ARGS(DT)                \
                                     .Arg<ffi::Buffer<DT>>() /* v_terminal */ MJ_MDP_ARGS(DT) \
                                     .Attr<int32_t>("causal")                                \
+                                    .Attr<int32_t>("threads")                               \
                                     .Ret<ffi::Buffer<DT>>())
 
 #define MJ_VJP(name, DT)                                                      \
