@@ -191,11 +191,31 @@ def _native_lowering(kind, plain_lowering, split):
                 dtype = "f32" if np.dtype(ctx.avals_in[0].dtype) == np.float32 else "f64"
                 if kind == "policy":
                     return _policy_kernel_lowering(targets[kind, dtype], ctx, args, causal=causal, **params)
-                attrs = {"threads": np.int32(_kernels.threads())} if kind == "value" else {}
-                return jax.ffi.ffi_lowering(targets[kind, dtype])(ctx, *args, causal=np.int32(causal), **attrs)
+                if kind == "vjp":
+                    return _vjp_kernel_lowering(targets[kind, dtype], ctx, args, causal=causal)
+                return jax.ffi.ffi_lowering(targets[kind, dtype])(ctx, *args, causal=np.int32(causal),
+                                                                  threads=np.int32(_kernels.threads()))
         return plain_lowering(ctx, *args, causal=causal, **params)
 
     return lowering
+
+
+# The reverse step runs in two chunks of states (on two threads where XLA has them) from this
+# much work on: the second chunk scatters into a scratch copy of the cotangent, which costs
+# S·G writes and adds.
+_VJP_CHUNKED_MIN_UPDATES = 65_536
+_VJP_CHUNKED_MIN_VALUES = 16_384
+
+
+def _vjp_kernel_lowering(target, ctx, args, *, causal):
+    # The kernel's third buffer is its scratch: shaped as v_next where it runs in two chunks, else [0].
+    v = ctx.avals_in[1]
+    B, A, _ = ctx.avals_in[4].shape  # succ
+    two = v.size >= _VJP_CHUNKED_MIN_VALUES and v.size * A * (B if causal else 1) >= _VJP_CHUNKED_MIN_UPDATES
+    avals = list(ctx.avals_out) + [jax.core.ShapedArray((v.size if two else 0,), v.dtype)]
+    outs = jax.ffi.ffi_lowering(target)(ctx.replace(avals_out=avals), *args, causal=np.int32(causal),
+                                        threads=np.int32(_kernels.threads()))
+    return list(outs[:2])
 
 
 def _policy_kernel_lowering(target, ctx, args, *, causal, keep):

@@ -151,22 +151,31 @@ def test_kernels_match_numpy_and_jnp(S, A, B, causal, per_state, G, tcol, dtype)
 
 
 @needs_compiler
-@pytest.mark.parametrize("S,A,B,G", [(8196, 4, 4, None), (3001, 3, 2, 11)])
+@pytest.mark.parametrize("S,A,B,G", [(20_004, 2, 2, None), (3001, 3, 2, 11)])
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
-def test_value_kernel_in_chunks_on_threads(S, A, B, G, dtype, monkeypatch):
-    """The likelihood's step in chunks of states on XLA's threads (4 chunks and a 4-state tail on
-    [S] values; 6 chunks on [S, 11] columns) against the NumPy loop, and with one thread the same
-    numbers to the last bit (each chunk writes its own states)."""
+def test_likelihood_step_in_chunks_on_threads(S, A, B, G, dtype, monkeypatch):
+    """The likelihood's step and its reverse in chunks of states on XLA's threads ([S] values: 2
+    chunks of the value, the second with a 4-state tail, the reverse in two, the second into a scratch
+    cotangent added afterwards; [S, 11] columns: 6 and two) against the NumPy loop and jnp's vjp,
+    and with one thread the same numbers to the last bit."""
     with jax.enable_x64(dtype == "float64"):
         p = _problem(S + B, S, A, B, causal=True, per_state=True, dtype=dtype, G=G, terminal_per_column=G is not None)
-        value = lambda v: _native(p, True)(v, p["reward"])  # noqa: E731
-        assert _lowered_uses_kernel(value, p["v_next"])
-        got = np.asarray(jax.jit(value)(p["v_next"]), np.float64)
+        ct = jnp.asarray(np.random.default_rng(1).normal(size=p["v_next"].shape), dtype)
+        value = lambda v, r: _native(p, True)(v, r)  # noqa: E731
+        both = lambda v, r, c: (value(v, r), jax.vjp(value, v, r)[1](c))  # noqa: E731
+        text = jax.jit(both).lower(p["v_next"], p["reward"], ct).compile().as_text()
+        assert "SoftBackupValue" in text and f"[{p['v_next'].size}]{{0}})" in text  # the scratch
+        got_v, got_ct = jax.jit(both)(p["v_next"], p["reward"], ct)
+        want_ct = jax.vjp(_reference(p, True), p["v_next"], p["reward"])[1](ct)
         # as test_kernels_match_numpy_and_jnp
         tol = dict(rtol=1e-12, atol=1e-12) if dtype == "float64" else dict(rtol=1e-6, atol=1e-5)
-        np.testing.assert_allclose(got, _numpy_value(p, True), **tol)
+        np.testing.assert_allclose(np.asarray(got_v, np.float64), _numpy_value(p, True), **tol)
+        for g, w in zip(got_ct, want_ct, strict=True):
+            np.testing.assert_allclose(np.asarray(g), np.asarray(w), **tol)
         monkeypatch.setenv("MAXENT_JAX_THREADS", "1")
-        np.testing.assert_array_equal(np.asarray(jax.jit(lambda v: value(v))(p["v_next"]), np.float64), got)
+        one_thread = jax.jit(lambda v, r, c: both(v, r, c))(p["v_next"], p["reward"], ct)
+        for g, w in zip(jax.tree_util.tree_leaves(one_thread), jax.tree_util.tree_leaves((got_v, got_ct))):
+            np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
 
 
 def _numpy_policy(p, causal):

@@ -386,19 +386,20 @@ struct Kernels {
                  Ops::select(Ops::greater(q[a], static_cast<T>(kImpossible)), e[a] * scale, zero));
   }
 
-  static void vjp(const Backup<T>& k, const T* ct, T* ct_v, T* ct_r) {
+  // States [lo, hi) (lo a multiple of the vector width): their weights into ct_r, scattered
+  // into ct_v (zeroed by the caller).
+  static void vjp(const Backup<T>& k, const T* ct, int64_t lo, int64_t hi, T* ct_v, T* ct_r) {
     using Ops = Fast<T>;
-    const int64_t S = k.S, full = S - S % Ops::kWidth;
-    for (int64_t s = 0; s < full; s += Ops::kWidth) weights_at<Ops>(k, ct, s, ct_r);
-    for (int64_t s = full; s < S; ++s) weights_at<Scalar<T>>(k, ct, s, ct_r);
-    for (int64_t s = 0; s < S; ++s) ct_v[s] = 0;
+    const int64_t S = k.S, full = lo + (hi - lo) - (hi - lo) % Ops::kWidth;
+    for (int64_t s = lo; s < full; s += Ops::kWidth) weights_at<Ops>(k, ct, s, ct_r);
+    for (int64_t s = full; s < hi; ++s) weights_at<Scalar<T>>(k, ct, s, ct_r);
     for (int a = 0; a < A; ++a) {
       const T* g = ct_r + a * S;
       for (int b = 0; b < (kCausal ? k.B : 1); ++b) {
         const int64_t off = (static_cast<int64_t>(b) * A + a) * S;
         const int32_t* to = k.succ + off;
         const T* p = k.prob + off;
-        for (int64_t s = 0; s < S; ++s) {
+        for (int64_t s = lo; s < hi; ++s) {
           const T d = k.per_state_discount ? k.discount[s] : k.discount[0];
           ct_v[to[s]] += d * (kCausal ? p[s] : T(1)) * g[s];
         }
@@ -447,11 +448,10 @@ struct Kernels {
     }
   }
 
-  static void vjp_columns(const Backup<T>& k, const T* ct, T* ct_v, T* ct_r) {
+  static void vjp_columns(const Backup<T>& k, const T* ct, int64_t lo, int64_t hi, T* ct_v, T* ct_r) {
     using Ops = Fast<T>;
     const int64_t S = k.S, G = k.G, full = G - G % Ops::kWidth;
-    for (int64_t i = 0; i < S * G; ++i) ct_v[i] = 0;
-    for (int64_t s = 0; s < S; ++s) {
+    for (int64_t s = lo; s < hi; ++s) {
       T ct_r_s[A] = {};
       for (int64_t c = 0; c < full; c += Ops::kWidth) vjp_columns_at<Ops>(k, ct, s, c, ct_v, ct_r_s);
       for (int64_t c = full; c < G; ++c) vjp_columns_at<Scalar<T>>(k, ct, s, c, ct_v, ct_r_s);
@@ -490,12 +490,13 @@ template <typename T>
 struct RunVjp {
   const Backup<T>& k;
   const T* ct;
+  int64_t lo, hi;
   T* ct_v;
   T* ct_r;
   template <typename K>
   void run() {
-    if (k.G == 1) K::vjp(k, ct, ct_v, ct_r);
-    else K::vjp_columns(k, ct, ct_v, ct_r);
+    if (k.G == 1) K::vjp(k, ct, lo, hi, ct_v, ct_r);
+    else K::vjp_columns(k, ct, lo, hi, ct_v, ct_r);
   }
 };
 
@@ -570,20 +571,42 @@ ffi::Error ValueImpl(ffi::ThreadPool pool, ffi::Buffer<DT> v_next, ffi::Buffer<D
   return ffi::Error::Success();
 }
 
+// The cotangents of V_{t+1} and of the reward from that of V_t (the likelihood's reverse step).
+// With a scratch buffer shaped as v_next (the lowering passes one for large backups, else a [0]
+// one), in two chunks of states on XLA's threads: the first scatters into ct_v, the second into
+// the scratch, which is then added to ct_v (in row chunks); which thread runs a chunk never
+// changes the result. ct_r's rows are each one chunk's.
 template <ffi::DataType DT>
-ffi::Error VjpImpl(ffi::Buffer<DT> ct, ffi::Buffer<DT> v_next, ffi::Buffer<DT> reward,
+ffi::Error VjpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> ct, ffi::Buffer<DT> v_next, ffi::Buffer<DT> reward,
                    ffi::Buffer<DT> discount, ffi::Buffer<ffi::S32> succ, ffi::Buffer<DT> prob,
                    ffi::Buffer<ffi::PRED> pmask, ffi::Buffer<ffi::PRED> terminal, int32_t causal,
-                   ffi::ResultBuffer<DT> ct_v, ffi::ResultBuffer<DT> ct_r) {
+                   int32_t threads, ffi::ResultBuffer<DT> ct_v, ffi::ResultBuffer<DT> ct_r,
+                   ffi::ResultBuffer<DT> scratch) {
   using T = ffi::NativeType<DT>;
   Backup<T> k;
   int a;
   ffi::Error err = make_backup<DT>(v_next, reward, discount, succ, prob, pmask, terminal, causal, &k, &a);
   if (err.failure()) return err;
-  if (static_cast<int64_t>(ct.element_count()) != k.S * k.G)
-    return ffi::Error::InvalidArgument("soft backup kernel: ct must be shaped as v_next");
-  RunVjp<T> f{k, ct.typed_data(), ct_v->typed_data(), ct_r->typed_data()};
-  dispatch<T, 1>(a, causal != 0, f);
+  const int64_t n = k.S * k.G, n_scratch = static_cast<int64_t>(scratch->element_count());
+  if (static_cast<int64_t>(ct.element_count()) != n || (n_scratch != 0 && n_scratch != n))
+    return ffi::Error::InvalidArgument("soft backup kernel: ct and the scratch (or [0]) must be shaped as v_next");
+  const int64_t chunks = n_scratch ? 2 : 1;
+  const int64_t size = chunks == 1 ? k.S : ((k.S + 1) / 2 + 7) / 8 * 8;  // a multiple of 8
+  T* out_v = ct_v->typed_data();
+  T* out_r = ct_r->typed_data();
+  T* part = n_scratch ? scratch->typed_data() : nullptr;
+  parallel_chunks(pool, threads, chunks, [&](int64_t c) {
+    T* dst = c == 0 ? out_v : part;
+    for (int64_t i = 0; i < n; ++i) dst[i] = 0;
+    RunVjp<T> f{k, ct.typed_data(), std::min(k.S, c * size), std::min(k.S, (c + 1) * size), dst, out_r};
+    dispatch<T, 1>(a, causal != 0, f);
+  });
+  if (part) {
+    const int64_t rows = chunk_size(n, 65536, 8);
+    parallel_chunks(pool, threads, (n + rows - 1) / rows, [&](int64_t c) {
+      for (int64_t i = c * rows, end = std::min(n, (c + 1) * rows); i < end; ++i) out_v[i] += part[i];
+    });
+  }
   return ffi::Error::Success();
 }
 
@@ -700,11 +723,14 @@ ffi::Error PushImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> pro
 #define MJ_VJP(name, DT)                                                      \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(name, VjpImpl<DT>,                            \
                                 ffi::Ffi::Bind()                              \
+                                    .Ctx<ffi::ThreadPool>()                   \
                                     .Arg<ffi::Buffer<DT>>() /* ct */          \
                                     MJ_STEP_ARGS(DT) MJ_MDP_ARGS(DT)          \
                                     .Attr<int32_t>("causal")                  \
+                                    .Attr<int32_t>("threads")                 \
                                     .Ret<ffi::Buffer<DT>>() /* ct_v_next */   \
-                                    .Ret<ffi::Buffer<DT>>()) /* ct_reward */
+                                    .Ret<ffi::Buffer<DT>>() /* ct_reward */   \
+                                    .Ret<ffi::Buffer<DT>>()) /* scratch */
 
 #define MJ_POLICY(name, DT)                                                                 \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(name, PolicyImpl<DT>,                                       \
