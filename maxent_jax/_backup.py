@@ -12,7 +12,11 @@ mode (the likelihood's step), and its value and policy (soft_value_iteration's s
   step of reverse mode (one loop where XLA:CPU ran the jnp form as ~17).
 
 ``soft_policy`` (a fourth primitive, values ``[S]`` only) returns V_t, π_t and log π_t
-``[A, S]`` as ``planning.soft_backup`` does; only its primal is native (below).
+``[A, S]`` as ``planning.soft_backup`` does; only its primal is native, and it computes only the
+outputs a program reads (below).
+
+The native loops run in chunks of states on XLA's CPU threads (the reverse step in two, the second
+into a scratch cotangent that the lowering adds as a third output).
 
 ``backup_jvp`` and ``backup_vjp`` are each other's transpose. The JVP (second order: ``hessian``,
 ``jacfwd`` of ``grad``) and batching (``vmap``) rules of all three differentiate or vmap their jnp

@@ -4,8 +4,8 @@ Why: XLA:CPU runs reverse mode of a per-action soft backup as ~17 loops over the
 (benchmarks/README.md, round 5); ``soft_backup.cc`` does the same arithmetic in one pass. Each
 kernel is the CPU lowering of a JAX primitive (``maxent_jax/_backup.py``, ``maxent_jax/_push.py``)
 whose jnp computation stays its reference and its lowering on other backends and wherever the
-kernel cannot run. Two of them (soft_value_iteration's step and the forward step) run in chunks
-on XLA's CPU threads (``MAXENT_JAX_THREADS`` caps them; round 7).
+kernel cannot run. They run in chunks of states on XLA's CPU threads (``MAXENT_JAX_THREADS`` caps
+them; rounds 7 and 8).
 
 The library is compiled at first use (~15-20 s on a 2-core AMD EPYC) into a cache directory (``$MAXENT_JAX_CACHE``, else
 ``$XDG_CACHE_HOME/maxent_jax`` or ``~/.cache/maxent_jax``) under a name that hashes the source,

@@ -13,8 +13,8 @@
 //   ct_v'[succ_b(a, s)] += d(s) p_b(a, s) g_a(s)   (p = 1 for ziebart2008),
 // with g = 0 at terminal states. XLA:CPU runs the jnp form of the reverse step as ~17 loops over
 // the states; here it is one loop (gathers, softmax, g) and one scatter loop. MjSoftBackupPolicy*
-// returns v with pi and log pi (soft_value_iteration's step), in chunks of states on XLA's
-// threads; MjPush* is the visitation's forward step. float32 runs eight states at a time in vector
+// returns v with pi and log pi (soft_value_iteration's step); MjPush* is the visitation's forward
+// step. All four run in chunks of states on XLA's threads. float32 runs eight states at a time in vector
 // registers (GCC / Clang vector extensions; GCC's auto-vectoriser left the plain loop scalar),
 // with exp and log by polynomials; float64 runs the plain loop with std::exp / std::log.
 // maxent_jax/_kernels/__init__.py builds this file; maxent_jax/_backup.py and maxent_jax/_push.py
