@@ -151,25 +151,27 @@ def test_kernels_match_numpy_and_jnp(S, A, B, causal, per_state, G, tcol, dtype)
 
 
 @needs_compiler
-@pytest.mark.parametrize("S,A,B,G", [(20_004, 2, 2, None), (3001, 3, 2, 11)])
+@pytest.mark.parametrize("S,A,B,G,causal", [(20_004, 2, 2, None, True), (3001, 3, 2, 11, True),
+                                             (9001, 4, 1, 8, False)])  # the last: the routing layout
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
-def test_likelihood_step_in_chunks_on_threads(S, A, B, G, dtype, monkeypatch):
-    """The likelihood's step and its reverse in chunks of states on XLA's threads ([S] values: 2
-    chunks of the value, the second with a 4-state tail, the reverse in two, the second into a scratch
-    cotangent added afterwards; [S, 11] columns: 6 and two) against the NumPy loop and jnp's vjp,
-    and with one thread the same numbers to the last bit."""
+def test_likelihood_step_in_chunks_on_threads(S, A, B, G, causal, dtype, monkeypatch):
+    """The likelihood's step and its reverse in chunks of states on XLA's threads against the
+    NumPy loop and jnp's vjp, and with one thread the same numbers to the last bit. [S] values:
+    2 chunks of the value, the second with a 4-state tail; the reverse in two, the second into a
+    scratch cotangent added afterwards. [S, 11] columns: 6 and two; ziebart2008 on [S, 8]: 8 and
+    two."""
     with jax.enable_x64(dtype == "float64"):
-        p = _problem(S + B, S, A, B, causal=True, per_state=True, dtype=dtype, G=G, terminal_per_column=G is not None)
+        p = _problem(S + B, S, A, B, causal=causal, per_state=True, dtype=dtype, G=G, terminal_per_column=G is not None)
         ct = jnp.asarray(np.random.default_rng(1).normal(size=p["v_next"].shape), dtype)
-        value = lambda v, r: _native(p, True)(v, r)  # noqa: E731
+        value = lambda v, r: _native(p, causal)(v, r)  # noqa: E731
         both = lambda v, r, c: (value(v, r), jax.vjp(value, v, r)[1](c))  # noqa: E731
         text = jax.jit(both).lower(p["v_next"], p["reward"], ct).compile().as_text()
         assert "SoftBackupValue" in text and f"[{p['v_next'].size}]{{0}})" in text  # the scratch
         got_v, got_ct = jax.jit(both)(p["v_next"], p["reward"], ct)
-        want_ct = jax.vjp(_reference(p, True), p["v_next"], p["reward"])[1](ct)
+        want_ct = jax.vjp(_reference(p, causal), p["v_next"], p["reward"])[1](ct)
         # as test_kernels_match_numpy_and_jnp
         tol = dict(rtol=1e-12, atol=1e-12) if dtype == "float64" else dict(rtol=1e-6, atol=1e-5)
-        np.testing.assert_allclose(np.asarray(got_v, np.float64), _numpy_value(p, True), **tol)
+        np.testing.assert_allclose(np.asarray(got_v, np.float64), _numpy_value(p, causal), **tol)
         for g, w in zip(got_ct, want_ct, strict=True):
             np.testing.assert_allclose(np.asarray(g), np.asarray(w), **tol)
         monkeypatch.setenv("MAXENT_JAX_THREADS", "1")
