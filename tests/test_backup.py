@@ -110,6 +110,22 @@ def _lowered_uses_kernel(fn, *args) -> bool:
     return "custom_call" in jax.jit(fn).lower(*args).as_text()
 
 
+def _jit_or_eager(jitted):
+    """``f -> jax.jit(f)``, or ``f`` run with jit disabled (each op compiled on its own)."""
+
+    def wrap(f):
+        if jitted:
+            return jax.jit(f)
+
+        def eager(*args):
+            with jax.disable_jit():
+                return f(*args)
+
+        return eager
+
+    return wrap
+
+
 CASES = [  # S, A, B, causal, per-state discount, columns G (None: values [S]), terminal per column
     (101, 4, 1, False, False, None, False),  # the routing layout: ziebart2008, one successor per action
     (37, 3, 2, True, True, None, False),
@@ -286,15 +302,7 @@ def test_soft_value_iteration_composes_through_the_policy_kernel(native, jitted,
     (XLA's dense backup: another path)."""
     monkeypatch.setenv("MAXENT_JAX_NATIVE", "1" if native == "on" else "0")
 
-    def jit_mode(f):
-        if jitted:
-            return jax.jit(f)
-
-        def eager(*args):
-            with jax.disable_jit():
-                return f(*args)
-
-        return eager
+    jit_mode = _jit_or_eager(jitted)
 
     rng = np.random.default_rng(11)
     arrays = random_dense(rng, 6, 3, num_successors=2, masked=True, terminal=True)
@@ -398,19 +406,23 @@ def _assert_trees_close(got, want, tol=1e-10):
         np.testing.assert_allclose(np.asarray(u), np.asarray(w), rtol=tol, atol=tol)
 
 
-@pytest.mark.parametrize("native", ["on", "off"])
-def test_every_transformation_composes(native, x64, jit_mode, monkeypatch):
+# Eagerly the primitives run their jnp definitions, the kernels on or off: one eager run.
+@pytest.mark.parametrize("native,jitted", [("on", True), ("off", True), ("on", False)])
+def test_every_transformation_composes(native, jitted, x64, monkeypatch):
     """Every transformation of a scalar of two backups, against the jnp reference (jitted: one
     program; compiling dominates). Eagerly, where each op compiles on its own, the first order and
     the hessian; the rest of the second order is the jitted run's."""
     monkeypatch.setenv("MAXENT_JAX_NATIVE", "1" if native == "on" else "0")
+
+    jit_mode = _jit_or_eager(jitted)
+
     p = _problem(3, 19, 3, 2, causal=True, per_state=True, dtype="float64")
     lib = _scalar(lambda v, r, *a: _backup.soft_value(v, r, *a, True), p)
     ref = _scalar(lambda v, r, *a: _jnp_value(v, r, *a, True), p)
     x = (p["reward"], p["discount"], p["v_terminal"], p["prob"])
     t = jax.tree_util.tree_map(lambda a: jnp.cos(jnp.arange(a.size, dtype=a.dtype)).reshape(a.shape), x)
     rs = jnp.stack([x[0], 0.5 * x[0], -x[0]])
-    eager = jit_mode is not jax.jit
+    eager = not jitted
     got = jit_mode(_transformations(lib, first_order_only=eager))(x, t, rs)
     want = jax.jit(_transformations(ref, first_order_only=eager))(x, t, rs)
     _assert_trees_close(got, want)

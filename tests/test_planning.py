@@ -321,25 +321,36 @@ def test_per_action_continuations_equal_the_planes(x64, mdp_kind, method, succes
     mdp = mdp_kind(arrays)
     vs = jnp.stack([v_next, 0.5 * v_next.at[2].set(0.3), -v_next.at[2].set(1.0)], axis=-1)  # [S, 3]
     s = jnp.array([0, 3, 6, 6, 1])
-    for ops, v in ((mdp.planes(), v_next), (_batching.batch_planes(mdp), vs)):
-        planes = ops.expected_next(v) if method == "causal" else ops.log_expected_next(v)
-        offsets = ops.continuation_offsets(method)
-        if isinstance(mdp, mj.SparseMDP) and successors == 1 and method == "ziebart2008":
-            assert offsets is not None  # log P leaves the loop for one successor per action
-        conts = ops.continuations(v, method)
-        stacked = ops.continuation_planes(v, method)
-        for a in range(3):
-            c = conts[a] if offsets is None else conts[a] + offsets[a]
-            np.testing.assert_allclose(np.asarray(c), np.asarray(planes[a]), rtol=1e-12, atol=1e-12)
-            np.testing.assert_array_equal(np.asarray(stacked[a]), np.asarray(conts[a]))
-            at = ops.continuation_at(v, s, jnp.full(s.shape, a), method)
-            np.testing.assert_allclose(np.asarray(at), np.asarray(conts[a][s]), rtol=1e-12, atol=1e-12)
-    ops, stacked = _batching.batch_planes(mdp), _batching.batch_planes(mdp).continuation_planes(vs, method)
     s_cols = jnp.stack([s, s[::-1], jnp.roll(s, 2)], axis=-1)  # [N, M]: column m's own states
     a_cols = jnp.asarray(np.arange(15).reshape(5, 3) % 3)
-    at = ops.continuation_at(vs, s_cols, a_cols, method)
-    ref = [[stacked[a_cols[n, m], s_cols[n, m], m] for m in range(3)] for n in range(5)]
-    np.testing.assert_allclose(np.asarray(at), np.asarray(ref), rtol=1e-12, atol=1e-12)
+    has_offsets = []
+
+    @jax.jit  # one program (eagerly, each small op compiled on its own: most of the test's time)
+    def maps(mdp, v_next, vs):
+        out = []
+        for ops, v in ((mdp.planes(), v_next), (_batching.batch_planes(mdp), vs)):
+            offsets = ops.continuation_offsets(method)
+            has_offsets.append(offsets is not None)
+            out.append(dict(planes=ops.expected_next(v) if method == "causal" else ops.log_expected_next(v),
+                            offsets=offsets, conts=ops.continuations(v, method),
+                            stacked=ops.continuation_planes(v, method),
+                            at=[ops.continuation_at(v, s, jnp.full(s.shape, a), method) for a in range(3)]))
+        cols = _batching.batch_planes(mdp)
+        return out, cols.continuation_planes(vs, method), cols.continuation_at(vs, s_cols, a_cols, method)
+
+    out, stacked_cols, at_cols = maps(mdp, v_next, vs)
+    if isinstance(mdp, mj.SparseMDP) and successors == 1 and method == "ziebart2008":
+        assert has_offsets == [True, True]  # log P leaves the loop for one successor per action
+    for r in out:
+        for a in range(3):
+            c = r["conts"][a] if r["offsets"] is None else r["conts"][a] + r["offsets"][a]
+            np.testing.assert_allclose(np.asarray(c), np.asarray(r["planes"][a]), rtol=1e-12, atol=1e-12)
+            np.testing.assert_array_equal(np.asarray(r["stacked"][a]), np.asarray(r["conts"][a]))
+            np.testing.assert_allclose(np.asarray(r["at"][a]), np.asarray(r["conts"][a])[np.asarray(s)],
+                                       rtol=1e-12, atol=1e-12)
+    st = np.asarray(stacked_cols)
+    ref = [[st[a_cols[n, m], s_cols[n, m], m] for m in range(3)] for n in range(5)]
+    np.testing.assert_allclose(np.asarray(at_cols), np.asarray(ref), rtol=1e-12, atol=1e-12)
 
 
 # ----------------------------------------------------------------------------------------------
