@@ -154,6 +154,8 @@ def numpy_causal_loglik(env, w, demos, horizon):
     return float((logpi[t, S[:, :-1], A] * mask).sum() / S.shape[0])
 
 
+# One worker runs every test of the module fixture small_fits (~15-20 s to set up), not each
+# worker its own copy: --dist loadgroup (pyproject.toml).
 @pytest.fixture(scope="module")
 def small_fits():
     env = ix.intersection(SMALL)
@@ -164,6 +166,7 @@ def small_fits():
     return env, demos, fits
 
 
+@pytest.mark.xdist_group("small_fits")
 def test_learned_weights_signs_and_likelihood(small_fits):
     env, demos, fits = small_fits
     for method, fit in fits.items():
@@ -190,6 +193,7 @@ def test_learned_weights_signs_and_likelihood(small_fits):
     np.testing.assert_allclose(se, np.sqrt(np.diag(np.linalg.inv(-H))), rtol=1e-2)
 
 
+@pytest.mark.xdist_group("small_fits")
 @pytest.mark.parametrize("config", [SMALL, SMALL_UNSEEN])
 def test_learned_agents_never_cross_on_red(small_fits, config):
     _, _, fits = small_fits
