@@ -263,8 +263,9 @@ def soft_policy(v_next, reward, discount, v_terminal, succ, prob, pmask, termina
 def _policy_dce(used_outputs, eqn):
     """Dead-code elimination of ``soft_policy``'s outputs (jit runs it on every program before
     lowering): π or log π that nothing reads leaves the equation (V stays, the scan's carry), so
-    the kernel skips it (at S = 4096, A = 4, B = 4: -17 % of the kernel's time without log π,
-    -32 % with V alone, in a standalone C++ loop)."""
+    the kernel skips it. At S = 4096, A = 4, B = 4 that is -17 % of the kernel's time without
+    log π and -32 % with V alone in a standalone C++ loop; in soft_value_iteration itself ~10 %
+    for V alone and within the noise for π (benchmarks page, round 8)."""
     if not any(used_outputs):
         return [False] * len(eqn.invars), None
     keep, used, present = eqn.params["keep"], iter(used_outputs[1:]), iter(eqn.outvars[1:])
