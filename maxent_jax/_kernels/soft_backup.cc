@@ -106,6 +106,14 @@ struct Backup {
   bool per_state_discount;
 };
 
+// Chunks of states for the kernels whose chunks each write their own states: ~32,768 gathers
+// per chunk (tens of microseconds; ~2048 states at A = 4, B = 4), a multiple of 8 states where
+// the vectors run along them ([S] values).
+template <typename T>
+inline int64_t state_chunk_size(const Backup<T>& k, int a) {
+  return chunk_size(k.S, std::max<int64_t>(64, 32768 / (a * k.B * k.G)), k.G == 1 ? 8 : 1);
+}
+
 // One state at a time (any T).
 template <typename T>
 struct Scalar {
@@ -558,9 +566,7 @@ ffi::Error ValueImpl(ffi::ThreadPool pool, ffi::Buffer<DT> v_next, ffi::Buffer<D
   if (err.failure()) return err;
   if (static_cast<int64_t>(v_terminal.element_count()) != k.S * k.G)
     return ffi::Error::InvalidArgument("soft backup kernel: v_terminal must be shaped as v_next");
-  // chunks of ~32,768 gathers (tens of microseconds), states a multiple of 8 where the vectors
-  // run along them ([S] values)
-  const int64_t size = chunk_size(k.S, std::max<int64_t>(8, 32768 / (a * k.B * k.G)), k.G == 1 ? 8 : 1);
+  const int64_t size = state_chunk_size(k, a);
   const int64_t chunks = (k.S + size - 1) / size;
   const T* vt = v_terminal.typed_data();
   T* out = v->typed_data();
@@ -647,8 +653,7 @@ ffi::Error PolicyImpl(ffi::ThreadPool pool, ffi::Buffer<DT> v_next, ffi::Buffer<
       static_cast<int64_t>(dead_end.element_count()) != k.S || (n_pi != 0 && n_pi != a * k.S) ||
       (n_log_pi != 0 && n_log_pi != a * k.S))
     return ffi::Error::InvalidArgument("soft policy kernel: v_next, v_terminal, dead_end [S]; pi, log pi [A, S] or [0]");
-  // ~2048 states of A x B gathers and A exps per chunk: tens of microseconds each
-  const int64_t size = chunk_size(k.S, std::max<int64_t>(64, 32768 / (a * k.B)), 8);
+  const int64_t size = state_chunk_size(k, a);
   const int64_t chunks = (k.S + size - 1) / size;
   const T* vt = v_terminal.typed_data();
   const bool* dead = dead_end.typed_data();
