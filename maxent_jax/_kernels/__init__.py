@@ -7,15 +7,18 @@ whose jnp computation stays its reference and its lowering on other backends and
 kernel cannot run. They run in chunks of states on XLA's CPU threads (``MAXENT_JAX_THREADS`` caps
 them; rounds 7 and 8).
 
-The library is compiled at first use (~15-20 s on a 2-core AMD EPYC) into a cache directory (``$MAXENT_JAX_CACHE``, else
+The library is compiled at first use (~16 s on a 2-core AMD EPYC, in two compiler processes at
+once; 22 s in one) into a cache directory (``$MAXENT_JAX_CACHE``, else
 ``$XDG_CACHE_HOME/maxent_jax`` or ``~/.cache/maxent_jax``) under a name that hashes the source,
 the compiler's flags, jaxlib's version and this CPU's instruction-set flags, so a changed machine
-or source builds a fresh copy. ``MAXENT_JAX_NATIVE=0`` turns the kernels off; without a C++
+or source builds a fresh copy; processes that need it at once (pytest-xdist's workers) build it once,
+the others waiting on a lock beside it. ``MAXENT_JAX_NATIVE=0`` turns the kernels off; without a C++
 compiler they are off with one warning, and every result is the same, computed by XLA.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import functools
 import hashlib
@@ -29,7 +32,10 @@ from pathlib import Path
 from typing import Optional
 
 SOURCE = Path(__file__).with_name("soft_backup.cc")
-FLAGS = ("-O3", "-march=native", "-std=c++17", "-fno-math-errno", "-shared", "-fPIC", "-w")
+FLAGS = ("-O3", "-march=native", "-std=c++17", "-fno-math-errno", "-fPIC", "-w")
+# The source compiles as one object per dtype, in parallel processes, linked into one library:
+# ~16 s on a 2-core AMD EPYC where one process takes 22 s.
+PARTS = ("-DMJ_DTYPE_F32", "-DMJ_DTYPE_F64")
 TARGETS = {(kind, dtype): f"Mj{name}{dtype.upper()}"
            for kind, name in (("value", "SoftBackupValue"), ("vjp", "SoftBackupVjp"),
                               ("policy", "SoftBackupPolicy"), ("push", "Push"))
@@ -84,27 +90,52 @@ def _cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "maxent_jax"
 
 
+@contextlib.contextmanager
+def _exclusive(path: Path):
+    """Holds an exclusive lock on ``path`` (POSIX ``flock``); where there is none, no lock: each
+    process then builds a complete library under its own temporary name."""
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    with open(path, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def _build(compiler: str) -> Path:
     import jax
     import jaxlib
 
-    key = hashlib.sha256("\n".join([SOURCE.read_text(), " ".join(FLAGS), compiler, jaxlib.__version__,
+    key = hashlib.sha256("\n".join([SOURCE.read_text(), " ".join(FLAGS + PARTS), compiler, jaxlib.__version__,
                                     platform.machine(), _cpu_flags()]).encode()).hexdigest()[:16]
     out = _cache_dir() / f"soft_backup-{key}.so"
     if out.exists():
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
-    # Built under a temporary name and renamed: processes building at once (pytest-xdist) each
-    # rename a complete library.
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
-    os.close(fd)
-    try:
-        subprocess.run([compiler, *FLAGS, "-I", jax.ffi.include_dir(), str(SOURCE), "-o", tmp],
-                       check=True, capture_output=True, text=True)
-        os.replace(tmp, out)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with _exclusive(out.with_suffix(".lock")):
+        if out.exists():  # built by another process while this one waited
+            return out
+        # Built under a temporary name and renamed, so a library under the final name is complete.
+        with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
+            objects = [os.path.join(tmp, f"part{i}.o") for i in range(len(PARTS))]
+            compiles = [subprocess.Popen([compiler, *FLAGS, part, "-I", jax.ffi.include_dir(), "-c", str(SOURCE),
+                                          "-o", obj], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                        for part, obj in zip(PARTS, objects)]
+            failed = None
+            for p in compiles:
+                stdout, stderr = p.communicate()
+                if p.returncode != 0 and failed is None:
+                    failed = subprocess.CalledProcessError(p.returncode, p.args, stdout, stderr)
+            if failed is not None:
+                raise failed
+            library = os.path.join(tmp, out.name)
+            subprocess.run([compiler, "-shared", *objects, "-o", library], check=True, capture_output=True, text=True)
+            os.replace(library, out)
     return out
 
 

@@ -749,13 +749,6 @@ ffi::Error PushImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> pro
                                     .Ret<ffi::Buffer<DT>>() /* pi */                        \
                                     .Ret<ffi::Buffer<DT>>()) /* log pi */
 
-MJ_VALUE(MjSoftBackupValueF32, ffi::F32);
-MJ_VALUE(MjSoftBackupValueF64, ffi::F64);
-MJ_VJP(MjSoftBackupVjpF32, ffi::F32);
-MJ_VJP(MjSoftBackupVjpF64, ffi::F64);
-MJ_POLICY(MjSoftBackupPolicyF32, ffi::F32);
-MJ_POLICY(MjSoftBackupPolicyF64, ffi::F64);
-
 #define MJ_PUSH(name, DT)                                                   \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(name, PushImpl<DT>,                         \
                                 ffi::Ffi::Bind()                            \
@@ -766,5 +759,18 @@ MJ_POLICY(MjSoftBackupPolicyF64, ffi::F64);
                                     .Attr<int32_t>("threads")               \
                                     .Ret<ffi::Buffer<DT>>())
 
+// maxent_jax/_kernels/__init__.py compiles this file once per dtype, in parallel (-DMJ_DTYPE_F32,
+// -DMJ_DTYPE_F64: each half of the build's time), and links the two objects; without either
+// macro it defines every handler.
+#if !defined(MJ_DTYPE_F64) || defined(MJ_DTYPE_F32)
+MJ_VALUE(MjSoftBackupValueF32, ffi::F32);
+MJ_VJP(MjSoftBackupVjpF32, ffi::F32);
+MJ_POLICY(MjSoftBackupPolicyF32, ffi::F32);
 MJ_PUSH(MjPushF32, ffi::F32);
+#endif
+#if !defined(MJ_DTYPE_F32) || defined(MJ_DTYPE_F64)
+MJ_VALUE(MjSoftBackupValueF64, ffi::F64);
+MJ_VJP(MjSoftBackupVjpF64, ffi::F64);
+MJ_POLICY(MjSoftBackupPolicyF64, ffi::F64);
 MJ_PUSH(MjPushF64, ffi::F64);
+#endif
