@@ -38,6 +38,24 @@ for _flag, _value in _FLAGS:
     if _flag not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_flag}={_value}").strip()
 
+# One run's processes (pytest-xdist's workers, and the subprocesses and notebook kernels the tests
+# start, which inherit os.environ) share jax's persistent compilation cache, in a directory made
+# fresh for the run: a quarter of the suite's compile requests are programs another test already
+# compiled (1,695 hits of 7,048 in one run), and a hit skips XLA's compile. A hit is the program
+# XLA compiled from the same HLO and compile options (the cache key also hashes XLA_FLAGS and
+# each program's LLVM level), so no result changes. The directory is made by the first process
+# that loads this file (xdist's controller, before its workers start) and removed at its exit;
+# a user's own JAX_COMPILATION_CACHE_DIR is kept as it is.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    import atexit
+    import shutil
+    import tempfile
+
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="maxent_jax_tests_xla_cache_")
+    atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+
 import jax
 import jax.numpy as jnp
 import numpy as np
