@@ -380,6 +380,39 @@ def time_calls(compiled, args, *, reps: int, warmup: int = 1, min_seconds: float
     return median(times), min(times), out
 
 
+def cpu_per_call(compiled, args, *, seconds: float = 0.5, max_calls: int = 101) -> float:
+    """The process's CPU time (every thread's, XLA's pool included) per call of `compiled`, over
+    as many calls as fill `seconds` (at least 3, at most `max_calls`), after one warm-up call."""
+    import jax
+
+    jax.block_until_ready(compiled(*args))
+    n, t0, c0 = 0, time.perf_counter(), time.process_time()
+    while n < 3 or (time.perf_counter() - t0 < seconds and n < max_calls):
+        jax.block_until_ready(compiled(*args))
+        n += 1
+    return (time.process_time() - c0) / n
+
+
+def ns_per_exp(dtype, reps: int = 20) -> float:
+    """One exp's cost in this process, in ns: eight exps fused per element of a 2^22-element array
+    of `dtype`, so that memory traffic and the call's fixed overhead do not count (median of
+    `reps` calls)."""
+    import jax
+    import jax.numpy as jnp
+
+    x = jnp.asarray(np.random.default_rng(0).normal(size=2 ** 22), dtype)
+    exps = jax.jit(lambda x: sum(jnp.exp(x * (1.0 + 0.01 * i)) for i in range(8)))
+    med, _, _ = time_calls(exps, (x,), reps=reps, warmup=2)
+    return med / (8 * x.size) * 1e9
+
+
+def pass_transcendentals(ms: list, horizon: int) -> int:
+    """The exps and logs one backward + forward pass cannot do without: per step, the backward
+    step's softmax takes one exp per (state, action) and one log per state; the forward step
+    (a product with the policy) none."""
+    return horizon * sum(m.num_states * (m.num_actions + 1) for m in ms)
+
+
 def time_compiled(fn, args, *, reps: int, warmup: int = 1):
     """compile (timed apart) + `time_calls`. Returns (compile_s, median_s, out)."""
     compiled, compile_s = compile_fn(fn, args)

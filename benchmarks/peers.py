@@ -10,6 +10,9 @@ compile time apart):
   pass = one backward (soft value iteration, causal, boundary "fixed") + forward (state
          visitation) pass; grad = one gradient of the demonstrations' log-likelihood w.r.t. the
          state reward (imitation: the work of one MCEIRL training step with a tabular reward).
+"exp bound / pass CPU": the exps and logs the pass cannot do without (per step, one exp per
+(state, action) and one log per state), at the cost of one exp measured in the same process,
+over the pass's CPU time (all threads): the share of the pass an ideal kernel would still spend.
 Peers run in a subprocess of .venv-peers (benchmarks/_peer_worker.py), one per case, so their
 peak RSS is their own; each maxent_jax case also runs in its own subprocess for the same reason.
 Before a maxent_jax case is timed, its state visitation must agree with imitation's
@@ -93,6 +96,10 @@ def run_jax_case(spec) -> dict:
     # calls of milliseconds: as many as fill a second (the peers' calls take seconds each)
     res["pass_s"], res["pass_min_s"], _ = pc.time_calls(pass_c, (mdp, reward), reps=reps, warmup=warmup,
                                                         min_seconds=1.0)
+    # The pass's exp bound, the exp's cost measured here, against the pass's CPU time
+    res["ns_per_exp"] = pc.ns_per_exp(dtype)
+    res["pass_cpu_s"] = pc.cpu_per_call(pass_c, (mdp, reward))
+    res["exp_bound_s"] = pc.pass_transcendentals(ms, horizon) * res["ns_per_exp"] * 1e-9
     del pass_c
     if spec.get("grad", True):
         grad_c, res["grad_compile_s"] = pc.compile_fn(grad_fn, (mdp, reward, demo))
@@ -304,6 +311,7 @@ def main(argv=None):
                     row.update(compile=f"{r['pass_compile_s']:.2f}/{r.get('grad_compile_s', float('nan')):.2f} s",
                                pass_=pc.fmt_time(r["pass_s"]), grad=pc.fmt_time(r.get("grad_s")),
                                rss=pc.fmt_bytes(r["maxrss_bytes"]), bw=f"{nb / r['pass_s'] / bw:.0%}",
+                               exp=f"{r['exp_bound_s'] / r['pass_cpu_s']:.2f}",
                                check=f"{r['ref']} {r['max_abs_err']:.1e}")
                     if fastest:
                         x = fastest / r["pass_s"]
@@ -318,7 +326,7 @@ def main(argv=None):
           f"it); {pc.load_note()}")
     cols = [("case", "case"), ("S", "S"), ("A", "A"), ("T", "T"), ("N", "N"), ("impl", "impl"), ("dtype", "dtype"),
             ("compile", "compile pass/grad"), ("pass_", "pass"), ("grad", "grad"), ("speedup", "pass speed-up vs fastest peer"),
-            ("bw", "BW frac"), ("rss", "peak RSS"), ("check", "check (max abs err)"), ("note", "note")]
+            ("bw", "BW frac"), ("exp", "exp bound / pass CPU"), ("rss", "peak RSS"), ("check", "check (max abs err)"), ("note", "note")]
     pc.print_table(rows, cols)
     os.makedirs(os.path.dirname(args.json), exist_ok=True)
     pc.dump_json(dict(bandwidth=bw, profile=profile, rows=rows, records=records), args.json)

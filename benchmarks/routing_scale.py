@@ -33,9 +33,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-# benchmarks/batched.py's timer and hotspots.py's trace summary (a script's own folder is on
-# sys.path)
-from batched import median_time, median_times
+# benchmarks/_peer_common.py's exp timer, batched.py's timer and hotspots.py's trace summary (a
+# script's own folder is on sys.path)
+import _peer_common as pc
+from batched import median_times
 from hotspots import trace_summary
 
 import maxent_jax as mj
@@ -184,9 +185,7 @@ def main(argv=None):
     # reverse mode), ~3 transcendental ops each; the exp's cost is measured here, in process.
     # Eight exps fused per element loaded (2^22 elements), so that memory traffic and the call's
     # fixed overhead do not count: the exp's own cost.
-    x = jnp.asarray(np.random.default_rng(0).normal(size=2 ** 22), jnp.float32)
-    exps = jax.jit(lambda x: sum(jnp.exp(x * (1.0 + 0.01 * i)) for i in range(8)))
-    ns_per_exp = median_time(exps, (x,), 20) / (8 * x.size) * 1e9
+    ns_per_exp = pc.ns_per_exp(jnp.float32)
     bound = G * T * net.num_transitions * 4 * 3 * ns_per_exp * 1e-9
     rows.append(("one exp (8 fused per element) [ns]", ns_per_exp))
     rows.append(("exp bound: G x T x transitions x 4 passes x 3 ops [s]", bound))
