@@ -115,12 +115,14 @@ def run_imitation(job, dense_list, out):
     d = None
     for _ in range(int(job["warmup"])):
         d = one_pass()
-    pass_times = []
+    pass_times, pass_cpu_times = [], []
     for _ in range(int(job["reps"])):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         d = one_pass()
         pass_times.append(time.perf_counter() - t0)
+        pass_cpu_times.append(time.process_time() - c0)
     out["pass_times"] = np.array(pass_times)
+    out["pass_cpu_times"] = np.array(pass_cpu_times)
     out["visitation"] = np.stack(d)
     if int(job["grad"]):
         g = one_grad()
@@ -168,12 +170,14 @@ def run_irl_maxent(job, dense_list, out):
 
     for _ in range(int(job["warmup"])):
         one_pass()
-    pass_times = []
+    pass_times, pass_cpu_times = [], []
     for _ in range(int(job["reps"])):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         one_pass()
         pass_times.append(time.perf_counter() - t0)
+        pass_cpu_times.append(time.process_time() - c0)
     out["pass_times"] = np.array(pass_times)
+    out["pass_cpu_times"] = np.array(pass_cpu_times)
 
 
 def main(argv):

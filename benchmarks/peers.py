@@ -10,7 +10,8 @@ compile time apart):
   pass = one backward (soft value iteration, causal, boundary "fixed") + forward (state
          visitation) pass; grad = one gradient of the demonstrations' log-likelihood w.r.t. the
          state reward (imitation: the work of one MCEIRL training step with a tabular reward).
-"exp bound / pass CPU": the exps and logs the pass cannot do without (per step, one exp per
+"pass CPU": the process's CPU time per pass, all threads (maxent_jax: XLA's and the kernels'
+threads; the peers: NumPy's and torch's). "exp bound / pass CPU": the exps and logs the pass cannot do without (per step, one exp per
 (state, action) and one log per state), at the cost of one exp measured in the same process,
 over the pass's CPU time (all threads): the share of the pass an ideal kernel would still spend.
 Peers run in a subprocess of .venv-peers (benchmarks/_peer_worker.py), one per case, so their
@@ -171,6 +172,8 @@ def run_peer(py, peer, spec, workdir, *, grad=True) -> dict:
         "wall_s": time.perf_counter() - t0,
         "out": outp,
     }
+    if "pass_cpu_times" in o:  # the process's CPU time, all threads (NumPy's BLAS included)
+        res["pass_cpu_s"] = pc.median(o["pass_cpu_times"])
     if "grad_times" in o:
         res["grad_s"] = pc.median(o["grad_times"])
     return res
@@ -296,7 +299,8 @@ def main(argv=None):
                 if "error" in r:
                     row["note"] = "error: " + r["error"].splitlines()[-1][:80]
                 else:
-                    row.update(pass_=pc.fmt_time(r["pass_s"]), grad=pc.fmt_time(r.get("grad_s")),
+                    row.update(pass_=pc.fmt_time(r["pass_s"]), cpu=pc.fmt_time(r.get("pass_cpu_s")),
+                               grad=pc.fmt_time(r.get("grad_s")),
                                rss=pc.fmt_bytes(r["maxrss_bytes"]),
                                bw=f"{nbytes / r['pass_s'] / bw:.0%}", speedup="1x" if r["pass_s"] == fastest else
                                f"{fastest / r['pass_s']:.2f}x")
@@ -309,7 +313,8 @@ def main(argv=None):
                     isz = 8 if dt == "float64" else 4
                     nb = pc.pass_bytes(m0, c["horizon"], isz) * (c.get("batch") or 1)
                     row.update(compile=f"{r['pass_compile_s']:.2f}/{r.get('grad_compile_s', float('nan')):.2f} s",
-                               pass_=pc.fmt_time(r["pass_s"]), grad=pc.fmt_time(r.get("grad_s")),
+                               pass_=pc.fmt_time(r["pass_s"]), cpu=pc.fmt_time(r["pass_cpu_s"]),
+                               grad=pc.fmt_time(r.get("grad_s")),
                                rss=pc.fmt_bytes(r["maxrss_bytes"]), bw=f"{nb / r['pass_s'] / bw:.0%}",
                                exp=f"{r['exp_bound_s'] / r['pass_cpu_s']:.2f}",
                                check=f"{r['ref']} {r['max_abs_err']:.1e}")
@@ -325,7 +330,7 @@ def main(argv=None):
           f"at start, best {bw / 1e9:.1f} GB/s over the run (BW frac of a case uses the best measured up to "
           f"it); {pc.load_note()}")
     cols = [("case", "case"), ("S", "S"), ("A", "A"), ("T", "T"), ("N", "N"), ("impl", "impl"), ("dtype", "dtype"),
-            ("compile", "compile pass/grad"), ("pass_", "pass"), ("grad", "grad"), ("speedup", "pass speed-up vs fastest peer"),
+            ("compile", "compile pass/grad"), ("pass_", "pass"), ("cpu", "pass CPU"), ("grad", "grad"), ("speedup", "pass speed-up vs fastest peer"),
             ("bw", "BW frac"), ("exp", "exp bound / pass CPU"), ("rss", "peak RSS"), ("check", "check (max abs err)"), ("note", "note")]
     pc.print_table(rows, cols)
     os.makedirs(os.path.dirname(args.json), exist_ok=True)
