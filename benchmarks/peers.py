@@ -11,9 +11,10 @@ compile time apart):
          visitation) pass; grad = one gradient of the demonstrations' log-likelihood w.r.t. the
          state reward (imitation: the work of one MCEIRL training step with a tabular reward).
 "pass CPU": the process's CPU time per pass, all threads (maxent_jax: XLA's and the kernels'
-threads; the peers: NumPy's and torch's). "exp bound / pass CPU": the exps and logs the pass cannot do without (per step, one exp per
-(state, action) and one log per state), at the cost of one exp measured in the same process,
-over the pass's CPU time (all threads): the share of the pass an ideal kernel would still spend.
+threads; the peers: NumPy's and torch's). "exp bound / pass CPU": the exps and logs the pass
+cannot do without (per step, one exp per (state, action) and one log per state), at the cost of
+one exp measured in the same process, over the pass's CPU time: the share of the pass an ideal
+kernel would still spend.
 Peers run in a subprocess of .venv-peers (benchmarks/_peer_worker.py), one per case, so their
 peak RSS is their own; each maxent_jax case also runs in its own subprocess for the same reason.
 Before a maxent_jax case is timed, its state visitation must agree with imitation's
@@ -330,8 +331,9 @@ def main(argv=None):
           f"at start, best {bw / 1e9:.1f} GB/s over the run (BW frac of a case uses the best measured up to "
           f"it); {pc.load_note()}")
     cols = [("case", "case"), ("S", "S"), ("A", "A"), ("T", "T"), ("N", "N"), ("impl", "impl"), ("dtype", "dtype"),
-            ("compile", "compile pass/grad"), ("pass_", "pass"), ("cpu", "pass CPU"), ("grad", "grad"), ("speedup", "pass speed-up vs fastest peer"),
-            ("bw", "BW frac"), ("exp", "exp bound / pass CPU"), ("rss", "peak RSS"), ("check", "check (max abs err)"), ("note", "note")]
+            ("compile", "compile pass/grad"), ("pass_", "pass"), ("cpu", "pass CPU"), ("grad", "grad"),
+            ("speedup", "pass speed-up vs fastest peer"), ("bw", "BW frac"), ("exp", "exp bound / pass CPU"),
+            ("rss", "peak RSS"), ("check", "check (max abs err)"), ("note", "note")]
     pc.print_table(rows, cols)
     os.makedirs(os.path.dirname(args.json), exist_ok=True)
     pc.dump_json(dict(bandwidth=bw, profile=profile, rows=rows, records=records), args.json)
