@@ -7,8 +7,8 @@ whose jnp computation stays its reference and its lowering on other backends and
 kernel cannot run. They run in chunks of states on XLA's CPU threads (``MAXENT_JAX_THREADS`` caps
 them; rounds 7 and 8).
 
-The library is compiled at first use (~16 s on a 2-core AMD EPYC, in two compiler processes at
-once; 22 s in one) into a cache directory (``$MAXENT_JAX_CACHE``, else
+The library is compiled at first use (~15-16 s on a 2-core AMD EPYC, in two compiler processes
+at once; docs/api.md) into a cache directory (``$MAXENT_JAX_CACHE``, else
 ``$XDG_CACHE_HOME/maxent_jax`` or ``~/.cache/maxent_jax``) under a name that hashes the source,
 the compiler's flags, jaxlib's version and this CPU's instruction-set flags, so a changed machine
 or source builds a fresh copy; processes that need it at once (pytest-xdist's workers) build it once,
@@ -33,8 +33,8 @@ from typing import Optional
 
 SOURCE = Path(__file__).with_name("soft_backup.cc")
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-fno-math-errno", "-fPIC", "-w")
-# The source compiles as one object per dtype, in parallel processes, linked into one library:
-# ~16 s on a 2-core AMD EPYC where one process takes 22 s.
+# The source compiles as one object per dtype, in parallel processes, linked into one library
+# (on a 2-core AMD EPYC ~15-16 s, where one compiler process takes ~22 s: docs/api.md).
 PARTS = ("-DMJ_DTYPE_F32", "-DMJ_DTYPE_F64")
 TARGETS = {(kind, dtype): f"Mj{name}{dtype.upper()}"
            for kind, name in (("value", "SoftBackupValue"), ("vjp", "SoftBackupVjp"),
