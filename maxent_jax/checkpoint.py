@@ -33,6 +33,8 @@ from typing import Any, Callable, NamedTuple, Optional, Union
 import jax
 import numpy as np
 
+__all__ = ["Checkpoint", "fit_with_checkpoints", "load_checkpoint", "save_checkpoint"]
+
 PathLike = Union[str, os.PathLike]
 
 _FORMAT = "maxent-jax-checkpoint"

@@ -20,7 +20,7 @@ import numpy as np
 
 import maxent_jax as mj
 from maxent_jax.cli import nonnegative_int, positive_float, positive_int, probability
-from maxent_jax.envs.gridworld import grid_coordinates, gridworld
+from maxent_jax.envs.gridworlds import grid_coordinates, gridworld
 
 FEATURE_NAMES = ("goal", "puddle", "row / size", "col / size")
 

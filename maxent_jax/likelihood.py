@@ -47,6 +47,8 @@ from maxent_jax.planning import (
     with_goal,
 )
 
+__all__ = ["log_likelihood", "trajectory_log_probs"]
+
 Array = jax.Array
 
 

@@ -29,6 +29,8 @@ from maxent_jax import _validation as V
 from maxent_jax._push import push_rows, take_rows
 from maxent_jax._pytree import pytree_dataclass
 
+__all__ = ["SparseMDP", "TabularMDP"]
+
 Array = jax.Array
 
 _ROW_ATOL = 1e-4  # float32 rows of thousands of entries sum to 1 within ~1e-6; be lenient

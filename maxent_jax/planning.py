@@ -24,6 +24,8 @@ from maxent_jax import _goals
 from maxent_jax import _validation as V
 from maxent_jax.mdp import _SparsePlanes, max_exps_and_total
 
+__all__ = ["ConvergenceWarning", "SoftValues", "Values", "soft_value_iteration", "value_iteration"]
+
 Array = jax.Array
 
 METHODS = ("causal", "ziebart2008")

@@ -52,6 +52,16 @@ from maxent_jax.visitation import (
     state_visitation,
 )
 
+__all__ = [
+    "FitResult",
+    "History",
+    "Restarts",
+    "RestartsWarning",
+    "demonstration_occupancy",
+    "fit",
+    "loss_and_grad",
+]
+
 Array = jax.Array
 
 GRADIENTS = ("likelihood", "feature_matching")

@@ -26,6 +26,14 @@ from maxent_jax.planning import (
     with_goal,
 )
 
+__all__ = [
+    "discounted_occupancy",
+    "discounted_state_action_occupancy",
+    "feature_expectations",
+    "state_action_visitation",
+    "state_visitation",
+]
+
 Array = jax.Array
 
 

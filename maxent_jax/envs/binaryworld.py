@@ -14,6 +14,8 @@ import numpy as np
 
 from maxent_jax.envs.objectworld import GridWorldMDP, _check_int, grid_successors
 
+__all__ = ["binaryworld", "binaryworld_from_grid"]
+
 
 def binaryworld(size: int = 32, *, determinism: float = 0.7, p_blue: float = 0.5, seed: int = 0) -> GridWorldMDP:
     """Build a random binaryworld (``seed`` draws the colours)."""

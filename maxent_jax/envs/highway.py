@@ -43,6 +43,31 @@ import numpy as np
 from maxent_jax.mdp import SparseMDP
 from maxent_jax.planning import value_iteration
 
+__all__ = [
+    "ACTIONS",
+    "FEATURE_NAMES",
+    "EpisodeRecord",
+    "Policy",
+    "TTCArrays",
+    "TTCStep",
+    "arrays_to_mdp",
+    "drive",
+    "episode_metrics",
+    "greedy_action",
+    "idle_policy",
+    "pad_mdp",
+    "plan_action",
+    "planning_horizon",
+    "random_policy",
+    "reward_policy",
+    "reward_weights",
+    "stack_mdps",
+    "step_demonstration",
+    "ttc_arrays",
+    "ttc_grid",
+    "ttc_mdp",
+]
+
 ACTIONS = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
 FEATURE_NAMES = ("collision_risk", "right_lane", "speed", "lane_change")

@@ -33,6 +33,29 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
+__all__ = [
+    "ACTION_NAMES",
+    "BRAKE",
+    "DRIVE",
+    "FEATURE_NAMES",
+    "GREEN",
+    "NONE",
+    "PHASE_NAMES",
+    "RED",
+    "SCENARIO_1",
+    "SCENARIO_2",
+    "THESIS_FEATURES",
+    "THESIS_WEIGHTS",
+    "Intersection",
+    "IntersectionConfig",
+    "Rollouts",
+    "brake_profile",
+    "expert_policy",
+    "greedy_policy",
+    "intersection",
+    "rollout",
+]
+
 DRIVE = 0
 BRAKE = 1
 ACTION_NAMES = ("drive", "brake")

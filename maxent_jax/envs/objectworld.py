@@ -27,6 +27,15 @@ from typing import NamedTuple
 
 import numpy as np
 
+__all__ = [
+    "MOVES",
+    "GridWorldMDP",
+    "dense_transitions",
+    "grid_successors",
+    "objectworld",
+    "objectworld_from_objects",
+]
+
 #: (dx, dy) of the five actions: right, up, left, down, stay.
 MOVES = ((1, 0), (0, 1), (-1, 0), (0, -1), (0, 0))
 

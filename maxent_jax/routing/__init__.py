@@ -1,6 +1,8 @@
 """Route modelling on road networks (Ziebart et al. 2008's taxi-driver experiment).
 
 States are directed road segments, actions the moves to successor segments. See docs/routing.md.
+The figures of the route experiment are in the submodule ``maxent_jax.routing.plot`` (matplotlib,
+the ``plot`` extra, imported when a figure is drawn).
 """
 
 from maxent_jax.routing.baselines import (
@@ -12,7 +14,12 @@ from maxent_jax.routing.baselines import (
     time_costs,
 )
 from maxent_jax.routing.city import city_for_size, make_city
-from maxent_jax.routing.destination import destination_accuracy, destination_posterior
+from maxent_jax.routing import plot
+from maxent_jax.routing.destination import (
+    candidate_log_partitions,
+    destination_accuracy,
+    destination_posterior,
+)
 from maxent_jax.routing.drivers import (
     TRUE_COSTS_SECONDS,
     Drivers,
@@ -57,6 +64,7 @@ __all__ = [
     "action_best_routes",
     "action_route_log_probs",
     "best_routes",
+    "candidate_log_partitions",
     "choose_horizon",
     "city_for_size",
     "costs_in_seconds",
@@ -75,6 +83,7 @@ __all__ = [
     "make_trips",
     "maxent_covariance",
     "maxent_log_probs",
+    "plot",
     "popular_destinations",
     "route_features",
     "route_match",
@@ -85,6 +94,7 @@ __all__ = [
     "simulate_drivers",
     "simulate_trips",
     "summarize",
+    "time_costs",
     "trips_from_matched",
     "validate_trips",
 ]

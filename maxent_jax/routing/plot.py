@@ -1,11 +1,28 @@
-"""Figures of the route experiment: a map with a demonstrated and a predicted route, and
-destination-prediction accuracy against the fraction of the route observed."""
+"""Figures of the route experiment: a map with a demonstrated and a predicted route,
+destination-prediction accuracy against the fraction of the route observed, and RHIP's planning
+horizon against accuracy and cost.
+
+Each function writes a PNG file and returns nothing. They draw on a ``matplotlib.figure.Figure``
+of their own, without pyplot, so they leave the process's matplotlib backend and its open figures
+as they are. matplotlib is the ``plot`` extra (``pip install "maxent-jax[plot]"``), imported when a
+function is called.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
 from .network import RoadNetwork
+
+__all__ = ["plot_destination_accuracy", "plot_rhip", "plot_routes"]
+
+
+def _figure(**kwargs):
+    try:
+        from matplotlib.figure import Figure
+    except ImportError as e:  # pragma: no cover - exercised by tests/test_light_install.py
+        raise ImportError('maxent_jax.routing.plot needs matplotlib: pip install "maxent-jax[plot]"') from e
+    return Figure(**kwargs)
 
 
 def _lines(net: RoadNetwork, segments):
@@ -16,13 +33,10 @@ def _lines(net: RoadNetwork, segments):
 
 def plot_routes(net: RoadNetwork, routes: dict, path: str, *, title: str = "") -> None:
     """Draw the network in grey and each ``{label: segment array}`` route on top; save PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    fig = _figure(figsize=(7, 7))
+    ax = fig.subplots()
     from matplotlib.collections import LineCollection
 
-    fig, ax = plt.subplots(figsize=(7, 7))
     ax.add_collection(LineCollection(_lines(net, range(net.num_segments)), colors="0.8",
                                      linewidths=0.6))
     styles = [dict(color="tab:blue", lw=5, alpha=0.6), dict(color="tab:red", lw=2, ls="--"),
@@ -44,17 +58,12 @@ def plot_routes(net: RoadNetwork, routes: dict, path: str, *, title: str = "") -
     ax.set_title(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def plot_destination_accuracy(result: dict, path: str, *, title: str = "") -> None:
     """Plot :func:`destination_accuracy` output (accuracy vs fraction observed); save PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig = _figure(figsize=(6, 4))
+    ax = fig.subplots()
     x = 100 * np.asarray(result["fractions"])
     ax.plot(x, 100 * np.asarray(result["maxent"]), "o-", label="MaxEnt posterior (top-1)")
     ax.plot(x, 100 * np.asarray(result["mean_true_probability"]), "s--",
@@ -68,7 +77,6 @@ def plot_destination_accuracy(result: dict, path: str, *, title: str = "") -> No
     ax.set_title(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def plot_rhip(results: dict, path: str, *, title: str = "") -> None:
@@ -77,15 +85,11 @@ def plot_rhip(results: dict, path: str, *, title: str = "") -> None:
     ``results``: ``{map name: rows of experiments.routes.rhip_sweep}``. RHIP rows sit at their
     H; MaxEnt++ (H = inf) at the right end; plain MaxEnt as a dashed level per map.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     finite = sorted({r["H"] for rows in results.values() for r in rows
                      if r["receding"] and r["H"] is not None})
     x_inf = (finite[-1] * 2.5) if finite else 1.0
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig = _figure(figsize=(11, 4.2))
+    ax1, ax2 = fig.subplots(1, 2)
     for k, (name, rows) in enumerate(results.items()):
         color = f"C{k}"
         pts = sorted((r["H"] if r["receding"] else x_inf, r) for r in rows
@@ -112,4 +116,3 @@ def plot_rhip(results: dict, path: str, *, title: str = "") -> None:
         fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)

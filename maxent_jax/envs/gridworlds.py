@@ -8,6 +8,8 @@ import numpy as np
 
 from maxent_jax.mdp import TabularMDP
 
+__all__ = ["MOVES", "grid_coordinates", "gridworld"]
+
 # up, right, down, left
 MOVES = np.array([(-1, 0), (0, 1), (1, 0), (0, -1)])
 
