@@ -105,6 +105,11 @@ SUBCOMMANDS = {
 }
 
 
+# the optional dependency a subcommand may miss -> the extra of pyproject.toml that installs it
+_EXTRAS = {"matplotlib": "plot", "gymnasium": "envs", "highway_env": "highway", "pygame": "highway",
+           "pyrosm": "routing", "sumolib": "routing"}
+
+
 def _parser() -> argparse.ArgumentParser:
     try:
         from importlib.metadata import version
@@ -138,8 +143,9 @@ def _load(name: str) -> Callable[[Optional[Sequence[str]]], Optional[int]]:
         if missing and (module == missing or module.startswith(missing + ".")):
             raise SystemExit(f"maxent-jax {name}: the module {module} is not available in this "
                              f"installation ({e}).")
+        extra = _EXTRAS.get((missing or "").split(".")[0], "all")
         raise SystemExit(f"maxent-jax {name}: importing {module} failed: {e}. Install the "
-                         f"missing dependency (e.g. pip install -e '.[test,routing]').")
+                         f'missing dependency: pip install "maxent-jax[{extra}]".')
     fn = getattr(mod, "main", None)
     if not callable(fn):
         raise SystemExit(f"maxent-jax {name}: {module} has no main(argv) function")

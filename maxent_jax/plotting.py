@@ -33,10 +33,20 @@ __all__ = [
 ]
 
 
+def _matplotlib(module: str):
+    """``import matplotlib.<module>``, with the extra to install named where matplotlib is missing."""
+    import importlib
+
+    try:
+        return importlib.import_module(f"matplotlib.{module}")
+    except ImportError as e:
+        raise ImportError('maxent_jax.plotting needs matplotlib: pip install "maxent-jax[plot]"') from e
+
+
 def _new_axes(ax, figsize):
     if ax is not None:
         return ax
-    from matplotlib.figure import Figure
+    Figure = _matplotlib("figure").Figure
 
     fig = Figure(figsize=figsize, layout="constrained")
     return fig.add_subplot()
@@ -222,7 +232,7 @@ def plot_training_curves(history, *, axes=None, labels: Optional[Sequence[str]] 
     if labels is not None and len(labels) != batch:
         raise ValueError(f"plot_training_curves: {len(labels)} labels for {batch} runs")
     if axes is None:
-        from matplotlib.figure import Figure
+        Figure = _matplotlib("figure").Figure
 
         fig = Figure(figsize=figsize or (4 * len(series), 3.2), layout="constrained")
         axes = list(np.atleast_1d(fig.subplots(1, len(series))))
@@ -263,7 +273,7 @@ def plot_routes(positions, src, dst, *, ax=None, edge_values=None, routes=None,
       The ``Axes``; ``ax.collections[0]`` is the edge ``LineCollection`` (its ``get_array()`` is
       ``edge_values``), and the route polylines are ``ax.lines``.
     """
-    from matplotlib.collections import LineCollection
+    LineCollection = _matplotlib("collections").LineCollection
 
     pos = _as_numpy(positions, "plot_routes: positions")
     if pos.ndim != 2 or pos.shape[1] != 2:
@@ -353,7 +363,7 @@ def plot_sweep(rows, *, x: str, y: str, hue: Optional[str] = None, ax=None, logx
         if any(v.size > 1 for v in vals):
             ax.fill_between(xs, [v.min() for v in vals], [v.max() for v in vals], alpha=0.2)
     if logx and all(float(r[x]) > 0 for r in rows):
-        from matplotlib.ticker import NullFormatter
+        NullFormatter = _matplotlib("ticker").NullFormatter
 
         ax.set_xscale("log")
         ticks = sorted({float(r[x]) for r in rows})

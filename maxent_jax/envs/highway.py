@@ -103,6 +103,15 @@ class TTCArrays(NamedTuple):
 # Checks at the boundary.
 
 
+def _finite_mdp():
+    """highway-env's ``finite_mdp`` module, imported at first use (the ``highway`` extra)."""
+    try:
+        from highway_env.envs.common import finite_mdp
+    except ImportError as e:
+        raise ImportError('maxent_jax.envs.highway needs highway-env: pip install "maxent-jax[highway]"') from e
+    return finite_mdp
+
+
 def _unwrapped(env):
     u = getattr(env, "unwrapped", env)
     if not hasattr(u, "road") or not hasattr(u, "vehicle") or not hasattr(u, "config"):
@@ -143,7 +152,7 @@ def reward_weights(config) -> np.ndarray:
 
 def ttc_grid(env, *, time_quantization: float = 1.0, horizon: float = 10.0) -> np.ndarray:
     """highway-env's ``compute_ttc_grid`` of the live simulation: ``[V, L, T]``, T = horizon / dt."""
-    from highway_env.envs.common.finite_mdp import compute_ttc_grid
+    compute_ttc_grid = _finite_mdp().compute_ttc_grid
 
     u = _unwrapped(env)
     if not time_quantization > 0 or not horizon > time_quantization:
@@ -165,7 +174,7 @@ def ttc_arrays(grid, speed_index: int, lane_index: int, *, discount: float = 1.0
     Returns:
       :class:`TTCArrays` with S = V * L * T states and A = 5 actions.
     """
-    from highway_env.envs.common.finite_mdp import transition_model
+    transition_model = _finite_mdp().transition_model
 
     grid = np.asarray(grid, dtype=np.float64)
     if grid.ndim != 3 or grid.shape[2] < 2 or min(grid.shape) < 1:
