@@ -76,7 +76,7 @@ def _softmax_terms(v_next, reward, discount, succ, prob, pmask, *, causal):
         else:
             c = take_rows(v_next, succ[0, a])
         q = col(reward[a]) + col(discount) * c
-        xs.append(jnp.where(col(pmask[a]), jnp.where(q > V.IMPOSSIBLE, q, V.NEG), -jnp.inf))
+        xs.append(jnp.where(col(pmask[a]), jnp.where(q <= V.IMPOSSIBLE, V.NEG, q), -jnp.inf))
     return xs
 
 
@@ -127,16 +127,67 @@ def _plain_vjp(ct, v_next, reward, discount, succ, prob, pmask, terminal, *, cau
     return list(jax.vjp(f, v_next, reward)[1](ct))
 
 
+# Batches. Every primitive here takes a static ``batch``: () for one backup, else one flag per
+# operand, True where the operand has a leading batch axis of N (shared by the N elements where
+# False); the outputs then have a leading axis of N. The batching rules build it: a vmapped
+# operand's batch moves to axis 0 (where a scan's carry already has it), the kernels run the N
+# elements in one call (each as an unbatched call computes it, bit for bit), and the outputs
+# stay batched on axis 0 for the next step. Nested vmaps fold into one batch axis.
+
+
+def _flags(batch, n):
+    return tuple(batch) if batch else (False,) * n
+
+
+def _element(aval, batched):
+    """The abstract value of one batch element of an operand."""
+    return jax.core.ShapedArray(aval.shape[1:], aval.dtype) if batched else aval
+
+
+def _prefix(flags, avals, args):
+    """``avals`` (one element's outputs) with the batch's leading axis where ``flags`` has one."""
+    n = next((a.shape[0] for a, b in zip(args, flags) if b), None)
+    return [a if n is None else jax.core.ShapedArray((n,) + a.shape, a.dtype) for a in avals]
+
+
+def _with_batch(plain):
+    """``plain`` (one backup's jnp definition) on a batch: ``jax.vmap`` over the flagged operands."""
+
+    def f(*args, batch=(), **params):
+        if not any(batch):
+            return plain(*args, **params)
+        return jax.vmap(functools.partial(plain, **params), in_axes=tuple(0 if b else None for b in batch))(*args)
+
+    return f
+
+
+def _rows_out(v, succ):
+    """One element's V_t: ``[S]`` or ``[S, G]`` (S = the successors' states) for values ``[R]`` /
+    ``[R, G]`` (R = S but where the states are one shard of a larger MDP's)."""
+    return jax.core.ShapedArray((succ.shape[-1],) + v.shape[1:], v.dtype)
+
+
+def _jvp_abstract_eval(dv, dr, v, r, discount, succ, *rest, causal, batch=()):
+    args = (dv, dr, v, r, discount, succ, *rest)
+    b = _flags(batch, len(args))
+    return _prefix(b, [_rows_out(_element(v, b[2]), _element(succ, b[5]))], args)[0]
+
+
+def _vjp_abstract_eval(ct, v, r, *rest, causal, batch=()):
+    args = (ct, v, r, *rest)
+    b = _flags(batch, len(args))
+    return _prefix(b, [_element(v, b[1]), _element(r, b[2])], args)
+
+
 _jvp_p = Primitive("maxent_soft_backup_jvp")
 _vjp_p = Primitive("maxent_soft_backup_vjp")
 _vjp_p.multiple_results = True
-_jvp_p.def_impl(_plain_jvp)
-_vjp_p.def_impl(_plain_vjp)
-_jvp_p.def_abstract_eval(lambda dv, dr, v, *_, causal: jax.core.ShapedArray(v.shape, v.dtype))
-_vjp_p.def_abstract_eval(lambda ct, v, r, *_, causal: [jax.core.ShapedArray(v.shape, v.dtype),
-                                                       jax.core.ShapedArray(r.shape, r.dtype)])
-mlir.register_lowering(_jvp_p, mlir.lower_fun(_plain_jvp, multiple_results=False))
-_plain_vjp_lowering = mlir.lower_fun(_plain_vjp, multiple_results=True)
+_jvp_p.def_impl(_with_batch(_plain_jvp))
+_vjp_p.def_impl(_with_batch(_plain_vjp))
+_jvp_p.def_abstract_eval(_jvp_abstract_eval)
+_vjp_p.def_abstract_eval(_vjp_abstract_eval)
+mlir.register_lowering(_jvp_p, mlir.lower_fun(_with_batch(_plain_jvp), multiple_results=False))
+_plain_vjp_lowering = mlir.lower_fun(_with_batch(_plain_vjp), multiple_results=True)
 mlir.register_lowering(_vjp_p, _plain_vjp_lowering)
 
 
@@ -161,74 +212,101 @@ def _plain_value(v_next, reward, discount, v_terminal, succ, prob, pmask, termin
     return jnp.where(_like(terminal, v), v_terminal, v)
 
 
+def _value_abstract_eval(v, r, discount, v_terminal, succ, *rest, causal, batch=()):
+    args = (v, r, discount, v_terminal, succ, *rest)
+    b = _flags(batch, len(args))
+    return _prefix(b, [_rows_out(_element(v, b[0]), _element(succ, b[4]))], args)[0]
+
+
 _value_p = Primitive("maxent_soft_backup_value")
-_value_p.def_impl(_plain_value)
-_value_p.def_abstract_eval(lambda v, *_, causal: jax.core.ShapedArray(v.shape, v.dtype))
-_plain_value_lowering = mlir.lower_fun(_plain_value, multiple_results=False)
+_value_p.def_impl(_with_batch(_plain_value))
+_value_p.def_abstract_eval(_value_abstract_eval)
+_plain_value_lowering = mlir.lower_fun(_with_batch(_plain_value), multiple_results=False)
 mlir.register_lowering(_value_p, _plain_value_lowering)
 
 
 def kernel_runs(v_next, reward, discount, succ, prob, pmask, terminal, *, causal, more=()) -> bool:
-    """Whether the native kernels cover these (abstract) arguments (``more``: the other arguments
-    shaped as ``v_next``, the cotangent or the boundary)."""
+    """Whether the native kernels cover these (abstract) arguments of one batch element
+    (``more``: the other arguments shaped as V_t, the cotangent or the boundary)."""
     B, A, S = succ.shape
     dtype = np.dtype(v_next.dtype)
-    return (_kernels.enabled() and dtype in (np.float32, np.float64) and A <= MAX_ACTIONS
+    out = (S,) + v_next.shape[1:]
+    return (dtype in (np.float32, np.float64) and A <= MAX_ACTIONS
             and (B <= MAX_SUCCESSORS if causal else B == 1) and np.dtype(succ.dtype) == np.int32
             and all(np.dtype(x.dtype) == dtype for x in (reward, discount, prob, *more))
-            and v_next.shape[:1] == (S,) and v_next.ndim <= 2 and terminal.shape in ((S,), v_next.shape)
-            and all(x.shape == v_next.shape for x in more)
+            and v_next.ndim in (1, 2) and v_next.shape[0] >= 1 and terminal.shape in ((S,), out)
+            and all(x.shape == out for x in more)
             and reward.shape == pmask.shape == (A, S) and prob.shape == succ.shape
             and discount.shape in ((1,), (S,)))
 
 
+def native_lowering_on(ctx) -> bool:
+    """Whether a CPU lowering may call a native kernel: the kernels on, and the program not being
+    exported (an exported program carries no custom call, so it runs wherever jax does)."""
+    lowering_enabled = getattr(_kernels, "lowering_enabled", None)
+    if lowering_enabled is not None:
+        return lowering_enabled(ctx)
+    params = getattr(ctx.module_context, "lowering_parameters", None)
+    return _kernels.enabled() and not getattr(params, "for_export", False)
+
+
+def batch_mask(flags) -> np.int32:
+    """The kernels' ``batched`` attribute: bit i set where operand i has the leading batch axis."""
+    return np.int32(sum(1 << i for i, b in enumerate(flags) if b))
+
+
 def _native_lowering(kind, plain_lowering, split):
     """The CPU lowering of a primitive: the kernel ``kind`` where it runs, else ``plain_lowering``;
-    ``split(avals)`` -> (the backup's arguments, the other ones shaped as ``v_next``), or None
-    where the kernel does not take these shapes."""
+    ``split(avals)`` (one batch element's) -> (the backup's arguments, the other ones shaped as
+    V_t), or None where the kernel does not take these shapes."""
 
-    def lowering(ctx, *args, causal, **params):
-        parts = split(ctx.avals_in)
-        if parts is not None and kernel_runs(*parts[0], causal=causal, more=parts[1]):
+    def lowering(ctx, *args, causal, batch=(), **params):
+        flags = _flags(batch, len(args))
+        parts = split([_element(a, f) for a, f in zip(ctx.avals_in, flags)])
+        if parts is not None and native_lowering_on(ctx) and kernel_runs(*parts[0], causal=causal, more=parts[1]):
             targets = _kernels.targets()
             if targets is not None:
                 dtype = "f32" if np.dtype(ctx.avals_in[0].dtype) == np.float32 else "f64"
+                attrs = dict(causal=np.int32(causal), threads=np.int32(_kernels.threads()), batched=batch_mask(flags))
                 if kind == "policy":
-                    return _policy_kernel_lowering(targets[kind, dtype], ctx, args, causal=causal, **params)
+                    return _policy_kernel_lowering(targets[kind, dtype], ctx, args, attrs, parts[0], **params)
                 if kind == "vjp":
-                    return _vjp_kernel_lowering(targets[kind, dtype], ctx, args, causal=causal)
-                return jax.ffi.ffi_lowering(targets[kind, dtype])(ctx, *args, causal=np.int32(causal),
-                                                                  threads=np.int32(_kernels.threads()))
-        return plain_lowering(ctx, *args, causal=causal, **params)
+                    return _vjp_kernel_lowering(targets[kind, dtype], ctx, args, attrs, parts[0], causal=causal)
+                return jax.ffi.ffi_lowering(targets[kind, dtype])(ctx, *args, **attrs)
+        return plain_lowering(ctx, *args, causal=causal, batch=batch, **params)
 
     return lowering
 
 
 # The reverse step runs in two chunks of states (on two threads where XLA has them) from this
 # much work on: the second chunk scatters into a scratch copy of the cotangent, which costs
-# S·G writes and adds.
+# R·G writes and adds.
 _VJP_CHUNKED_MIN_UPDATES = 65_536
 _VJP_CHUNKED_MIN_VALUES = 16_384
 
 
-def _vjp_kernel_lowering(target, ctx, args, *, causal):
-    # The kernel's third buffer is its scratch: shaped as v_next where it runs in two chunks, else [0].
-    v = ctx.avals_in[1]
-    B, A, _ = ctx.avals_in[4].shape  # succ
-    two = v.size >= _VJP_CHUNKED_MIN_VALUES and v.size * A * (B if causal else 1) >= _VJP_CHUNKED_MIN_UPDATES
-    avals = list(ctx.avals_out) + [jax.core.ShapedArray((v.size if two else 0,), v.dtype)]
-    outs = jax.ffi.ffi_lowering(target)(ctx.replace(avals_out=avals), *args, causal=np.int32(causal),
-                                        threads=np.int32(_kernels.threads()))
+def _vjp_kernel_lowering(target, ctx, args, attrs, backup, *, causal):
+    # Large backups run in two chunks of states (`split`), the second scattering into scratch:
+    # the kernel's third buffer, shaped as v_next for one backup, else [0] (in a batch each
+    # element allocates its own, the elements running on the threads).
+    v, succ = backup[0], backup[3]  # one element's
+    B, A, S = succ.shape
+    n = S * int(np.prod(v.shape[1:], dtype=np.int64))
+    two = n >= _VJP_CHUNKED_MIN_VALUES and n * A * (B if causal else 1) >= _VJP_CHUNKED_MIN_UPDATES
+    scratch = v.size if two and int(attrs["batched"]) == 0 else 0
+    avals = list(ctx.avals_out) + [jax.core.ShapedArray((scratch,), v.dtype)]
+    outs = jax.ffi.ffi_lowering(target)(ctx.replace(avals_out=avals), *args, split=np.int32(two), **attrs)
     return list(outs[:2])
 
 
-def _policy_kernel_lowering(target, ctx, args, *, causal, keep):
+def _policy_kernel_lowering(target, ctx, args, attrs, backup, *, keep):
     # The kernel always returns three buffers: an output the program does not use (``keep``) is
     # a [0] one, which the kernel leaves alone.
-    v, r = ctx.avals_in[:2]
-    avals = [v] + [jax.core.ShapedArray(r.shape if k else (0,), v.dtype) for k in keep]
-    outs = jax.ffi.ffi_lowering(target)(ctx.replace(avals_out=avals), *args, causal=np.int32(causal),
-                                        threads=np.int32(_kernels.threads()))
+    v = ctx.avals_out[0]
+    lead = v.shape[:1] if v.ndim == 2 else ()  # [N, S] in a batch
+    r = backup[1].shape
+    avals = [v] + [jax.core.ShapedArray(lead + r if k else (0,), v.dtype) for k in keep]
+    outs = jax.ffi.ffi_lowering(target)(ctx.replace(avals_out=avals), *args, **attrs)
     return [outs[0]] + [o for o, k in zip(outs[1:], keep) if k]
 
 
@@ -239,33 +317,36 @@ def _policy_kernel_lowering(target, ctx, args, *, causal, keep):
 # included, which keeps the derivatives of soft_value_iteration what they were.
 _policy_p = Primitive("maxent_soft_backup_policy")
 _policy_p.multiple_results = True
-_policy_p.def_impl(plain_soft_policy)
+_policy_p.def_impl(_with_batch(plain_soft_policy))
 
 
-def _policy_abstract_eval(v, r, *_, causal, keep):
+def _policy_abstract_eval(v, r, discount, v_terminal, succ, *rest, causal, keep, batch=()):
     del causal
-    return [jax.core.ShapedArray(v.shape, v.dtype)] + [jax.core.ShapedArray(r.shape, v.dtype) for k in keep if k]
+    args = (v, r, discount, v_terminal, succ, *rest)
+    b = _flags(batch, len(args))
+    one = [_rows_out(_element(v, b[0]), _element(succ, b[4]))]
+    one += [jax.core.ShapedArray(_element(r, b[1]).shape, v.dtype) for k in keep if k]
+    return _prefix(b, one, args)
 
 
 _policy_p.def_abstract_eval(_policy_abstract_eval)
-_plain_policy_lowering = mlir.lower_fun(plain_soft_policy, multiple_results=True)
+_plain_policy_lowering = mlir.lower_fun(_with_batch(plain_soft_policy), multiple_results=True)
 mlir.register_lowering(_policy_p, _plain_policy_lowering)
 
 
 def soft_policy(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, dead_end, causal):
-    """(V_t ``[S]``, π_t ``[A, S]``, log π_t ``[A, S]``) from V_{t+1} ``[S]`` (see the module's
+    """(V_t ``[S]``, π_t ``[A, S]``, log π_t ``[A, S]``) from V_{t+1} ``[R]`` (see the module's
     docstring for the arguments; ``v_terminal`` ``[S]``, ``dead_end`` bool ``[S]``). Where a
     program uses only some of them, the kernel computes only those (:func:`_policy_dce`)."""
     return _policy_p.bind(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, dead_end,
-                          causal=causal, keep=(True, True))
+                          causal=causal, keep=(True, True), batch=())
 
 
 def _policy_dce(used_outputs, eqn):
     """Dead-code elimination of ``soft_policy``'s outputs (jit runs it on every program before
     lowering): π or log π that nothing reads leaves the equation (V stays, the scan's carry), so
-    the kernel skips it. At S = 4096, A = 4, B = 4 that is -17 % of the kernel's time without
-    log π and -32 % with V alone in a standalone C++ loop; in soft_value_iteration itself ~10 %
-    for V alone and within the noise for π (benchmarks page, round 8)."""
+    the kernel skips it (at S = 4096, A = 4, B = 4: -17 % of the kernel's time without log π,
+    -32 % with V alone, in a standalone C++ loop; benchmarks/native_ab.py --outputs)."""
     if not any(used_outputs):
         return [False] * len(eqn.invars), None
     keep, used, present = eqn.params["keep"], iter(used_outputs[1:]), iter(eqn.outvars[1:])
@@ -292,26 +373,37 @@ mlir.register_lowering(_value_p, _native_lowering(
     "value", _plain_value_lowering, lambda a: ((*a[:3], *a[4:]), (a[3],))), platform="cpu")
 mlir.register_lowering(_policy_p, _native_lowering(
     "policy", _plain_policy_lowering,
-    lambda a: ((*a[:3], *a[4:8]), (a[3],)) if a[0].ndim == 1 and a[8].shape == a[0].shape else None),
+    lambda a: ((*a[:3], *a[4:8]), (a[3],)) if a[0].ndim == 1 and a[8].shape == a[3].shape else None),
     platform="cpu")
 mlir.register_lowering(_vjp_p, _native_lowering(
     "vjp", _plain_vjp_lowering, lambda a: (a[1:], (a[0],))), platform="cpu")
 
 
-def _jvp_transpose(ct, dv_next, dreward, v_next, reward, *rest, causal):
+def _unbatch(ct, batched, out_batched):
+    """A cotangent computed per batch element, for an operand the batch shares: its sum."""
+    return ct.sum(0) if out_batched and not batched else ct
+
+
+def _jvp_transpose(ct, dv_next, dreward, v_next, reward, *rest, causal, batch=()):
     if any(ad.is_undefined_primal(x) for x in (v_next, reward, *rest)):
         raise ValueError("backup_jvp is linear in its tangents only")
+    b = _flags(batch, 4 + len(rest))
+    out_b = any(b)
     ct = ad.instantiate_zeros(ct)
-    ct_v, ct_r = _vjp_p.bind(ct, v_next, reward, *rest, causal=causal)
-    return (ct_v if ad.is_undefined_primal(dv_next) else None,
-            ct_r if ad.is_undefined_primal(dreward) else None, None, None, *([None] * len(rest)))
+    ct_v, ct_r = _vjp_p.bind(ct, v_next, reward, *rest, causal=causal, batch=(True, *b[2:]) if out_b else ())
+    return (_unbatch(ct_v, b[0], out_b) if ad.is_undefined_primal(dv_next) else None,
+            _unbatch(ct_r, b[1], out_b) if ad.is_undefined_primal(dreward) else None, None, None,
+            *([None] * len(rest)))
 
 
-def _vjp_transpose(cts, ct, v_next, reward, *rest, causal):
+def _vjp_transpose(cts, ct, v_next, reward, *rest, causal, batch=()):
     if any(ad.is_undefined_primal(x) for x in (v_next, reward, *rest)):
         raise ValueError("backup_vjp is linear in its cotangent only")
+    b = _flags(batch, 3 + len(rest))
+    out_b = any(b)
     c_v, c_r = (ad.instantiate_zeros(c) for c in cts)
-    return (_jvp_p.bind(c_v, c_r, v_next, reward, *rest, causal=causal), None, None, *([None] * len(rest)))
+    t = _jvp_p.bind(c_v, c_r, v_next, reward, *rest, causal=causal, batch=(True, True, *b[1:]) if out_b else ())
+    return (_unbatch(t, b[0], out_b), None, None, *([None] * len(rest)))
 
 
 ad.primitive_transposes[_jvp_p] = _jvp_transpose
@@ -340,31 +432,64 @@ def _jvp_of(plain):
     return rule
 
 
-ad.primitive_jvps[_value_p] = _jvp_of(_plain_value)
-ad.primitive_jvps[_policy_p] = _jvp_of(plain_soft_policy)
-ad.primitive_jvps[_jvp_p] = _jvp_of(_plain_jvp)
-ad.primitive_jvps[_vjp_p] = _jvp_of(_plain_vjp)
+ad.primitive_jvps[_value_p] = _jvp_of(_with_batch(_plain_value))
+ad.primitive_jvps[_policy_p] = _jvp_of(_with_batch(plain_soft_policy))
+ad.primitive_jvps[_jvp_p] = _jvp_of(_with_batch(_plain_jvp))
+ad.primitive_jvps[_vjp_p] = _jvp_of(_with_batch(_plain_vjp))
 
 
-def _batch_of(plain, multiple_results):
-    def rule(args, dims, **params):
-        out = jax.vmap(functools.partial(plain, **params), in_axes=tuple(dims))(*args)
-        return (out, [0] * len(out)) if multiple_results else (out, 0)
+def batch_operands(args, dims, batch):
+    """The operands of a primitive call that ``jax.vmap`` batches on ``dims`` (None: unbatched),
+    for a call with its own ``batch`` flags (see above): every batched operand's batch on axis 0,
+    folded with the call's batch (axis 0 too) into one axis of N_vmap · N_call where the call is
+    already batched (an operand batched in only one of the two is broadcast to both). Returns the
+    operands, their flags, and the map from one batched output to the output with the vmap's
+    batch on axis 0."""
+    old = _flags(batch, len(args))
+    size = next(a.shape[d] for a, d in zip(args, dims) if d is not None)
+    if not any(old):
+        moved = [a if d is None else jnp.moveaxis(a, d, 0) for a, d in zip(args, dims)]
+        return moved, tuple(d is not None for d in dims), lambda out: out
+    inner = next(a.shape[1 if d == 0 else 0] for a, d, b in zip(args, dims, old) if b)
+    out_args = []
+    for a, d, b in zip(args, dims, old):
+        if d is None and not b:
+            out_args.append(a)
+            continue
+        if d is not None:
+            a = jnp.moveaxis(a, d, 0)  # [size, inner, ...] (both batches) or [size, ...]
+            if not b:
+                a = jnp.broadcast_to(a[:, None], (size, inner) + a.shape[1:])
+        else:
+            a = jnp.broadcast_to(a[None], (size,) + a.shape)
+        out_args.append(a.reshape((size * inner,) + a.shape[2:]))
+    flags = tuple((d is not None) or b for d, b in zip(dims, old))
+    return out_args, flags, lambda out: out.reshape((size, inner) + out.shape[1:])
+
+
+def _batch_rule(prim):
+    """The batching rule of a backup primitive: the same primitive on the batch (see
+    :func:`batch_operands`), which its CPU lowering runs on the native kernels in one call."""
+
+    def rule(args, dims, *, batch=(), **params):
+        args, flags, unfold = batch_operands(args, dims, batch)
+        out = prim.bind(*args, batch=flags, **params)
+        if prim.multiple_results:
+            return [unfold(o) for o in out], [0] * len(out)
+        return unfold(out), 0
 
     return rule
 
 
-batching.primitive_batchers[_value_p] = _batch_of(_plain_value, False)
-batching.primitive_batchers[_policy_p] = _batch_of(plain_soft_policy, True)
-batching.primitive_batchers[_jvp_p] = _batch_of(_plain_jvp, False)
-batching.primitive_batchers[_vjp_p] = _batch_of(_plain_vjp, True)
+for _p in (_value_p, _policy_p, _jvp_p, _vjp_p):
+    batching.primitive_batchers[_p] = _batch_rule(_p)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(8,))
 def soft_value(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, causal):
     """V_t ``[S]`` from V_{t+1}: the boundary ``v_terminal`` ``[S]`` at terminal states, else
     log Σ_a exp(Q_a) (see the module's docstring for the arguments)."""
-    return _value_p.bind(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, causal=causal)
+    return _value_p.bind(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, causal=causal, batch=())
 
 
 def _is_zero(t) -> bool:
@@ -380,7 +505,7 @@ def _soft_value_jvp(causal, primals, tangents):
         dv_next = jnp.zeros_like(v_next) if _is_zero(dv_next) else dv_next
         dreward = jnp.zeros_like(reward) if _is_zero(dreward) else dreward
         terms.append(_jvp_p.bind(dv_next, dreward, v_next, reward, discount, succ, prob, pmask, terminal,
-                                 causal=causal))
+                                 causal=causal, batch=()))
     if not (_is_zero(ddiscount) and _is_zero(dprob)):
         f = lambda d, p: plain_soft_value(v_next, reward, d, succ, p, pmask, terminal, causal=causal)  # noqa: E731
         terms.append(jax.jvp(f, (discount, prob), (jnp.zeros_like(discount) if _is_zero(ddiscount) else ddiscount,

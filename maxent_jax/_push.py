@@ -26,10 +26,13 @@ from maxent_jax import _kernels
 Array = jax.Array
 
 
-def push_rows(x: Array, prob: Array, succ: Array) -> Array:
-    """Σ_b ``zeros([S, *tail]).at[succ[b]].add(prob[b] * x)``: mass ``x`` ``[A, S, *tail]`` pushed
-    along successor slots ``succ`` (int) and ``prob`` ``[B, A, S]``; returns ``[S, *tail]``."""
-    return _push_p.bind(x, prob, succ)
+def push_rows(x: Array, prob: Array, succ: Array, num_rows: int | None = None) -> Array:
+    """Σ_b ``zeros([R, *tail]).at[succ[b]].add(prob[b] * x)``: mass ``x`` ``[A, S, *tail]`` pushed
+    along successor slots ``succ`` (int) and ``prob`` ``[B, A, S]`` into R = ``num_rows`` rows
+    (default S; another R where the S states are one shard of a larger MDP's); returns
+    ``[R, *tail]``. Indices follow XLA's scatter: a negative one counts from the end, one still
+    outside ``[0, R)`` adds nothing."""
+    return _push_p.bind(x, prob, succ, num_rows=int(succ.shape[-1] if num_rows is None else num_rows), batch=())
 
 
 def _expand(p: Array, x: Array) -> Array:
@@ -37,84 +40,122 @@ def _expand(p: Array, x: Array) -> Array:
     return p.reshape(p.shape + (1,) * (x.ndim - 2))
 
 
-def plain_push(x, prob, succ):
+def plain_push(x, prob, succ, *, num_rows):
     """The same computation in ``jnp`` (the primitive's implementation and its reference)."""
-    S = succ.shape[-1]
     tail = x.shape[2:]
     # One scatter-add of all B·A·S updates, computed in one elementwise pass: per successor slot,
     # XLA:CPU recomputed the mass x in each slot's update (4 passes at B = 4).
     updates = (prob.reshape(prob.shape + (1,) * (x.ndim - 2)) * x[None]).reshape((-1,) + tail)
-    return jnp.zeros((S,) + tail, x.dtype).at[succ.reshape(-1)].add(updates)
+    return jnp.zeros((num_rows,) + tail, x.dtype).at[succ.reshape(-1)].add(updates)
+
+
+def plain_push_batch(x, prob, succ, *, num_rows, batch=()):
+    """:func:`plain_push` on a batch (``batch``: one flag per operand, as in
+    ``maxent_jax._backup``). With the dynamics shared the batch goes last, one contiguous row of
+    N values per index: JAX's own scatter rule would make N·M scalar updates of two-dimensional
+    indices, which XLA:CPU runs one update at a time."""
+    if not any(batch):
+        return plain_push(x, prob, succ, num_rows=num_rows)
+    bx, bp, bs = batch
+    if not (bp or bs):
+        return jnp.moveaxis(plain_push(jnp.moveaxis(x, 0, -1), prob, succ, num_rows=num_rows), -1, 0)
+    return jax.vmap(lambda a, p, i: plain_push(a, p, i, num_rows=num_rows),
+                    in_axes=tuple(0 if b else None for b in batch))(x, prob, succ)
+
+
+def _push_abstract_eval(x, prob, succ, *, num_rows, batch=()):
+    bx = bool(batch) and batch[0]
+    n = next((a.shape[0] for a, b in zip((x, prob, succ), batch) if b), None)
+    tail = x.shape[3:] if bx else x.shape[2:]
+    return jax.core.ShapedArray(((n,) if n is not None else ()) + (num_rows,) + tail, x.dtype)
 
 
 _push_p = Primitive("maxent_push_rows")
-_push_p.def_impl(plain_push)
-_push_p.def_abstract_eval(lambda x, prob, succ: jax.core.ShapedArray((succ.shape[-1],) + x.shape[2:], x.dtype))
-_plain_push_lowering = mlir.lower_fun(plain_push, multiple_results=False)
+_push_p.def_impl(plain_push_batch)
+_push_p.def_abstract_eval(_push_abstract_eval)
+_plain_push_lowering = mlir.lower_fun(plain_push_batch, multiple_results=False)
 mlir.register_lowering(_push_p, _plain_push_lowering)
 
 
-def _push_lowering_cpu(ctx, x, prob, succ):
+def _push_lowering_cpu(ctx, x, prob, succ, *, num_rows, batch=()):
     # On CPU, one native loop (maxent_jax/_kernels) where XLA:CPU computed the updates in one
     # loop and scattered them in another: in XLA's order of additions, or, from 65,536 updates
-    # (and 16 S) on, in chunks of that order on XLA's threads, each into its own [S], added in order.
-    ax, ap, asucc = ctx.avals_in
+    # (and 16 R) on, in chunks of that order on XLA's threads, each into its own [R], added in
+    # order. A batch's elements run on XLA's threads, each as an unbatched call.
+    from maxent_jax._backup import _element, _flags, batch_mask, native_lowering_on
+
+    flags = _flags(batch, 3)
+    ax, ap, asucc = (_element(a, f) for a, f in zip(ctx.avals_in, flags))
     dtype = np.dtype(ax.dtype)
-    if (_kernels.enabled() and ax.ndim == 2 and dtype in (np.float32, np.float64) and np.dtype(ap.dtype) == dtype
-            and np.dtype(asucc.dtype) == np.int32 and ap.shape == asucc.shape and ax.shape == asucc.shape[1:]):
+    if (native_lowering_on(ctx) and ax.ndim == 2 and dtype in (np.float32, np.float64)
+            and np.dtype(ap.dtype) == dtype and np.dtype(asucc.dtype) == np.int32 and ap.shape == asucc.shape
+            and ax.shape == asucc.shape[1:] and num_rows >= 1):
         targets = _kernels.targets()
         if targets is not None:
             return jax.ffi.ffi_lowering(targets["push", "f32" if dtype == np.float32 else "f64"])(
-                ctx, x, prob, succ, threads=np.int32(_kernels.threads()))
-    return _plain_push_lowering(ctx, x, prob, succ)
+                ctx, x, prob, succ, threads=np.int32(_kernels.threads()), batched=batch_mask(flags))
+    return _plain_push_lowering(ctx, x, prob, succ, num_rows=num_rows, batch=batch)
 
 
 mlir.register_lowering(_push_p, _push_lowering_cpu, platform="cpu")
 
 
-def _jvp(primals, tangents):
+def _jvp(primals, tangents, *, num_rows, batch=()):
     x, prob, succ = primals
     tx, tp, _ = tangents
-    out = push_rows(x, prob, succ)
+    push = lambda a, p: _push_p.bind(a, p, succ, num_rows=num_rows, batch=batch)  # noqa: E731
+    out = push(x, prob)
     terms = []
     if type(tx) is not ad.Zero:
-        terms.append(push_rows(tx, prob, succ))
+        terms.append(push(tx, prob))
     if type(tp) is not ad.Zero:
-        terms.append(push_rows(x, tp, succ))
+        terms.append(push(x, tp))
     if not terms:
         return out, ad.Zero.from_primal_value(out)
     return out, terms[0] if len(terms) == 1 else terms[0] + terms[1]
 
 
-def _transpose(ct, x, prob, succ):
-    if ad.is_undefined_primal(succ) or (ad.is_undefined_primal(x) and ad.is_undefined_primal(prob)):
-        raise ValueError("push_rows is bilinear in (x, prob): one of them must be known to transpose it")
-    if type(ct) is ad.Zero:
-        return (ad.Zero(x.aval) if ad.is_undefined_primal(x) else None,
-                ad.Zero(prob.aval) if ad.is_undefined_primal(prob) else None, None)
+def _cotangent(ct, known, succ, want_x):
+    """One element's transpose: the cotangent of x (``known`` = prob) or of prob (``known`` = x)."""
     gathered = [take_rows(ct, succ[b]) for b in range(succ.shape[0])]  # each [A, S, *tail]
-    if ad.is_undefined_primal(x):
+    if want_x:
         ct_x = None
         for b, g in enumerate(gathered):
-            term = _expand(prob[b], g) * g
+            term = _expand(known[b], g) * g
             ct_x = term if ct_x is None else ct_x + term
-        return ct_x, None, None
-    A, S = x.shape[:2]
-    ct_p = jnp.stack([jnp.sum((x * g).reshape(A, S, -1), axis=-1) for g in gathered])
-    return None, ct_p.astype(prob.aval.dtype), None
+        return ct_x
+    A, S = known.shape[:2]
+    return jnp.stack([jnp.sum((known * g).reshape(A, S, -1), axis=-1) for g in gathered])
 
 
-def _batch(args, dims):
-    x, prob, succ = args
-    bx, bp, bs = dims
-    if bp is None and bs is None:
-        # Shared dynamics: the batch goes last, one contiguous row of M values per index.
-        out = push_rows(jnp.moveaxis(x, bx, -1), prob, succ)
-        return out, out.ndim - 1
-    size = next(a.shape[d] for a, d in zip(args, dims) if d is not None)
-    x, prob, succ = (jnp.moveaxis(a, d, 0) if d is not None else jnp.broadcast_to(a, (size,) + a.shape)
-                     for a, d in zip(args, dims))
-    return jax.vmap(plain_push)(x, prob, succ), 0
+def _transpose(ct, x, prob, succ, *, num_rows, batch=()):
+    if ad.is_undefined_primal(succ) or (ad.is_undefined_primal(x) and ad.is_undefined_primal(prob)):
+        raise ValueError("push_rows is bilinear in (x, prob): one of them must be known to transpose it")
+    want_x = ad.is_undefined_primal(x)
+    if type(ct) is ad.Zero:
+        return (ad.Zero(x.aval) if want_x else None, None if want_x else ad.Zero(prob.aval), None)
+    known, target = (prob, x) if want_x else (x, prob)
+    if any(batch):
+        # the transpose on each element (its gathers under vmap); for an operand the batch
+        # shares, the sum of the elements' cotangents
+        bx, bp, bs = batch
+        kb, tb = (bp, bx) if want_x else (bx, bp)
+        res = jax.vmap(lambda c, k, i: _cotangent(c, k, i, want_x),
+                       in_axes=(0, 0 if kb else None, 0 if bs else None))(ct, known, succ)
+        res = res if tb else res.sum(0)
+    else:
+        res = _cotangent(ct, known, succ, want_x)
+    res = res.astype(target.aval.dtype)
+    return (res, None, None) if want_x else (None, res, None)
+
+
+def _batch(args, dims, *, num_rows, batch=()):
+    # The same primitive on the batch (on axis 0, as the forward scan's carry has it), which the
+    # CPU lowering runs in one native call.
+    from maxent_jax._backup import batch_operands
+
+    args, flags, unfold = batch_operands(args, dims, batch)
+    return unfold(_push_p.bind(*args, num_rows=num_rows, batch=flags)), 0
 
 
 ad.primitive_jvps[_push_p] = _jvp

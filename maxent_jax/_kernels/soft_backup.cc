@@ -90,11 +90,24 @@ inline int64_t chunk_size(int64_t n, int64_t grain, int64_t align) {
   return (size + align - 1) / align * align;
 }
 
+// Row indices as XLA reads and writes them (jnp's semantics, which the kernels keep for any
+// index, in range or not): a negative index counts from the end (i + rows); a gather then clamps
+// to [0, rows - 1], a scatter drops an update whose index is still outside [0, rows).
+inline int64_t gather_row(int64_t i, int64_t rows) {
+  i += i < 0 ? rows : 0;
+  return i < 0 ? 0 : (i >= rows ? rows - 1 : i);
+}
+inline bool scatter_row(int64_t& i, int64_t rows) {
+  i += i < 0 ? rows : 0;
+  return i >= 0 && i < rows;
+}
+
 template <typename T>
 struct Backup {
-  int64_t S;
-  int64_t G;          // columns of the values: [S] is G = 1, [S, G] a batch sharing the MDP
-  const T* v_next;    // [S] or [S, G]
+  int64_t S;          // states this backup computes (its rows of reward, succ, ...)
+  int64_t R;          // rows of v_next, which succ indexes (R = S but on one shard of the states)
+  int64_t G;          // columns of the values: [R] is G = 1, [R, G] a batch sharing the MDP
+  const T* v_next;    // [R] or [R, G]
   const T* reward;    // [A, S]
   const T* discount;  // [1] or [S]
   const int32_t* succ;  // [B, A, S]
@@ -121,16 +134,16 @@ struct Scalar {
   using M = bool;
   static constexpr int kWidth = 1;
   static V load(const T* p) { return *p; }
-  static V gather(const T* v, const int32_t* idx) { return v[*idx]; }
+  static V gather(const T* v, const int32_t* idx, int64_t rows) { return v[gather_row(*idx, rows)]; }
   static M mask(const bool* p) { return *p; }
   static M splat_mask(bool b) { return b; }
   static T sum(V x) { return x; }
-  static M greater(V a, T b) { return a > b; }
+  static M less_equal(V a, T b) { return a <= b; }
   static V select(M c, V a, V b) { return c ? a : b; }
   static M and_not(M a, M b) { return a && !b; }
   static bool any(M a) { return a; }
   static V splat(T x) { return x; }
-  static V max(V a, V b) { return a > b ? a : b; }
+  static V max(V a, V b) { return (a > b || a != a) ? a : b; }  // NaN in either gives NaN, as jnp.maximum
   static V exp_nonpositive(V x) { return std::exp(x); }
   static V log_total(V x) { return std::log(x); }
   static void store(T* p, V x) { *p = x; }
@@ -151,10 +164,10 @@ struct Vec8 {
     __builtin_memcpy(&x, p, sizeof x);
     return x;
   }
-  static V gather(const float* v, const int32_t* p) {
-    v8i i;
-    __builtin_memcpy(&i, p, sizeof i);
-    return V{v[i[0]], v[i[1]], v[i[2]], v[i[3]], v[i[4]], v[i[5]], v[i[6]], v[i[7]]};
+  static V gather(const float* v, const int32_t* p, int64_t rows) {
+    V x;
+    for (int l = 0; l < kWidth; ++l) x[l] = v[gather_row(p[l], rows)];
+    return x;
   }
   static M mask(const bool* p) {
     v8b x;
@@ -166,7 +179,7 @@ struct Vec8 {
     return M{m, m, m, m, m, m, m, m};
   }
   static float sum(V x) { return ((x[0] + x[1]) + (x[2] + x[3])) + ((x[4] + x[5]) + (x[6] + x[7])); }
-  static M greater(V a, float b) { return a > b; }
+  static M less_equal(V a, float b) { return a <= b; }
   static V select(M c, V a, V b) { return c ? a : b; }
   static M and_not(M a, M b) { return a & ~b; }
   static bool any(M a) {
@@ -175,15 +188,17 @@ struct Vec8 {
     return r;
   }
   static V splat(float x) { return V{x, x, x, x, x, x, x, x}; }
-  static V max(V a, V b) { return a > b ? a : b; }
-  // exp(x), x <= 0: x = n ln 2 + r, |r| <= ln 2 / 2; exp(r) by its degree-7 Taylor polynomial
+  static V max(V a, V b) { return ((a > b) | (a != a)) ? a : b; }  // NaN-propagating, as jnp.maximum
+  // exp(x), x <= 0 or NaN (NaN stays NaN): x = n ln 2 + r, |r| <= ln 2 / 2; exp(r) by its degree-7 Taylor polynomial
   // (relative error < 2e-8), times 2^n built in the exponent bits; 0 below -87 (a softmax weight
   // under 1.6e-38 next to the max's 1, which float32 cannot tell from 0).
   static V exp_nonpositive(V x) {
-    const M keep = x > -87.0f;
+    const M nan = x != x;
+    const M keep = (x > -87.0f) | nan;
     x = keep ? x : splat(-87.0f);
     const V magic = splat(12582912.0f);  // 1.5 * 2^23: adding and subtracting it rounds
-    const V n = (x * 1.44269504088896341f + magic) - magic;
+    // n = 0 in NaN lanes keeps the integer conversion below defined; r, p and the result are NaN.
+    const V n = nan ? splat(0.0f) : (x * 1.44269504088896341f + magic) - magic;
     V r = x - n * 0.693145751953125f;  // ln 2 in two parts: n * high is exact for |n| < 2^11
     r = r - n * 1.42860682030941723212e-6f;
     V p = splat(1.0f / 5040.0f);
@@ -201,8 +216,9 @@ struct Vec8 {
   }
   // log(x) for x in [1, 8] (a softmax's total: the max's 1 plus at most 7 terms <= 1):
   // x = 2^k f, f in [sqrt(1/2), sqrt(2)), log f = 2 atanh(z), z = (f - 1) / (f + 1), |z| < 0.172,
-  // by its series to z^9 (relative error < 4e-10).
+  // by its series to z^9 (relative error < 4e-10); NaN stays NaN.
   static V log_total(V x) {
+    const M nan = x != x;
     v8i bits;
     __builtin_memcpy(&bits, &x, sizeof bits);
     v8i k = (bits >> 23) - 127;
@@ -219,7 +235,7 @@ struct Vec8 {
     s = s * z2 + 1.0f / 5.0f;
     s = s * z2 + 1.0f / 3.0f;
     s = s * z2 + 1.0f;
-    return __builtin_convertvector(k, v8f) * 0.693147180559945309f + 2.0f * z * s;
+    return nan ? x : __builtin_convertvector(k, v8f) * 0.693147180559945309f + 2.0f * z * s;
   }
   static void store(float* p, V x) { __builtin_memcpy(p, &x, sizeof x); }
   static float lane(V x, int j) { return x[j]; }
@@ -239,7 +255,8 @@ inline void softmax_at(const At& at, typename Ops::V* q, typename Ops::V* e, typ
   m = minus_inf;
   for (int a = 0; a < A; ++a) {
     q[a] = at.reward(a) + d * at.continuation(a);
-    const V kept = Ops::select(Ops::greater(q[a], static_cast<T>(kImpossible)), q[a], neg);
+    // NEG where q <= IMPOSSIBLE, q itself elsewhere: a NaN q stays NaN, as in jnp
+    const V kept = Ops::select(Ops::less_equal(q[a], static_cast<T>(kImpossible)), neg, q[a]);
     e[a] = Ops::select(at.policy_mask(a), kept, minus_inf);
     m = Ops::max(m, e[a]);
   }
@@ -261,11 +278,11 @@ struct StatesAt {
   V reward(int a) const { return Ops::load(k.reward + a * k.S + s); }
   typename Ops::M policy_mask(int a) const { return Ops::mask(k.pmask + a * k.S + s); }
   V continuation(int a) const {
-    if (!kCausal) return Ops::gather(k.v_next, k.succ + a * k.S + s);
+    if (!kCausal) return Ops::gather(k.v_next, k.succ + a * k.S + s, k.R);
     V c = Ops::splat(0);
     for (int b = 0; b < k.B; ++b) {
       const int64_t i = (static_cast<int64_t>(b) * A + a) * k.S + s;
-      c = c + Ops::load(k.prob + i) * Ops::gather(k.v_next, k.succ + i);
+      c = c + Ops::load(k.prob + i) * Ops::gather(k.v_next, k.succ + i, k.R);
     }
     return c;
   }
@@ -282,11 +299,11 @@ struct ColumnsAt {
   V reward(int a) const { return Ops::splat(k.reward[a * k.S + s]); }
   typename Ops::M policy_mask(int a) const { return Ops::splat_mask(k.pmask[a * k.S + s]); }
   V continuation(int a) const {
-    if (!kCausal) return Ops::load(k.v_next + k.succ[a * k.S + s] * k.G + c);
+    if (!kCausal) return Ops::load(k.v_next + gather_row(k.succ[a * k.S + s], k.R) * k.G + c);
     V cont = Ops::splat(0);
     for (int b = 0; b < k.B; ++b) {
       const int64_t i = (static_cast<int64_t>(b) * A + a) * k.S + s;
-      cont = cont + Ops::splat(k.prob[i]) * Ops::load(k.v_next + k.succ[i] * k.G + c);
+      cont = cont + Ops::splat(k.prob[i]) * Ops::load(k.v_next + gather_row(k.succ[i], k.R) * k.G + c);
     }
     return cont;
   }
@@ -391,7 +408,7 @@ struct Kernels {
     const V scale = Ops::select(Ops::mask(k.terminal + s), zero, Ops::load(ct + s) / total);
     for (int a = 0; a < A; ++a)
       Ops::store(ct_r + a * k.S + s,
-                 Ops::select(Ops::greater(q[a], static_cast<T>(kImpossible)), e[a] * scale, zero));
+                 Ops::select(Ops::less_equal(q[a], static_cast<T>(kImpossible)), zero, e[a] * scale));
   }
 
   // States [lo, hi) (lo a multiple of the vector width): their weights into ct_r, scattered
@@ -409,7 +426,8 @@ struct Kernels {
         const T* p = k.prob + off;
         for (int64_t s = lo; s < hi; ++s) {
           const T d = k.per_state_discount ? k.discount[s] : k.discount[0];
-          ct_v[to[s]] += d * (kCausal ? p[s] : T(1)) * g[s];
+          int64_t r = to[s];
+          if (scatter_row(r, k.R)) ct_v[r] += d * (kCausal ? p[s] : T(1)) * g[s];
         }
       }
     }
@@ -446,11 +464,13 @@ struct Kernels {
     const V scale = Ops::select(terminal_columns<Ops>(k, s, c), zero, Ops::load(ct + s * G + c) / total);
     const T d = k.per_state_discount ? k.discount[s] : k.discount[0];
     for (int a = 0; a < A; ++a) {
-      const V g = Ops::select(Ops::greater(q[a], static_cast<T>(kImpossible)), e[a] * scale, zero);
+      const V g = Ops::select(Ops::less_equal(q[a], static_cast<T>(kImpossible)), zero, e[a] * scale);
       ct_r_s[a] += Ops::sum(g);
       for (int b = 0; b < (kCausal ? k.B : 1); ++b) {
         const int64_t i = (static_cast<int64_t>(b) * A + a) * S + s;
-        T* row = ct_v + k.succ[i] * G + c;
+        int64_t r = k.succ[i];
+        if (!scatter_row(r, k.R)) continue;
+        T* row = ct_v + r * G + c;
         Ops::store(row, Ops::load(row) + g * Ops::splat(d * (kCausal ? k.prob[i] : T(1))));
       }
     }
@@ -523,185 +543,327 @@ struct RunPolicy {
   }
 };
 
+// A kernel call may carry a batch: operand i has a leading axis of N when bit i of the
+// `batched` attribute is set (the primitive's batching rule puts a vmapped operand's batch
+// there), and is shared by the N elements otherwise; the outputs then have a leading axis of N.
+// Each element is computed as the unbatched kernel computes it, so a batch equals a loop of
+// single calls bit for bit.
+inline bool bit(int32_t mask, int i) { return (mask >> i) & 1; }
+
+// The dimensions of one batch element of a buffer.
+template <typename Buf>
+ffi::Span<const int64_t> element_dims(const Buf& b, bool batched) {
+  auto d = b.dimensions();
+  return batched ? d.last(d.size() - 1) : d;
+}
+
+inline int64_t product(ffi::Span<const int64_t> d) {
+  int64_t n = 1;
+  for (int64_t x : d) n *= x;
+  return n;
+}
+
+// N from the batched operands' leading axes (1 when none is batched): -1 when they disagree or
+// a batched operand has no leading axis.
+template <typename... Bufs>
+int64_t batch_size(int32_t mask, const Bufs&... bufs) {
+  int64_t n = -1, i = 0;
+  bool ok = true;
+  auto one = [&](const auto& b) {
+    if (bit(mask, static_cast<int>(i++))) {
+      auto d = b.dimensions();
+      if (d.size() == 0 || (n >= 0 && d[0] != n)) ok = false;
+      else n = d[0];
+    }
+  };
+  (one(bufs), ...);
+  return ok ? (n < 0 ? 1 : n) : -1;
+}
+
+// One backup's operands for every batch element: element m's pointers are base's plus m times
+// each operand's stride (0 for a shared operand).
+template <typename T>
+struct BatchedBackup {
+  Backup<T> base;
+  int64_t N = 1;
+  int64_t sv = 0, sr = 0, sd = 0, ss = 0, sp = 0, sm = 0, st = 0;
+  Backup<T> at(int64_t m) const {
+    Backup<T> k = base;
+    k.v_next += m * sv;
+    k.reward += m * sr;
+    k.discount += m * sd;
+    k.succ += m * ss;
+    k.prob += m * sp;
+    k.pmask += m * sm;
+    k.terminal += m * st;
+    return k;
+  }
+};
+
+// `pos`: the operand positions of v_next, reward, discount, succ, prob, pmask and terminal in
+// the kernel's operands (their bits of `batched`); `n`: the batch size.
 template <ffi::DataType DT>
 ffi::Error make_backup(ffi::Buffer<DT>& v_next, ffi::Buffer<DT>& reward, ffi::Buffer<DT>& discount,
                        ffi::Buffer<ffi::S32>& succ, ffi::Buffer<DT>& prob,
                        ffi::Buffer<ffi::PRED>& pmask, ffi::Buffer<ffi::PRED>& terminal,
-                       int32_t causal, Backup<ffi::NativeType<DT>>* k, int* a) {
-  auto sd = succ.dimensions();
+                       int32_t causal, int32_t batched, const int (&pos)[7], int64_t n,
+                       BatchedBackup<ffi::NativeType<DT>>* out, int* a) {
+  auto sd = element_dims(succ, bit(batched, pos[3]));
   if (sd.size() != 3) return ffi::Error::InvalidArgument("successors must be [B, A, S]");
   const int b = static_cast<int>(sd[0]);
   *a = static_cast<int>(sd[1]);
   const int64_t S = sd[2];
-  const int64_t nd = static_cast<int64_t>(discount.element_count());
-  auto vd = v_next.dimensions();
-  const int64_t G = vd.size() == 2 ? vd[1] : 1;
-  const int64_t nt = static_cast<int64_t>(terminal.element_count());
-  if (vd.size() < 1 || vd.size() > 2 || vd[0] != S ||
-      static_cast<int64_t>(reward.element_count()) != *a * S ||
-      static_cast<int64_t>(pmask.element_count()) != *a * S || (nt != S && nt != S * G) ||
-      prob.element_count() != succ.element_count() || (nd != 1 && nd != S))
+  auto vd = element_dims(v_next, bit(batched, pos[0]));
+  if (vd.size() < 1 || vd.size() > 2) return ffi::Error::InvalidArgument("soft backup kernel: v_next must be [R] or [R, G]");
+  const int64_t R = vd[0], G = vd.size() == 2 ? vd[1] : 1;
+  const int64_t nd = product(element_dims(discount, bit(batched, pos[2])));
+  const int64_t nt = product(element_dims(terminal, bit(batched, pos[6])));
+  if (R < 1 || product(element_dims(reward, bit(batched, pos[1]))) != *a * S ||
+      product(element_dims(pmask, bit(batched, pos[5]))) != *a * S || (nt != S && nt != S * G) ||
+      product(element_dims(prob, bit(batched, pos[4]))) != product(sd) || (nd != 1 && nd != S))
     return ffi::Error::InvalidArgument("soft backup kernel: inconsistent shapes");
   if (!causal && b != 1) return ffi::Error::InvalidArgument("ziebart2008 takes one successor");
   if (*a < 1 || *a > 8 || b < 1 || b > 16)
     return ffi::Error::InvalidArgument("soft backup kernel: 1-8 actions, 1-16 successors");
-  *k = Backup<ffi::NativeType<DT>>{S, G, v_next.typed_data(), reward.typed_data(),
-                                   discount.typed_data(), succ.typed_data(), prob.typed_data(),
-                                   pmask.typed_data(), terminal.typed_data(), G > 1 && nt == S * G,
-                                   b, nd == S};
+  out->base = Backup<ffi::NativeType<DT>>{S, R, G, v_next.typed_data(), reward.typed_data(),
+                                          discount.typed_data(), succ.typed_data(), prob.typed_data(),
+                                          pmask.typed_data(), terminal.typed_data(), G > 1 && nt == S * G,
+                                          b, nd == S};
+  out->N = n;
+  auto stride = [&](int p, int64_t size) { return bit(batched, p) ? size : int64_t{0}; };
+  out->sv = stride(pos[0], R * G);
+  out->sr = stride(pos[1], *a * S);
+  out->sd = stride(pos[2], nd);
+  out->ss = stride(pos[3], product(sd));
+  out->sp = stride(pos[4], product(sd));
+  out->sm = stride(pos[5], *a * S);
+  out->st = stride(pos[6], nt);
   return ffi::Error::Success();
 }
 
-// V_t [S] or [S, G] from V_{t+1} (the likelihood's step), the states in chunks on XLA's threads:
-// each chunk writes its own states' values, so the result does not depend on the threads.
+// V_t [S] or [S, G] from V_{t+1} (the likelihood's step), the states of every batch element in
+// chunks on XLA's threads: each chunk writes its own states' values, so the result does not
+// depend on the threads.
 template <ffi::DataType DT>
 ffi::Error ValueImpl(ffi::ThreadPool pool, ffi::Buffer<DT> v_next, ffi::Buffer<DT> reward,
                      ffi::Buffer<DT> discount, ffi::Buffer<DT> v_terminal, ffi::Buffer<ffi::S32> succ,
                      ffi::Buffer<DT> prob, ffi::Buffer<ffi::PRED> pmask, ffi::Buffer<ffi::PRED> terminal,
-                     int32_t causal, int32_t threads, ffi::ResultBuffer<DT> v) {
+                     int32_t causal, int32_t threads, int32_t batched, ffi::ResultBuffer<DT> v) {
   using T = ffi::NativeType<DT>;
-  Backup<T> k;
+  const int64_t n = batch_size(batched, v_next, reward, discount, v_terminal, succ, prob, pmask, terminal);
+  if (n < 0) return ffi::Error::InvalidArgument("soft backup kernel: inconsistent batch axes");
+  BatchedBackup<T> bk;
   int a;
-  ffi::Error err = make_backup<DT>(v_next, reward, discount, succ, prob, pmask, terminal, causal, &k, &a);
+  static constexpr int kPos[7] = {0, 1, 2, 4, 5, 6, 7};
+  ffi::Error err = make_backup<DT>(v_next, reward, discount, succ, prob, pmask, terminal, causal, batched, kPos, n, &bk, &a);
   if (err.failure()) return err;
-  if (static_cast<int64_t>(v_terminal.element_count()) != k.S * k.G)
-    return ffi::Error::InvalidArgument("soft backup kernel: v_terminal must be shaped as v_next");
-  const int64_t size = state_chunk_size(k, a);
-  const int64_t chunks = (k.S + size - 1) / size;
+  const Backup<T>& k0 = bk.base;
+  const int64_t per = k0.S * k0.G;
+  if (product(element_dims(v_terminal, bit(batched, 3))) != per ||
+      static_cast<int64_t>(v->element_count()) != n * per)
+    return ffi::Error::InvalidArgument("soft backup kernel: v_terminal and V must be [S] or [S, G]");
+  const int64_t svt = bit(batched, 3) ? per : 0;
+  const int64_t size = state_chunk_size(k0, a);
+  const int64_t chunks = (k0.S + size - 1) / size;
   const T* vt = v_terminal.typed_data();
   T* out = v->typed_data();
-  parallel_chunks(pool, threads, chunks, [&](int64_t c) {
-    RunValue<T> f{k, vt, c * size, std::min(k.S, (c + 1) * size), out};
+  parallel_chunks(pool, threads, n * chunks, [&](int64_t c) {
+    const int64_t m = c / chunks, j = c % chunks;
+    const Backup<T> k = bk.at(m);
+    RunValue<T> f{k, vt + m * svt, j * size, std::min(k.S, (j + 1) * size), out + m * per};
     dispatch<T, 1>(a, causal != 0, f);
   });
   return ffi::Error::Success();
 }
 
+// One element's reverse step: its states in one chunk, or (split) in two, the second scattering
+// into `part`, which is then added to ct_v; ct_v [R, G] and ct_r [A, S] are written whole.
+template <typename T>
+void vjp_one(ffi::ThreadPool* pool, int32_t threads, const Backup<T>& k, int a, bool causal, const T* ct,
+             bool split, T* part, T* out_v, T* out_r) {
+  const int64_t n = k.R * k.G;
+  const int64_t chunks = split ? 2 : 1;
+  const int64_t size = chunks == 1 ? k.S : ((k.S + 1) / 2 + 7) / 8 * 8;  // a multiple of 8
+  auto chunk = [&](int64_t c) {
+    T* dst = c == 0 ? out_v : part;
+    for (int64_t i = 0; i < n; ++i) dst[i] = 0;
+    RunVjp<T> f{k, ct, std::min(k.S, c * size), std::min(k.S, (c + 1) * size), dst, out_r};
+    dispatch<T, 1>(a, causal, f);
+  };
+  if (pool) parallel_chunks(*pool, threads, chunks, chunk);
+  else for (int64_t c = 0; c < chunks; ++c) chunk(c);
+  if (split) {
+    const int64_t rows = chunk_size(n, 65536, 8);
+    auto add = [&](int64_t c) {
+      for (int64_t i = c * rows, end = std::min(n, (c + 1) * rows); i < end; ++i) out_v[i] += part[i];
+    };
+    if (pool) parallel_chunks(*pool, threads, (n + rows - 1) / rows, add);
+    else for (int64_t c = 0; c < (n + rows - 1) / rows; ++c) add(c);
+  }
+}
+
 // The cotangents of V_{t+1} and of the reward from that of V_t (the likelihood's reverse step).
-// With a scratch buffer shaped as v_next (the lowering passes one for large backups, else a [0]
-// one), in two chunks of states on XLA's threads: the first scatters into ct_v, the second into
-// the scratch, which is then added to ct_v (in row chunks); which thread runs a chunk never
-// changes the result. ct_r's rows are each one chunk's.
+// `split`: the states in two chunks, the second scattering into a scratch copy of ct_v that is
+// then added to it. Unbatched, the two chunks run on XLA's threads with the scratch buffer the
+// lowering passes (shaped as v_next); in a batch, the elements run on the threads, each split
+// as an unbatched call would be, into scratch of its own (the lowering's buffer is then [0]).
+// Which thread runs a chunk never changes the result.
 template <ffi::DataType DT>
 ffi::Error VjpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> ct, ffi::Buffer<DT> v_next, ffi::Buffer<DT> reward,
                    ffi::Buffer<DT> discount, ffi::Buffer<ffi::S32> succ, ffi::Buffer<DT> prob,
                    ffi::Buffer<ffi::PRED> pmask, ffi::Buffer<ffi::PRED> terminal, int32_t causal,
-                   int32_t threads, ffi::ResultBuffer<DT> ct_v, ffi::ResultBuffer<DT> ct_r,
-                   ffi::ResultBuffer<DT> scratch) {
+                   int32_t threads, int32_t batched, int32_t split, ffi::ResultBuffer<DT> ct_v,
+                   ffi::ResultBuffer<DT> ct_r, ffi::ResultBuffer<DT> scratch) {
   using T = ffi::NativeType<DT>;
-  Backup<T> k;
+  const int64_t n = batch_size(batched, ct, v_next, reward, discount, succ, prob, pmask, terminal);
+  if (n < 0) return ffi::Error::InvalidArgument("soft backup kernel: inconsistent batch axes");
+  BatchedBackup<T> bk;
   int a;
-  ffi::Error err = make_backup<DT>(v_next, reward, discount, succ, prob, pmask, terminal, causal, &k, &a);
+  static constexpr int kPos[7] = {1, 2, 3, 4, 5, 6, 7};
+  ffi::Error err = make_backup<DT>(v_next, reward, discount, succ, prob, pmask, terminal, causal, batched, kPos, n, &bk, &a);
   if (err.failure()) return err;
-  const int64_t n = k.S * k.G, n_scratch = static_cast<int64_t>(scratch->element_count());
-  if (static_cast<int64_t>(ct.element_count()) != n || (n_scratch != 0 && n_scratch != n))
-    return ffi::Error::InvalidArgument("soft backup kernel: ct and the scratch (or [0]) must be shaped as v_next");
-  const int64_t chunks = n_scratch ? 2 : 1;
-  const int64_t size = chunks == 1 ? k.S : ((k.S + 1) / 2 + 7) / 8 * 8;  // a multiple of 8
+  const Backup<T>& k0 = bk.base;
+  const int64_t rows = k0.R * k0.G, per = k0.S * k0.G, n_scratch = static_cast<int64_t>(scratch->element_count());
+  if (product(element_dims(ct, bit(batched, 0))) != per || static_cast<int64_t>(ct_v->element_count()) != n * rows ||
+      static_cast<int64_t>(ct_r->element_count()) != n * a * k0.S ||
+      n_scratch != (split && batched == 0 ? rows : 0))
+    return ffi::Error::InvalidArgument("soft backup kernel: ct [S, ...], ct_v as v_next, ct_r [A, S], scratch");
+  const int64_t sct = bit(batched, 0) ? per : 0;
   T* out_v = ct_v->typed_data();
   T* out_r = ct_r->typed_data();
-  T* part = n_scratch ? scratch->typed_data() : nullptr;
-  parallel_chunks(pool, threads, chunks, [&](int64_t c) {
-    T* dst = c == 0 ? out_v : part;
-    for (int64_t i = 0; i < n; ++i) dst[i] = 0;
-    RunVjp<T> f{k, ct.typed_data(), std::min(k.S, c * size), std::min(k.S, (c + 1) * size), dst, out_r};
-    dispatch<T, 1>(a, causal != 0, f);
-  });
-  if (part) {
-    const int64_t rows = chunk_size(n, 65536, 8);
-    parallel_chunks(pool, threads, (n + rows - 1) / rows, [&](int64_t c) {
-      for (int64_t i = c * rows, end = std::min(n, (c + 1) * rows); i < end; ++i) out_v[i] += part[i];
-    });
+  if (batched == 0) {
+    vjp_one(&pool, threads, k0, a, causal != 0, ct.typed_data(), split != 0, split ? scratch->typed_data() : nullptr,
+            out_v, out_r);
+    return ffi::Error::Success();
   }
+  parallel_chunks(pool, threads, n, [&](int64_t m) {
+    std::vector<T> part(split ? rows : 0);
+    vjp_one<T>(nullptr, 1, bk.at(m), a, causal != 0, ct.typed_data() + m * sct, split != 0, part.data(),
+               out_v + m * rows, out_r + m * a * k0.S);
+  });
   return ffi::Error::Success();
 }
 
-// dst[to[j]] += p[j] x[j] for j in [j0, j1), in that order; float32 forms eight products at a
-// time in a vector register (the scalar loop, which GCC left scalar, took ~30 % longer).
+// dst[to[j]] += p[j] x[j] for j in [j0, j1), in that order (an index outside [0, rows) after
+// counting a negative one from the end adds nothing, as XLA's scatter drops it); float32 forms
+// eight products at a time in a vector register (the scalar loop, which GCC left scalar, took
+// ~30 % longer).
 template <typename T>
-inline void push_row(const T* p, const int32_t* to, const T* x, int64_t j0, int64_t j1, T* dst) {
+inline void push_row(const T* p, const int32_t* to, const T* x, int64_t j0, int64_t j1, int64_t rows, T* dst) {
   int64_t j = j0;
   if constexpr (std::is_same_v<T, float>) {
     for (; j + Vec8::kWidth <= j1; j += Vec8::kWidth) {
       const v8f u = Vec8::load(p + j) * Vec8::load(x + j);
-      for (int l = 0; l < Vec8::kWidth; ++l) dst[to[j + l]] += u[l];
+      for (int l = 0; l < Vec8::kWidth; ++l) {
+        int64_t r = to[j + l];
+        if (scatter_row(r, rows)) dst[r] += u[l];
+      }
     }
   }
   for (; j < j1; ++j) {
     const T u = p[j] * x[j];
-    dst[to[j]] += u;
+    int64_t r = to[j];
+    if (scatter_row(r, rows)) dst[r] += u;
   }
 }
 
-// V_t, pi_t and log pi_t [A, S] from V_{t+1} [S] (maxent_jax/_backup.py, soft_policy: the step of
-// soft_value_iteration's backward pass), the states in chunks on XLA's threads.
+// V_t, pi_t and log pi_t [A, S] from V_{t+1} [R] (maxent_jax/_backup.py, soft_policy: the step of
+// soft_value_iteration's backward pass), the states of every batch element in chunks on XLA's
+// threads.
 template <ffi::DataType DT>
 ffi::Error PolicyImpl(ffi::ThreadPool pool, ffi::Buffer<DT> v_next, ffi::Buffer<DT> reward,
                       ffi::Buffer<DT> discount, ffi::Buffer<DT> v_terminal, ffi::Buffer<ffi::S32> succ,
                       ffi::Buffer<DT> prob, ffi::Buffer<ffi::PRED> pmask, ffi::Buffer<ffi::PRED> terminal,
-                      ffi::Buffer<ffi::PRED> dead_end, int32_t causal, int32_t threads, ffi::ResultBuffer<DT> v,
-                      ffi::ResultBuffer<DT> pi, ffi::ResultBuffer<DT> log_pi) {
+                      ffi::Buffer<ffi::PRED> dead_end, int32_t causal, int32_t threads, int32_t batched,
+                      ffi::ResultBuffer<DT> v, ffi::ResultBuffer<DT> pi, ffi::ResultBuffer<DT> log_pi) {
   using T = ffi::NativeType<DT>;
-  Backup<T> k;
+  const int64_t n = batch_size(batched, v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, dead_end);
+  if (n < 0) return ffi::Error::InvalidArgument("soft policy kernel: inconsistent batch axes");
+  BatchedBackup<T> bk;
   int a;
-  ffi::Error err = make_backup<DT>(v_next, reward, discount, succ, prob, pmask, terminal, causal, &k, &a);
+  static constexpr int kPos[7] = {0, 1, 2, 4, 5, 6, 7};
+  ffi::Error err = make_backup<DT>(v_next, reward, discount, succ, prob, pmask, terminal, causal, batched, kPos, n, &bk, &a);
   if (err.failure()) return err;
+  const Backup<T>& k0 = bk.base;
+  const int64_t S = k0.S, AS = a * S;
   // pi or log pi shaped [0]: an output the program does not use, not computed
   const int64_t n_pi = static_cast<int64_t>(pi->element_count());
   const int64_t n_log_pi = static_cast<int64_t>(log_pi->element_count());
-  if (k.G != 1 || static_cast<int64_t>(v_terminal.element_count()) != k.S ||
-      static_cast<int64_t>(dead_end.element_count()) != k.S || (n_pi != 0 && n_pi != a * k.S) ||
-      (n_log_pi != 0 && n_log_pi != a * k.S))
-    return ffi::Error::InvalidArgument("soft policy kernel: v_next, v_terminal, dead_end [S]; pi, log pi [A, S] or [0]");
-  const int64_t size = state_chunk_size(k, a);
-  const int64_t chunks = (k.S + size - 1) / size;
+  if (k0.G != 1 || product(element_dims(v_terminal, bit(batched, 3))) != S ||
+      product(element_dims(dead_end, bit(batched, 8))) != S || static_cast<int64_t>(v->element_count()) != n * S ||
+      (n_pi != 0 && n_pi != n * AS) || (n_log_pi != 0 && n_log_pi != n * AS))
+    return ffi::Error::InvalidArgument("soft policy kernel: v_terminal, dead_end, V [S]; pi, log pi [A, S] or [0]");
+  const int64_t svt = bit(batched, 3) ? S : 0, sde = bit(batched, 8) ? S : 0;
+  const int64_t size = state_chunk_size(k0, a);
+  const int64_t chunks = (S + size - 1) / size;
   const T* vt = v_terminal.typed_data();
   const bool* dead = dead_end.typed_data();
   T* out_v = v->typed_data();
   T* out_pi = n_pi ? pi->typed_data() : nullptr;
   T* out_log_pi = n_log_pi ? log_pi->typed_data() : nullptr;
-  parallel_chunks(pool, threads, chunks, [&](int64_t c) {
-    RunPolicy<T> f{k, vt, dead, c * size, std::min(k.S, (c + 1) * size), out_v, out_pi, out_log_pi};
+  parallel_chunks(pool, threads, n * chunks, [&](int64_t c) {
+    const int64_t m = c / chunks, j = c % chunks;
+    RunPolicy<T> f{bk.at(m), vt + m * svt, dead + m * sde, j * size, std::min(S, (j + 1) * size), out_v + m * S,
+                   out_pi ? out_pi + m * AS : nullptr, out_log_pi ? out_log_pi + m * AS : nullptr};
     dispatch<T, 1>(a, causal != 0, f);
   });
   return ffi::Error::Success();
 }
 
-// The sparse forward step of the visitation (maxent_jax/_push.py, push_rows):
-// out[succ_b(a, s)] += p_b(a, s) x(a, s) over all (b, a, s), in that order (XLA's scatter's),
-// in chunks of that order on XLA's threads: each chunk adds into its own [S] (the first into out),
-// and the chunks' sums are added in their order, so the result does not depend on the threads.
+// One element's forward step: out[succ_b(a, s)] += p_b(a, s) x(a, s) over all (b, a, s), in
+// that order (XLA's scatter's), in chunks of that order: each chunk adds into its own [R] (the
+// first into out), and the chunks' sums are added in their order, so the result does not depend
+// on the threads (pool: the chunks on XLA's threads; null: one after another).
+template <typename T>
+void push_one(ffi::ThreadPool* pool, int32_t threads, const T* xs, const T* p, const int32_t* to, int64_t B,
+              int64_t AS, int64_t R, T* o) {
+  // a chunk's own [R] costs R writes and R adds: chunks of at least 8 R updates
+  const int64_t N = B * AS, size = chunk_size(N, std::max<int64_t>(32768, 8 * R), 1);
+  const int64_t chunks = (N + size - 1) / size;
+  std::vector<T> partial((chunks - 1) * R);
+  auto chunk = [&](int64_t c) {
+    T* dst = c == 0 ? o : partial.data() + (c - 1) * R;
+    for (int64_t s = 0; s < R; ++s) dst[s] = 0;
+    const int64_t lo = c * size, hi = std::min(N, lo + size);
+    for (int64_t b = lo / AS; b < B && b * AS < hi; ++b) {
+      const int64_t j0 = std::max<int64_t>(lo - b * AS, 0), j1 = std::min(hi - b * AS, AS);
+      push_row(p + b * AS, to + b * AS, xs, j0, j1, R, dst);
+    }
+  };
+  if (pool) parallel_chunks(*pool, threads, chunks, chunk);
+  else for (int64_t c = 0; c < chunks; ++c) chunk(c);
+  for (int64_t c = 1; c < chunks; ++c) {
+    const T* src = partial.data() + (c - 1) * R;
+    for (int64_t s = 0; s < R; ++s) o[s] += src[s];
+  }
+}
+
+// The sparse forward step of the visitation (maxent_jax/_push.py, push_rows): x [A, S] pushed
+// along prob / succ [B, A, S] into out [R]; in a batch, the elements run on XLA's threads.
 template <ffi::DataType DT>
 ffi::Error PushImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> prob, ffi::Buffer<ffi::S32> succ,
-                    int32_t threads, ffi::ResultBuffer<DT> out) {
+                    int32_t threads, int32_t batched, ffi::ResultBuffer<DT> out) {
   using T = ffi::NativeType<DT>;
-  auto sd = succ.dimensions();
-  if (sd.size() != 3 || prob.element_count() != succ.element_count() ||
-      static_cast<int64_t>(x.element_count()) != sd[1] * sd[2] ||
-      static_cast<int64_t>(out->element_count()) != sd[2])
-    return ffi::Error::InvalidArgument("push kernel: x [A, S], prob / succ [B, A, S], out [S]");
-  const int64_t B = sd[0], AS = sd[1] * sd[2], S = sd[2];
+  const int64_t n = batch_size(batched, x, prob, succ);
+  if (n < 0) return ffi::Error::InvalidArgument("push kernel: inconsistent batch axes");
+  auto sd = element_dims(succ, bit(batched, 2));
+  if (sd.size() != 3 || product(element_dims(prob, bit(batched, 1))) != product(sd) ||
+      product(element_dims(x, bit(batched, 0))) != sd[1] * sd[2] || out->element_count() % n != 0 ||
+      out->element_count() == 0)
+    return ffi::Error::InvalidArgument("push kernel: x [A, S], prob / succ [B, A, S], out [R]");
+  const int64_t B = sd[0], AS = sd[1] * sd[2], R = static_cast<int64_t>(out->element_count()) / n;
+  const int64_t sx = bit(batched, 0) ? AS : 0, sp = bit(batched, 1) ? B * AS : 0, ss = bit(batched, 2) ? B * AS : 0;
   const T* xs = x.typed_data();
   const T* p = prob.typed_data();
   const int32_t* to = succ.typed_data();
   T* o = out->typed_data();
-  // a chunk's own [S] costs S writes and S adds: chunks of at least 8 S updates
-  const int64_t N = B * AS, size = chunk_size(N, std::max<int64_t>(32768, 8 * S), 1);
-  const int64_t chunks = (N + size - 1) / size;
-  std::vector<T> partial((chunks - 1) * S);
-  parallel_chunks(pool, threads, chunks, [&](int64_t c) {
-    T* dst = c == 0 ? o : partial.data() + (c - 1) * S;
-    for (int64_t s = 0; s < S; ++s) dst[s] = 0;
-    const int64_t lo = c * size, hi = std::min(N, lo + size);
-    for (int64_t b = lo / AS; b < B && b * AS < hi; ++b) {
-      const int64_t j0 = std::max<int64_t>(lo - b * AS, 0), j1 = std::min(hi - b * AS, AS);
-      push_row(p + b * AS, to + b * AS, xs, j0, j1, dst);
-    }
-  });
-  for (int64_t c = 1; c < chunks; ++c) {
-    const T* src = partial.data() + (c - 1) * S;
-    for (int64_t s = 0; s < S; ++s) o[s] += src[s];
+  if (batched == 0) {
+    push_one(&pool, threads, xs, p, to, B, AS, R, o);
+    return ffi::Error::Success();
   }
+  parallel_chunks(pool, threads, n, [&](int64_t m) {
+    push_one<T>(nullptr, 1, xs + m * sx, p + m * sp, to + m * ss, B, AS, R, o + m * R);
+  });
   return ffi::Error::Success();
 }
 
@@ -723,6 +885,7 @@ ffi::Error PushImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> pro
                                     .Arg<ffi::Buffer<DT>>() /* v_terminal */ MJ_MDP_ARGS(DT) \
                                     .Attr<int32_t>("causal")                                \
                                     .Attr<int32_t>("threads")                               \
+                                    .Attr<int32_t>("batched")                               \
                                     .Ret<ffi::Buffer<DT>>())
 
 #define MJ_VJP(name, DT)                                                      \
@@ -733,6 +896,8 @@ ffi::Error PushImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> pro
                                     MJ_STEP_ARGS(DT) MJ_MDP_ARGS(DT)          \
                                     .Attr<int32_t>("causal")                  \
                                     .Attr<int32_t>("threads")                 \
+                                    .Attr<int32_t>("batched")                 \
+                                    .Attr<int32_t>("split")                   \
                                     .Ret<ffi::Buffer<DT>>() /* ct_v_next */   \
                                     .Ret<ffi::Buffer<DT>>() /* ct_reward */   \
                                     .Ret<ffi::Buffer<DT>>()) /* scratch */
@@ -745,6 +910,7 @@ ffi::Error PushImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> pro
                                     .Arg<ffi::Buffer<ffi::PRED>>() /* dead end */           \
                                     .Attr<int32_t>("causal")                                \
                                     .Attr<int32_t>("threads")                               \
+                                    .Attr<int32_t>("batched")                               \
                                     .Ret<ffi::Buffer<DT>>() /* v */                         \
                                     .Ret<ffi::Buffer<DT>>() /* pi */                        \
                                     .Ret<ffi::Buffer<DT>>()) /* log pi */
@@ -757,6 +923,7 @@ ffi::Error PushImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> pro
                                     .Arg<ffi::Buffer<DT>>()       /* prob */\
                                     .Arg<ffi::Buffer<ffi::S32>>() /* succ */\
                                     .Attr<int32_t>("threads")               \
+                                    .Attr<int32_t>("batched")               \
                                     .Ret<ffi::Buffer<DT>>())
 
 // maxent_jax/_kernels/__init__.py compiles this file once per dtype, in parallel (-DMJ_DTYPE_F32,
