@@ -6,37 +6,47 @@ import contextlib
 import os
 
 # The suite's time is mostly XLA compiling many small programs once each (~75% of a heavy test's
-# wall time; jax.monitoring's backend_compile_duration), not running them. Two XLA:CPU options
-# cut that without changing what is computed:
-# * --xla_cpu_use_fusion_emitters=false: XLA:CPU's older loop emitters instead of its MLIR fusion
-#   emitters. Measured (4 compile-heavy tests, serial): 80 s -> 56 s, backend compile 57 s -> 35 s;
-#   a 200-step float32 fit at H = 250 runs as fast (0.89 vs 0.94 s), its gradient is bit-identical
-#   and its fitted weights differ in the 7th digit (float32 rounding of another loop order).
-# * --xla_backend_optimization_level=0 (XLA's default is 3): LLVM does not optimise the emitted
-#   kernels. XLA's own HLO passes (fusion, simplification) still run; LLVM's inlining,
-#   vectorisation and optimising code generation do not (a perf profile of the heaviest test at
-#   level 1: LLVM 31% of the process's samples, XLA's HLO passes 10%, Python 36%).
-#   The full suite (pytest -n 2, this project's 2-core AMD machine): 565-579 s at level 1,
-#   443 s at level 0 everywhere, every test passing at both. The price: the kernels run up to
-#   10x slower (a 150-step highway fit: 1.7 s -> 18 s), so the few tests whose time is running,
-#   not compiling, are marked ``llvm_optimized`` and compile at level 1 (see ``llvm_level``).
-# The tests compare against references with tolerances derived from the computation, so they hold
-# under any of these settings; tests/test_default_compiler.py checks the engine once under XLA's
-# own defaults (level 3, fusion emitters), the code a user's process runs. Set before jax creates
-# its CPU backend (it reads XLA_FLAGS then); a user's own setting of either flag is kept;
-# subprocesses and notebook kernels started by tests inherit os.environ.
-# XLA aborts on a flag it does not know, and the fusion-emitter one is recent: it is set only
-# for jaxlib >= 0.7 (older builds keep their default emitters). Importing jaxlib.version
-# does not start a backend.
-from jaxlib.version import __version__ as _jaxlib_version
+# wall time; jax.monitoring's backend_compile_duration), not running them. Two settings cut that
+# without changing what is computed (the tests compare against references with tolerances derived
+# from the computation, so they hold under any compiler settings; tests/test_default_compiler.py
+# checks the engine once under XLA's own defaults, the code a user's process runs):
+# * jax's public ``jax_disable_most_optimizations``, set through its environment variable so that
+#   the subprocesses and notebook kernels the tests start inherit it: LLVM does not optimise the
+#   emitted kernels (level 0, no expensive passes); XLA's own HLO passes (fusion, simplification)
+#   still run. The kernels then run slower, so the few tests whose time is running, not
+#   compiling, are marked ``llvm_optimized`` and compile with jax's defaults (see ``llvm_level``).
+# * XLA:CPU's older loop emitters instead of its MLIR fusion emitters
+#   (``--xla_cpu_use_fusion_emitters=false``): an XLA flag, and XLA aborts the process on a flag it
+#   does not know (one that is removed, or one an older jaxlib never had), so a one-line program is
+#   first compiled with it in a subprocess and the flag is set only where that succeeds.
+# A user's own setting of either is kept. Both are set before jax creates its CPU backend (it
+# reads XLA_FLAGS then); the probe runs once per test run (xdist's controller loads this file
+# first, its workers inherit os.environ with the result).
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
-SUITE_LLVM_LEVEL = 0
-_FLAGS = [("--xla_backend_optimization_level", str(SUITE_LLVM_LEVEL))]
-if tuple(int(p) for p in _jaxlib_version.split(".")[:2]) >= (0, 7):
-    _FLAGS.append(("--xla_cpu_use_fusion_emitters", "false"))
-for _flag, _value in _FLAGS:
-    if _flag not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_flag}={_value}").strip()
+_FUSION_FLAG = "--xla_cpu_use_fusion_emitters"
+_PROBED = "MAXENT_JAX_TESTS_XLA_FLAGS_PROBED"
+
+
+def _xla_accepts(flag: str) -> bool:
+    """Whether XLA compiles a one-line program with ``flag`` in XLA_FLAGS (in a subprocess)."""
+    import subprocess
+    import sys
+
+    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + flag).strip(),
+               JAX_PLATFORMS="cpu")
+    code = "import jax, jax.numpy as jnp; jax.jit(lambda x: x + 1)(jnp.ones(2)).block_until_ready()"
+    try:
+        return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                              timeout=120).returncode == 0
+    except subprocess.TimeoutExpired:
+        return False
+
+
+if _PROBED not in os.environ:
+    os.environ[_PROBED] = "1"
+    if _FUSION_FLAG not in os.environ.get("XLA_FLAGS", "") and _xla_accepts(f"{_FUSION_FLAG}=false"):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_FUSION_FLAG}=false").strip()
 
 # One run's processes (pytest-xdist's workers, and the subprocesses and notebook kernels the tests
 # start, which inherit os.environ) share jax's persistent compilation cache, in a directory made
@@ -66,42 +76,25 @@ import maxent_jax as mj
 
 @contextlib.contextmanager
 def llvm_level(level: int):
-    """Programs compiled inside the block get XLA's LLVM optimisation level ``level`` instead of
-    the suite's ``SUITE_LLVM_LEVEL``: for tests whose time is running compiled code (long fits,
-    large batches), where level 0's unoptimised kernels would cost more than they save.
-
-    XLA_FLAGS is read once per process, so this sets the level per compilation, on the compile
-    options jax builds for each program (``jax._src.compiler.get_compile_options``; the public
-    ``jax.jit(..., compiler_options=)`` reaches only the caller's own jit, not the library's).
-    A program compiled before the block is reused as it is. Where a jax version lacks that
-    function, or its options another field, the block changes nothing: the tests then run
-    slower, never differently.
+    """Programs compiled inside the block get LLVM's optimisations when ``level`` >= 1 (jax's
+    defaults) and the suite's unoptimised kernels when it is 0: for tests whose time is running
+    compiled code (long fits, large batches), where unoptimised kernels would cost more than they
+    save. Through jax's public ``jax_disable_most_optimizations``, read at each compilation (an
+    on/off switch: level 1 and above mean XLA's default level). A program compiled before the
+    block is reused as it is.
     """
-    from jax._src import compiler
-
-    original = getattr(compiler, "get_compile_options", None)
-    if original is None:
-        yield
-        return
-
-    def with_level(*args, **kwargs):
-        options = original(*args, **kwargs)
-        try:
-            options.executable_build_options.debug_options.xla_backend_optimization_level = level
-        except AttributeError:
-            pass
-        return options
-
-    compiler.get_compile_options = with_level
+    name = "jax_disable_most_optimizations"
+    previous = jax.config.read(name)
+    jax.config.update(name, level == 0)
     try:
         yield
     finally:
-        compiler.get_compile_options = original
+        jax.config.update(name, previous)
 
 
 @pytest.fixture(autouse=True)
 def _llvm_optimized(request):
-    """Tests marked ``llvm_optimized`` compile at LLVM level 1 (see ``llvm_level``)."""
+    """Tests marked ``llvm_optimized`` compile with jax's default optimisations (see ``llvm_level``)."""
     if request.node.get_closest_marker("llvm_optimized") is None:
         yield
     else:

@@ -98,9 +98,12 @@ def test_log_likelihood_is_mean_of_per_trajectory_log_probs(x64, mdp_kind):
     by_hand = [sum(pol[t, s[i, t], a[i, t]] for t in range(L[i])) for i in range(12)]
     np.testing.assert_allclose(lp, by_hand, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(mj.log_likelihood(mdp, r, demos, horizon=6), np.mean(by_hand), rtol=1e-10)
-    # shorter demonstrations are padded to the horizon; the horizon may exceed them
+    # the horizon may exceed the demonstrations: each is scored under the horizon-8 plan's
+    # first L_i steps
     lp_long = mj.trajectory_log_probs(mdp, r, demos, horizon=8)
-    assert lp_long.shape == (12,)
+    pol8 = np.asarray(mj.soft_value_iteration(mdp, r, horizon=8).log_policy)
+    by_hand_long = [sum(pol8[t, s[i, t], a[i, t]] for t in range(L[i])) for i in range(12)]
+    np.testing.assert_allclose(lp_long, by_hand_long, rtol=1e-10, atol=1e-12)
 
 
 def test_infinite_horizon_likelihood_gradient(x64, mdp_kind):

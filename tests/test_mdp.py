@@ -94,5 +94,8 @@ def test_float64_when_x64_is_on(x64):
 
 
 def test_default_is_float32():
-    mdp = mj.TabularMDP(**random_dense(np.random.default_rng(2), 3, 2))
-    assert mdp.transitions.dtype == jnp.float32
+    """Without x64 the arrays are float32 (x64 off here explicitly: JAX_ENABLE_X64=1 in the
+    environment turns it on for the whole process)."""
+    with jax.enable_x64(False):
+        mdp = mj.TabularMDP(**random_dense(np.random.default_rng(2), 3, 2))
+        assert mdp.transitions.dtype == jnp.float32
