@@ -30,8 +30,15 @@ from maxent_jax.planning import reward_to_sa
 Array = jax.Array
 
 
+def _unwrap(optimizer):
+    """The optax transformation of ``train._OptimizerKey`` (the compiled loops' static form of an
+    optimizer, equal for optimizers built alike), or ``optimizer`` itself."""
+    return getattr(optimizer, "optimizer", optimizer)
+
+
 def covers(*, kind, groups, horizon, gradient, optimizer, ll_opts) -> bool:
     """Whether the batched loop serves this configuration (else: ``jax.vmap`` of the fit)."""
+    optimizer = _unwrap(optimizer)
     opts = dict(ll_opts)
     return (kind == "demos" and groups is None and horizon is not None and gradient == "likelihood"
             and not opts.get("receding") and opts.get("mesh") is None
@@ -102,12 +109,15 @@ def run(params, opt_state, mdp, demos, emp, learning_rate, l2, discount, scale, 
     lr = jnp.broadcast_to(learning_rate, (K,))
 
     def update(g, s, p, lr):
-        opt = optimizer if optimizer is not None else optax.adam(lr)
+        opt = _unwrap(optimizer) if optimizer is not None else optax.adam(lr)
         return opt.update(g, s, p)
 
     def step(carry, _):
         P, state = carry
         loss, grads, gap = obj(P)
+        # as train._run: a non-finite reward's loss is NaN, whatever the engine returns
+        reward_ok = _all_finite(jax.vmap(lambda p: apply_fn(p, mdp.features))(P))
+        loss = jnp.where(_all_finite(P) & reward_ok, loss, jnp.nan)
         updates, state = jax.vmap(update)(grads, state, P, lr)
         P_new = optax.apply_updates(P, updates)
         finite = jnp.isfinite(loss) & _all_finite(grads) & _all_finite(P_new)

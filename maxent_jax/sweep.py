@@ -38,7 +38,8 @@ import numpy as np
 import optax
 
 from maxent_jax.likelihood import _prepare
-from maxent_jax.train import _chunking
+from maxent_jax.train import _chunk_done, _chunking, _optimizer_key, _progress_bar, checked_steps
+from maxent_jax.train import resolve_optimizer
 
 __all__ = ["sweep", "SweepResult", "GRID_COLUMNS", "METRIC_COLUMNS"]
 
@@ -51,16 +52,18 @@ class SweepResult(NamedTuple):
     """What ``sweep`` returns; batched leaves have a leading ``[B]`` grid axis.
 
     Attributes:
-      rows: list of B dicts: the grid columns (mdp, learning_rate, l2, temperature, seed) and the
+      rows: list of B dicts: the grid columns (mdp, learning_rate, l2, temperature, seed; no
+        learning_rate with ``optimizer=``, which has its own step size) and the
         metrics (final_loss, min_loss, final_grad_norm, final_feature_gap, finite (bool: every
         step's loss, gradient and parameters finite, ``History.finite``; a diverged point is
         False), train_log_likelihood, plus eval_log_likelihood when ``eval_demos`` was given and evd,
-        the expected value difference, when ``true_reward`` was given).
+        the expected value difference, when ``true_reward`` was given). The last three are NaN
+        for a point that is not ``finite``: a diverged fit has no result to score.
+      grid: dict column -> ``[B]`` NumPy array (as the rows' grid columns).
       params: learned reward parameters, leaves ``[B, ...]``.
       reward: learned (temperature-scaled) reward, ``[B, S]`` or ``[B, S, A]``.
       history: ``History`` with ``[B, steps]`` leaves.
       opt_state: optimizer states, leaves ``[B, ...]`` (to resume or checkpoint).
-      grid: dict column -> ``[B]`` NumPy array, the hyperparameters of each batch element.
     """
 
     rows: list
@@ -193,15 +196,17 @@ def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, tem
         ``reward_fn(params, features)`` (then ``params`` is required).
       params: initial parameters shared by every grid point (default ``reward_model.init`` with
         each point's seed); required with a plain ``reward_fn``.
-      optimizer: any optax ``GradientTransformation`` as for ``fit`` (default Adam at each
-        point's ``learning_rate``).
+      optimizer: any optax ``GradientTransformation``, or ``"adam"`` / ``"lbfgs"``, as for
+        ``fit`` (default Adam at each point's ``learning_rate``); an equal optimizer built anew
+        reuses the compiled programs, as in ``fit``.
       true_reward: optional ``[S]`` / ``[S, A]`` true reward (or a list, one per MDP): adds the
         column ``evd`` (``expected_value_difference`` of the learned reward).
       eval_demos: optional held-out ``Demonstrations`` (or a list, one per MDP): adds
         ``eval_log_likelihood``.
       mesh: optional one-axis ``jax.sharding.Mesh`` to split the grid across its devices.
       chunk_steps: run the steps in compiled chunks of this size (must divide ``steps``).
-      progress: tqdm bar over chunks (library default off).
+      progress: tqdm bar over chunks (library default off; "compiling…" until the first chunk
+        has run, whose time its rate and ETA leave out).
 
     Returns:
       ``SweepResult`` (rows, params, reward, history, opt_state, grid).
@@ -212,8 +217,7 @@ def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, tem
     """
     import maxent_jax as mj
 
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-        raise ValueError(f"sweep: steps must be a positive int, got {steps!r}")
+    steps = checked_steps(steps, "sweep")
     lrs = _values(learning_rate, "learning_rate", positive=True)
     l2s = _values(l2, "l2", nonneg=True)
     temps = _values(temperature, "temperature", positive=True)
@@ -243,10 +247,8 @@ def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, tem
     eval_l = per_mdp(eval_demos, "eval_demos", False)
     true_l = per_mdp(true_reward, "true_reward", False)
     reward_model, params = _model_and_params(reward_model, params, mdps[0])
+    optimizer = resolve_optimizer(optimizer, "sweep")
     if optimizer is not None:
-        if not isinstance(optimizer, optax.GradientTransformation):
-            raise ValueError(f"sweep: optimizer must be an optax GradientTransformation (as for "
-                             f"fit), got {type(optimizer).__name__}")
         if lrs.size > 1:
             raise ValueError("sweep: learning_rate is Adam's, the default optimizer's: with "
                              "optimizer= give one value (or sweep optimizers in a loop)")
@@ -309,23 +311,21 @@ def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, tem
         raise ValueError(f"sweep: discount must be a scalar, got shape {d.shape}")
     # The discount is compiled in as a constant (a traced discount makes XLA's programs ~2x
     # slower on CPU, measured with benchmarks/sweep.py).
+    # an equal optimizer built anew (optax.lbfgs() inline) finds the same compiled programs
     init_fn, chunk_fn, eval_fn = _compiled(reward_model, many, horizon, method, boundary,
-                                           gradient, chunk, mesh, float(d), optimizer)
+                                           gradient, chunk, mesh, float(d),
+                                           _optimizer_key(optimizer))
     params, opt_state = init_fn(hyper[0], keys, idx, env, params)
     histories = []
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=steps, desc=f"sweep ({B} fits)", unit="step")
+    bar = _progress_bar(steps, f"sweep ({B} fits)") if progress else None
     try:
-        for _ in range(steps // chunk):
+        for i in range(steps // chunk):
             params, opt_state, hist = chunk_fn(params, opt_state, hyper[0], hyper[1], hyper[2],
                                                idx, env)
             histories.append(hist)
             if bar is not None:
                 jax.block_until_ready(hist)
-                bar.update(chunk)
+                _chunk_done(bar, i, chunk)
     finally:
         if bar is not None:
             bar.close()
@@ -333,10 +333,12 @@ def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, tem
     ev = eval_fn(params, hyper[2], idx, env)
 
     host = jax.device_get({"history": history, **{k: v for k, v in ev.items() if k != "reward"}})
+    if optimizer is not None:  # the given optimizer has its own step size
+        del grid["learning_rate"]
     rows = []
     for b in range(B):
         row = {c: (int(grid[c][b]) if c in ("mdp", "seed") else float(grid[c][b]))
-               for c in GRID_COLUMNS}
+               for c in GRID_COLUMNS if c in grid}
         loss = np.asarray(host["history"].loss[b])
         row["final_loss"] = float(loss[-1])
         row["min_loss"] = float(np.min(loss)) if np.all(np.isfinite(loss)) else float("nan")
@@ -345,7 +347,9 @@ def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, tem
         row["finite"] = bool(np.all(host["history"].finite[b]))
         for k in ("train_log_likelihood", "eval_log_likelihood", "evd"):
             if k in host:
-                row[k] = float(host[k][b])
+                # a fit that went non-finite on the way has no result to score, whatever its
+                # last parameters evaluate to
+                row[k] = float(host[k][b]) if row["finite"] else float("nan")
         rows.append(row)
     return SweepResult(rows=rows, params=params, reward=ev["reward"], history=history,
                        opt_state=opt_state, grid=grid)
@@ -369,6 +373,8 @@ def _compiled(reward_model, many: bool, horizon, method: str, boundary: str, gra
         base = reward_model
         return mj.RewardModel(base.init, lambda p, f: base.apply(p, f) / temp)
 
+    opt_key, optimizer = optimizer, None if optimizer is None else optimizer.optimizer
+
     def init_point(lr, key, i, env, params0):
         m = select(env, i)[0]
         params = reward_model.init(key, m.features) if params0 is None else params0
@@ -378,7 +384,7 @@ def _compiled(reward_model, many: bool, horizon, method: str, boundary: str, gra
         m, d, _, _ = select(env, i)
         res = mj.fit(m, d, reward_model=scaled(temp), params=params, opt_state=opt_state,
                      learning_rate=lr, l2=l2_, steps=chunk, discount=discount, optimizer=optimizer,
-                     **fit_opts)
+                     implicit=False, **fit_opts)  # one chunk of the steps, not an optimum
         return res.params, res.opt_state, res.history
 
     def eval_point(params, temp, i, env):
@@ -392,7 +398,9 @@ def _compiled(reward_model, many: bool, horizon, method: str, boundary: str, gra
         if tr is not None:
             out["evd"] = mj.expected_value_difference(m, tr, reward, horizon=horizon,
                                                       discount=discount)
-        return out
+        # a non-finite reward scores NaN, whatever the engine makes of it
+        ok = jnp.all(jnp.isfinite(reward))
+        return {k: v if k == "reward" else jnp.where(ok, v, jnp.nan) for k, v in out.items()}
 
     from maxent_jax import _batched_fit
     from maxent_jax.likelihood import segment_length
@@ -414,7 +422,7 @@ def _compiled(reward_model, many: bool, horizon, method: str, boundary: str, gra
             g = jnp.asarray(discount, lr.dtype)
             params, opt_state, hist = _batched_fit.run(
                 params, opt_state, m, d, mj.train._empirical_sa(m, d, horizon, g), lr, l2_, g, 1.0 / temp,
-                apply_fn=reward_model.apply, optimizer=optimizer, horizon=horizon, method=method, boundary=boundary,
+                apply_fn=reward_model.apply, optimizer=opt_key, horizon=horizon, method=method, boundary=boundary,
                 num_steps=chunk, max_iterations=10_000, every=segment_length(horizon, "auto", m))
             return params, opt_state, mj.History(*hist)
 

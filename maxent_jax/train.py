@@ -24,13 +24,16 @@ compiled scan each, and a tqdm bar moves between chunks).
 
 from __future__ import annotations
 
+import collections
 import functools
+import types
 from typing import Any, Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.flatten_util import ravel_pytree
 
 from maxent_jax import _batched_fit
 from maxent_jax import _validation as V
@@ -67,14 +70,164 @@ Array = jax.Array
 GRADIENTS = ("likelihood", "feature_matching")
 
 
+OPTIMIZERS = ("adam", "lbfgs")
+"""The optimizers ``fit`` and ``sweep`` take by name (as ``routing.fit_maxent`` does): ``"adam"``
+is the default, Adam at ``learning_rate``; ``"lbfgs"`` is ``optax.lbfgs()`` (no learning rate)."""
+
+
+def resolve_optimizer(optimizer, where: str = "fit") -> Optional[optax.GradientTransformation]:
+    """``optimizer`` as ``fit`` runs it: None for Adam at ``learning_rate`` (None or ``"adam"``),
+    ``optax.lbfgs()`` for ``"lbfgs"``, an optax ``GradientTransformation`` as it is; ValueError
+    for anything else."""
+    if optimizer is None:
+        return None
+    if isinstance(optimizer, str):
+        if optimizer == "adam":
+            return None
+        if optimizer == "lbfgs":
+            return optax.lbfgs()
+        raise ValueError(f"{where}: optimizer must be an optax GradientTransformation or one of "
+                         f"{OPTIMIZERS}, got {optimizer!r}")
+    if not isinstance(optimizer, optax.GradientTransformation):
+        raise ValueError(f"{where}: optimizer must be an optax GradientTransformation (e.g. "
+                         f"optax.adam(0.05), optax.lbfgs()) or one of {OPTIMIZERS}, got "
+                         f"{type(optimizer).__name__}")
+    return optimizer
+
+
+class _Identity:
+    """A part of an optimizer compared by identity (what the structure cannot see into)."""
+
+    __slots__ = ("obj",)
+
+    def __init__(self, obj):
+        self.obj = obj
+
+    def __hash__(self):
+        return id(self.obj)
+
+    def __eq__(self, other):
+        return isinstance(other, _Identity) and other.obj is self.obj
+
+
+_ARRAY_BY_VALUE = 4096  # larger arrays in an optimizer's closures are compared by identity
+_DEPTH = 64
+
+
+def _structure(x, found, depth=0, active=()):
+    """A hashable description of ``x`` that is equal for two objects that compute alike.
+
+    Functions (optax's ``init`` / ``update`` are closures) by code object, globals, defaults and
+    the contents of their closure cells, recursively; numbers and strings by type and value; NumPy
+    and concrete jax arrays up to ``_ARRAY_BY_VALUE`` entries by dtype, shape and bytes; tuples
+    (named ones with their type), lists, dicts and ``functools.partial`` element by element.
+    Anything else (tracers, larger arrays, objects of other classes) is compared by identity;
+    tracers are also appended to ``found``.
+    """
+    if isinstance(x, (type(None), bool, int, str, bytes)):
+        return (type(x), x)
+    if isinstance(x, float):
+        return (float, x.hex())  # -0.0 and NaN distinct from 0.0 and equal to themselves
+    if isinstance(x, complex):
+        return (complex, x.real.hex(), x.imag.hex())
+    if isinstance(x, jax.core.Tracer):
+        found.append(x)
+        return _Identity(x)
+    if depth > _DEPTH:
+        return _Identity(x)
+    if id(x) in active:
+        return ("cycle", active.index(id(x)))
+    active = active + (id(x),)
+    rec = functools.partial(_structure, found=found, depth=depth + 1, active=active)
+    if isinstance(x, types.FunctionType):
+        cells = []
+        for c in x.__closure__ or ():
+            try:
+                cells.append(rec(c.cell_contents))
+            except ValueError:  # an empty cell
+                cells.append(("empty",))
+        return ("function", x.__code__, _Identity(x.__globals__), rec(x.__defaults__),
+                rec(x.__kwdefaults__), tuple(cells))
+    if isinstance(x, functools.partial):
+        return ("partial", type(x), rec(x.func), rec(x.args), rec(x.keywords))
+    if isinstance(x, types.MethodType):
+        return ("method", rec(x.__func__), rec(x.__self__))
+    if isinstance(x, (tuple, list)):
+        return (type(x), tuple(rec(v) for v in x))
+    if isinstance(x, dict):
+        return (type(x), tuple((rec(k), rec(v)) for k, v in x.items()))
+    if isinstance(x, np.dtype):
+        return (np.dtype, x.str)
+    if isinstance(x, (np.ndarray, np.generic, jax.Array)) and np.size(x) <= _ARRAY_BY_VALUE:
+        a = np.asarray(x)
+        return (type(x), a.dtype.str, a.shape, a.tobytes())
+    return _Identity(x)
+
+
+class _OptimizerKey:
+    """An optimizer as a static argument of the compiled loops: two optimizers built alike
+    (``optax.lbfgs()`` written twice, ``optax.adam(1e-2)`` in a loop) hash and compare equal, so
+    the second ``fit`` reuses the first's compiled program. Equality is that of
+    :func:`_structure`: an optimizer whose closures hold something it cannot compare (an object
+    of another class, an array of more than ``_ARRAY_BY_VALUE`` entries, a tracer) equals
+    another only where they share that very object."""
+
+    __slots__ = ("optimizer", "structure", "tracers", "_hash")
+
+    def __init__(self, optimizer):
+        found = []
+        self.optimizer = optimizer
+        self.structure = _structure(optimizer, found)
+        self.tracers = bool(found)
+        self._hash = hash(self.structure)
+
+    def __hash__(self):
+        return self._hash
+
+    def __eq__(self, other):
+        return isinstance(other, _OptimizerKey) and (
+            other.optimizer is self.optimizer or other.structure == self.structure)
+
+
+_KEYS_KEPT = 32  # distinct optimizers whose compiled loops are kept
+_keys_seen: "collections.OrderedDict[_OptimizerKey, None]" = collections.OrderedDict()
+
+
+def _optimizer_key(optimizer) -> Optional[_OptimizerKey]:
+    """The static-argument form of ``optimizer`` (None stays None). The compiled loops are kept
+    for the last ``_KEYS_KEPT`` distinct optimizers: one more drops the loops' caches (jax keeps
+    each static argument's programs until then), so memory stays bounded however many distinct
+    optimizers a long session builds."""
+    if optimizer is None:
+        return None
+    key = _OptimizerKey(optimizer)
+    if key.tracers:  # built inside a trace: no program outlives it, nothing to remember
+        return key
+    if key in _keys_seen:
+        _keys_seen.move_to_end(key)
+        return key
+    _keys_seen[key] = None
+    if len(_keys_seen) > _KEYS_KEPT:
+        _keys_seen.clear()
+        _keys_seen[key] = None
+        for fn in (_run, _run_restarts, _batched_fit.run):
+            fn.clear_cache()
+    return key
+
+
+def _unwrap(optimizer):
+    return optimizer.optimizer if isinstance(optimizer, _OptimizerKey) else optimizer
+
+
 class History(NamedTuple):
     """Per-step training curves, each ``[steps]``: the loss (negative mean log-likelihood plus the
     L2 term; with ``gradient="feature_matching"``, the MCE dual plus the L2 term: the objective
     whose gradient the step follows, see :func:`loss_and_grad`),
     the gradient's global norm, |E_demo f - E_model f|₂ (or the L1 distance of the occupancies
     when the MDP has no features), and ``finite`` (bool: the loss, the gradient and the updated
-    parameters of that step are all finite). An eager ``fit`` raises at the first non-finite step;
-    under ``jit``/``vmap`` (sweeps) ``finite`` is the only report."""
+    parameters of that step are all finite). The loss of parameters whose reward is not finite is
+    NaN. An eager ``fit`` raises at the first non-finite step; under ``jit``/``vmap`` (sweeps)
+    ``finite`` is the only report."""
 
     loss: Array
     grad_norm: Array
@@ -132,7 +285,7 @@ def _warn_if_restarts_disagree(loss) -> Optional[Array]:
                           f"({vals}; spread {float(spread):.3g}): the objective has several local "
                           "optima or the starts have not converged; the best is returned, and more "
                           "restarts (or a larger restart_scale) may find a better one",
-                          RestartsWarning, stacklevel=3)
+                          RestartsWarning, stacklevel=4)  # fit -> _optimise -> here
     return spread
 
 
@@ -338,7 +491,7 @@ def _objective(mdp, demos, discount, l2, groups=None, *, apply_fn, horizon, meth
 def _run(params, opt_state, mdp, demos, learning_rate, l2, discount, groups=None, *, apply_fn,
          optimizer, horizon, method, boundary, gradient, kind, num_steps, tol, max_iterations,
          ll_opts=()):
-    opt = optimizer if optimizer is not None else optax.adam(learning_rate)
+    opt = _unwrap(optimizer) if optimizer is not None else optax.adam(learning_rate)
     objective = _objective(mdp, demos, discount, l2, groups, apply_fn=apply_fn, horizon=horizon,
                            method=method, boundary=boundary, gradient=gradient, kind=kind, tol=tol,
                            max_iterations=max_iterations, ll_opts=ll_opts)
@@ -349,6 +502,9 @@ def _run(params, opt_state, mdp, demos, learning_rate, l2, discount, groups=None
     def step(carry, _):
         p, s = carry
         loss, grads, gap = objective(p)
+        # A non-finite reward has no likelihood: its loss is NaN, whatever the engine returns.
+        inputs_ok = _all_finite(p) & _all_finite(apply_fn(p, mdp.features))
+        loss = jnp.where(inputs_ok, loss, jnp.nan)
         updates, s = _update(opt, grads, s, p, loss, value_fn)
         p_new = optax.apply_updates(p, updates)
         finite = jnp.isfinite(loss) & _all_finite(grads) & _all_finite(p_new)
@@ -380,7 +536,7 @@ def _batched_options(static, mdp):
     """The keyword arguments of the explicit-batch loop (``_batched_fit``) for ``static`` on
     ``mdp``, or None where it does not cover the configuration."""
     if not _batched_fit.covers(kind=static["kind"], groups=None, horizon=static["horizon"],
-                               gradient=static["gradient"], optimizer=static.get("optimizer"),
+                               gradient=static["gradient"], optimizer=_unwrap(static.get("optimizer")),
                                ll_opts=static["ll_opts"]):
         return None
     return dict(apply_fn=static["apply_fn"], horizon=static["horizon"], method=static["method"],
@@ -610,6 +766,92 @@ def _chunking(steps: int, progress: bool) -> int:
     return steps
 
 
+def checked_steps(steps, where: str = "fit") -> int:
+    """``steps`` as a Python int: a positive integer (NumPy integers included); ValueError else."""
+    if isinstance(steps, (bool, np.bool_)) or not isinstance(steps, (int, np.integer)) or steps < 1:
+        raise ValueError(f"{where}: steps must be a positive int, got {steps!r}")
+    return int(steps)
+
+
+def check_learning_rate(learning_rate, where: str = "fit") -> None:
+    """A concrete ``learning_rate`` (a number or an array of them) must be finite and > 0: a
+    negative one would climb the loss instead of descending it."""
+    if not V.is_concrete(learning_rate):
+        return
+    try:
+        lr = np.asarray(learning_rate, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}: learning_rate must be a number > 0, got {learning_rate!r}") from None
+    if lr.size == 0 or not np.all(np.isfinite(lr)) or np.any(lr <= 0):
+        raise ValueError(f"{where}: learning_rate must be finite and > 0, got "
+                         f"{lr.tolist() if lr.ndim else float(lr)!r}")
+
+
+def _tracers_in(fn) -> bool:
+    """Whether a callable (a reward model's ``apply``) closes over a tracer: fit is then being
+    traced for a derivative or a ``jit`` of the caller even when its arrays are concrete."""
+    found = []
+    _structure(fn, found)
+    return bool(found)
+
+
+_while_cache: "collections.OrderedDict[_OptimizerKey, bool]" = collections.OrderedDict()
+
+
+def _has_while(jaxpr) -> bool:
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "while":
+            return True
+        for v in eqn.params.values():
+            for sub in v if isinstance(v, (tuple, list)) else (v,):
+                inner = getattr(sub, "jaxpr", None)
+                if inner is not None and _has_while(getattr(inner, "jaxpr", inner)):
+                    return True
+    return False
+
+
+def _runs_while_loop(opt, key) -> bool:
+    """Whether ``opt.update`` runs a ``lax.while_loop`` (optax's line searches: ``lbfgs()``),
+    which reverse mode cannot differentiate: traced once on a two-parameter quadratic."""
+    if key is not None and key in _while_cache:
+        return _while_cache[key]
+
+    def update(p):
+        return _update(opt, p, opt.init(p), p, jnp.sum(p**2), lambda q: jnp.sum(q**2))
+
+    out = _has_while(jax.make_jaxpr(update)(jnp.zeros(2, V.float_dtype())).jaxpr)
+    if key is not None and not key.tracers:
+        _while_cache[key] = out
+        while len(_while_cache) > _KEYS_KEPT:
+            _while_cache.popitem(last=False)
+    return out
+
+
+def _progress_bar(total: int, desc: str):
+    """A tqdm bar whose first chunk (where XLA compiles) is labelled instead of timed."""
+    from tqdm.auto import tqdm
+
+    # smoothing=0: the rate is the mean over the timed steps (an exponential average would keep
+    # the compiling chunk's)
+    bar = tqdm(total=total, desc=desc, unit="step", smoothing=0)
+    bar.set_postfix_str("compiling…")
+    return bar
+
+
+def _chunk_done(bar, i: int, chunk: int, *, loss=None) -> None:
+    """Advance the bar by one chunk; after the first (compiling) one, its rate and ETA restart
+    from the steps that follow, so they measure running, not compiling."""
+    bar.update(chunk)
+    if i == 0:
+        bar.initial = bar.n  # tqdm's rate is (n - initial) / elapsed
+        bar.start_t = bar.last_print_t = bar._time()
+        bar.last_print_n = bar.n
+    if loss is not None:
+        bar.set_postfix(loss=loss)
+    else:
+        bar.set_postfix_str("")
+
+
 def _checked_features(mdp):
     """The MDP with finite floating features (integer / boolean ones cast to the float dtype)."""
     f = mdp.features
@@ -696,7 +938,7 @@ def fit(
     discount=1.0,
     reward_model: RewardModel | Callable | None = None,
     params=None,
-    optimizer: Optional[optax.GradientTransformation] = None,
+    optimizer: optax.GradientTransformation | str | None = None,
     learning_rate=0.05,
     steps: int = 200,
     l2=0.0,
@@ -712,6 +954,7 @@ def fit(
     max_iterations: int = 10_000,
     restarts: Optional[int] = None,
     restart_scale: float = 1.0,
+    implicit: Optional[bool] = None,
 ) -> FitResult:
     """Learn reward parameters by maximum (causal) entropy IRL.
 
@@ -741,10 +984,17 @@ def fit(
         ``"feature_matching"``: concave objectives) ``optax.lbfgs()`` is the one to reach for:
         it needs no learning rate and converges in tens of steps where Adam needs hundreds. Its
         line search differentiates ``value_fn`` with ``jax.grad``, which is the gradient
-        ``fit`` uses wherever that is exact (see :func:`loss_and_grad`).
+        ``fit`` uses wherever that is exact (see :func:`loss_and_grad`). Or a name from
+        :data:`OPTIMIZERS`: ``"adam"`` (the default) or ``"lbfgs"`` (``optax.lbfgs()``).
+        Compiled programs are reused for an equal optimizer, not only the same object: two
+        ``optax.lbfgs()`` or ``optax.adam(1e-2)`` written inline compile once (equality looks
+        into the optimizer's closures: code, and numbers, strings and small arrays by value).
+        Closures holding anything else (an object of another class, an array of more than
+        4096 entries, a traced value) are told apart by that object's identity, so a fresh one
+        compiles again. Programs are kept for the last 32 distinct optimizers.
       learning_rate, l2: array leaves (vmap them for sweeps); ``learning_rate`` is used only by the
-        default optimizer.
-      steps: number of optimisation steps (static).
+        default optimizer and must be finite and > 0 (checked when concrete).
+      steps: number of optimisation steps (static): a positive integer (NumPy integers too).
       gradient: ``"likelihood"`` (``jax.grad`` of the log-likelihood) or ``"feature_matching"``
         (not with per-trajectory goals or ``receding``).
       receding, goal_batch_size, checkpoint_every, mesh: as in ``log_likelihood``; with
@@ -752,7 +1002,8 @@ def fit(
         ``History.feature_gap`` comes from ∂LL/∂r = empirical - expected state-action counts).
       key: PRNG key for ``reward_model.init`` and the restarts' starts (default ``PRNGKey(0)``).
       opt_state: optimizer state to resume from (not with ``restarts``).
-      progress: show a tqdm progress bar (off by default).
+      progress: show a tqdm progress bar (off by default); it reads "compiling…" until the first
+        compiled chunk has run, and its rate and ETA count the chunks after it.
       restarts: K >= 1 starts run as one ``vmap`` of the compiled fit. How they are drawn: start
         0 is the plain fit's start (``params`` or ``reward_model.init(key, ...)``); starts 1..K-1
         add independent ``restart_scale · N(0, 1)`` noise to every parameter entry, from
@@ -764,13 +1015,24 @@ def fit(
         ``RESTARTS_RTOL · max(1, |best|)`` warns :class:`RestartsWarning` (eagerly). Use it
         where the objective is not concave (``ziebart2008`` with stochastic dynamics,
         non-linear reward models; see docs/api.md).
+      implicit: how derivatives of the result with respect to what enters ``fit`` (``l2``,
+        the MDP's arrays, values a reward model closes over) are taken when ``fit`` is traced
+        by ``jax.grad`` / ``jax.jvp``. False: through the unrolled optimiser steps (the
+        derivative of these ``steps``). True: implicit differentiation at the optimum,
+        ``d params*/d h = -H⁻¹ ∂(gradient)/∂h`` with ``H`` the Hessian of the objective at the
+        returned parameters (a dense ``[P, P]`` solve: for models of a few hundred parameters);
+        exact only when the fit has converged (the gradient there is ~0), and zero with respect
+        to ``learning_rate`` and the initial ``params``, which do not move an optimum. None
+        (default): True for optimizers whose update runs a ``lax.while_loop`` (the line
+        searches of ``optax.lbfgs()``, which reverse mode cannot go through), else False. See
+        docs/hyperparameters.md.
 
     Returns:
       :class:`FitResult` ``(params, reward, history, opt_state, restarts)``.
 
     Raises:
-      ValueError: bad options, demonstrations, features or initial parameters (eagerly, naming
-        where), ``boundary="goal"`` on an MDP without a terminal state, and (eager calls only) a
+      ValueError: bad options (``steps``, ``learning_rate``, ``optimizer``, ...),
+        demonstrations, features or initial parameters (eagerly, naming where), ``boundary="goal"`` on an MDP without a terminal state, and (eager calls only) a
         loss, gradient or parameter that becomes non-finite, naming the step. Under ``jit`` /
         ``vmap`` the last is reported by ``History.finite`` only.
 
@@ -788,8 +1050,11 @@ def fit(
       >>> int(result.reward.argmax())                  # the demonstrated destination
       8
     """
-    if not isinstance(steps, int) or steps < 1:
-        raise ValueError(f"steps must be a positive int, got {steps!r}")
+    steps = checked_steps(steps, "fit")
+    optimizer = resolve_optimizer(optimizer, "fit")
+    check_learning_rate(learning_rate, "fit")
+    if implicit not in (None, True, False):
+        raise ValueError(f"fit: implicit must be None, True or False, got {implicit!r}")
     if restarts is not None:
         if isinstance(restarts, bool) or not isinstance(restarts, (int, np.integer)) or restarts < 1:
             raise ValueError(f"restarts must be a positive int or None, got {restarts!r}")
@@ -804,29 +1069,73 @@ def fit(
         reward_model=reward_model, params=params, gradient=gradient, key=key, receding=receding,
         goal_batch_size=goal_batch_size, checkpoint_every=checkpoint_every, mesh=mesh)
     opt = optimizer if optimizer is not None else optax.adam(learning_rate)
-    if restarts is not None:
-        params = _restart_starts(params, key, int(restarts), float(restart_scale))
-        starts = params
-        opt_state = jax.vmap(opt.init)(params)
-    elif opt_state is None:
-        opt_state = opt.init(params)
     if V.is_concrete(l2) and float(l2) < 0:
         raise ValueError(f"l2 must be >= 0, got {l2}")
     dtype = V.float_dtype()
-    static = dict(apply_fn=reward_model.apply, optimizer=optimizer, horizon=horizon, method=method,
-                  boundary=boundary, gradient=gradient, kind=kind, tol=float(tol),
+    static = dict(apply_fn=reward_model.apply, optimizer=_optimizer_key(optimizer), horizon=horizon,
+                  method=method, boundary=boundary, gradient=gradient, kind=kind, tol=float(tol),
                   max_iterations=int(max_iterations), ll_opts=ll_opts)
+    no_opt = {k: v for k, v in static.items() if k != "optimizer"}
     lr = jnp.asarray(learning_rate, dtype)
     l2 = jnp.asarray(l2, dtype)
     discount = jnp.asarray(discount, dtype)
+    x0 = params
+
+    def optimise(params, opt_state):
+        if restarts is not None:
+            params = _restart_starts(params, key, int(restarts), float(restart_scale))
+            opt_state = jax.vmap(opt.init)(params)
+        elif opt_state is None:
+            opt_state = opt.init(params)
+        return _optimise(params, opt_state, mdp, demos, lr, l2, discount, groups, static, no_opt,
+                         kind=kind, gradient=gradient, steps=steps, progress=progress,
+                         restarts=restarts, reward_model=reward_model)
+
+    traced = not V.is_concrete(params, mdp, demos, lr, l2, discount, opt_state) or bool(
+        _tracers_in(reward_model.apply) or (static["optimizer"] is not None
+                                            and static["optimizer"].tracers))
+    if implicit is None:
+        implicit = traced and optimizer is not None and _runs_while_loop(opt, static["optimizer"])
+    if not (implicit and traced):
+        return optimise(params, opt_state)
+    # Implicit differentiation at the optimum: the loop runs as custom_root's solve (never
+    # differentiated, so a line search's while_loop is no obstacle) and derivatives come from
+    # the optimality condition grad(params*) = 0.
+    objective = _objective(mdp, demos, discount, l2, groups, **no_opt)
+
+    aux_types = []  # (treedef, dtypes) of the aux, recorded while custom_root traces solve
+
+    def solve(_, guess):
+        res = optimise(guess, opt_state)
+        leaves, treedef = jax.tree_util.tree_flatten(res)
+        aux_types[:] = [treedef, [x.dtype for x in leaves]]
+        # custom_root gives its aux tangents of the aux's own dtype, which jax rejects for
+        # integer and boolean leaves (opt_state's counters, History.finite): they travel as floats
+        return res.params, [x if jnp.issubdtype(x.dtype, jnp.inexact) else x.astype(dtype)
+                            for x in leaves]
+
+    def tangent_solve(g, y):
+        flat, unravel = ravel_pytree(y)
+        hess = jax.jacfwd(lambda v: ravel_pytree(g(unravel(v)))[0])(jnp.zeros_like(flat))
+        return unravel(jnp.linalg.solve(hess, flat))
+
+    params_star, leaves = jax.lax.custom_root(lambda p: objective(p)[1], x0, solve,
+                                              tangent_solve, has_aux=True)
+    treedef, dtypes = aux_types
+    res = jax.tree_util.tree_unflatten(treedef, [jax.lax.stop_gradient(x).astype(t)
+                                                 for x, t in zip(leaves, dtypes)])
+    return res._replace(params=params_star,
+                        reward=reward_model.apply(params_star, mdp.features))
+
+
+def _optimise(params, opt_state, mdp, demos, lr, l2, discount, groups, static, no_opt, *, kind,
+              gradient, steps, progress, restarts, reward_model) -> FitResult:
+    """``fit``'s loop over compiled chunks from ``(params, opt_state)`` (with ``restarts``: their
+    ``[K]`` starts), and the restarts' final objectives and choice of the best."""
+    starts = params
     run = _run if restarts is None else _run_restarts
-
     chunk = _chunking(steps, progress)
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=steps, desc="fit", unit="step")
+    bar = _progress_bar(steps, "fit") if progress else None
     histories = []
     try:
         for i in range(steps // chunk):
@@ -835,17 +1144,19 @@ def fit(
             _raise_if_not_finite(hist, i * chunk)
             histories.append(hist)
             if bar is not None:
-                bar.update(chunk)
-                if V.is_concrete(hist.loss):
-                    bar.set_postfix(loss=f"{float(jnp.min(hist.loss[..., -1])):.4f}")
+                loss = (f"{float(jnp.min(hist.loss[..., -1])):.4f}" if V.is_concrete(hist.loss)
+                        else None)
+                _chunk_done(bar, i, chunk, loss=loss)
     finally:
         if bar is not None:
             bar.close()
     history = History(*(jnp.concatenate(h, axis=-1) for h in zip(*histories)))
     if restarts is None:
         return FitResult(params, reward_model.apply(params, mdp.features), history, opt_state)
-    loss = _final_losses(params, mdp, demos, l2, discount, groups,
-                         **{k: v for k, v in static.items() if k != "optimizer"})
+    # A start that went non-finite on the way has no objective to compare, whatever its last
+    # parameters evaluate to.
+    ok = history.finite.all(axis=-1)
+    loss = jnp.where(ok, _final_losses(params, mdp, demos, l2, discount, groups, **no_opt), jnp.nan)
     penalty = 0.5 * l2 * sum(jnp.sum(x.reshape(x.shape[0], -1) ** 2, axis=1)
                              for x in jax.tree_util.tree_leaves(params))
     if kind != "demos":
@@ -853,12 +1164,13 @@ def fit(
     elif gradient == "likelihood":
         ll = -(loss - penalty)
     else:  # the loss is the MCE dual: the likelihood is its own pass
-        ll = -(_final_losses(params, mdp, demos, l2, discount, groups, **{
-            **{k: v for k, v in static.items() if k != "optimizer"}, "gradient": "likelihood"})
-            - penalty)
+        ll = -(jnp.where(ok, _final_losses(params, mdp, demos, l2, discount, groups,
+                                           **{**no_opt, "gradient": "likelihood"}), jnp.nan)
+               - penalty)
     best = jnp.argmin(jnp.where(jnp.isfinite(loss), loss, jnp.inf))
     pick = functools.partial(jax.tree_util.tree_map, lambda x: x[best])
     best_params = pick(params)
     return FitResult(best_params, reward_model.apply(best_params, mdp.features), pick(history),
-                     pick(opt_state), Restarts(starts, params, history, loss, ll, best,
+                     pick(opt_state), Restarts(starts, params,
+                                               history, loss, ll, best,
                                                _warn_if_restarts_disagree(loss)))
