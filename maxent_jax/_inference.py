@@ -64,6 +64,47 @@ def information(params, mdp, demos, groups, l2, discount, **static):
     return -hess, converged
 
 
+@functools.partial(jax.jit, static_argnames=_STATIC)
+def _information_and_gradient(params, mdp, demos, groups, l2, discount, **static):
+    """:func:`information` and the gradient of :func:`total_log_likelihood` (flattened) from
+    the same pass: ``(info [P, P], grad [P], converged)``."""
+    flat, unravel = ravel_pytree(params)
+
+    def grad(x):
+        g, converged = jax.grad(
+            lambda x: total_log_likelihood(unravel(x), mdp, demos, groups, l2, discount, **static),
+            has_aux=True)(x)
+        return g, (g, converged)
+
+    hess, (g, converged) = jax.jacfwd(grad, has_aux=True)(flat)
+    return -hess, g, converged
+
+
+GRADIENT_SE = 0.1
+"""``standard_errors`` warns when one Newton step from ``params`` (``I⁻¹ ∇``, the way to the
+maximum of a quadratic objective) moves a parameter by more than this many of its standard
+errors: ``params`` is then measurably not the maximum whose curvature the errors describe."""
+
+
+def _warn_if_not_stationary(grad: np.ndarray, cov: np.ndarray, names) -> None:
+    step = cov @ grad
+    se = np.sqrt(np.diag(cov))
+    z = np.abs(step) / np.where(se > 0, se, np.inf)
+    if not z.size or not np.max(z) > GRADIENT_SE:
+        return
+    import warnings
+
+    i = int(np.argmax(z))
+    gain = 0.5 * float(grad @ step)
+    warnings.warn(
+        f"standard_errors: params is not a maximum of the objective: its gradient has norm "
+        f"{float(np.linalg.norm(grad)):.3g} (total log-likelihood per unit of the parameters), "
+        f"and a Newton step would move {names[i]} by {float(z[i]):.3g} standard errors (more than "
+        f"GRADIENT_SE = {GRADIENT_SE}) and raise the total log-likelihood by {gain:.3g}. The "
+        "standard errors describe the curvature at the maximum: fit to convergence first (more "
+        "steps, or optimizer=optax.lbfgs())", UserWarning, stacklevel=3)
+
+
 def parameter_names(params) -> list:
     """The name of each flattened parameter, in ``ravel_pytree`` order: ``params[3]`` for a
     ``[K]`` vector, ``params[0][3]`` / ``params[1]`` for ``(w, b)``, and so on."""
@@ -162,6 +203,17 @@ def covariance(mdp, demos, params, *, horizon, method="causal", boundary="fixed"
     flattened parameters, ``unravel`` (flat ``[P]`` -> pytree like ``params``) and the ``[P]``
     parameter names. Arguments and errors as in :func:`standard_errors` (for the standard error
     of a function of the parameters by the delta method, e.g. a ratio of weights)."""
+    cov, unravel, names, _ = _covariance(
+        mdp, demos, params, horizon=horizon, method=method, boundary=boundary, discount=discount,
+        reward_model=reward_model, l2=l2, tol=tol, max_iterations=max_iterations,
+        receding=receding, goal_batch_size=goal_batch_size, checkpoint_every=checkpoint_every,
+        mesh=mesh, rcond=rcond)
+    return cov, unravel, names
+
+
+def _covariance(mdp, demos, params, *, horizon, method, boundary, discount, reward_model, l2, tol,
+                max_iterations, receding, goal_batch_size, checkpoint_every, mesh, rcond):
+    """:func:`covariance` and the flat gradient of the total objective at ``params``."""
     _checked_inputs(demos, params, l2, rcond)
     mdp, demos, _, reward_model, params, groups, ll_opts = _setup(
         mdp, demos, horizon=horizon, method=method, boundary=boundary, discount=discount,
@@ -170,7 +222,7 @@ def covariance(mdp, demos, params, *, horizon, method="causal", boundary="fixed"
         mesh=mesh)
     dtype = V.float_dtype()
     flat, unravel = ravel_pytree(params)
-    info, converged = information(
+    info, grad, converged = _information_and_gradient(
         params, mdp, demos, groups, jnp.asarray(l2, dtype), jnp.asarray(discount, dtype),
         apply_fn=reward_model.apply, horizon=horizon, method=method, boundary=boundary,
         tol=float(tol), max_iterations=int(max_iterations), ll_opts=ll_opts)
@@ -185,7 +237,7 @@ def covariance(mdp, demos, params, *, horizon, method="causal", boundary="fixed"
     names = parameter_names(params)
     w, v = _check_information(info, names, reward_model.apply, rcond)
     cov = (v / w) @ v.T
-    return cov, unravel, names
+    return cov, unravel, names, np.asarray(grad, np.float64)
 
 
 def standard_errors(
@@ -231,6 +283,12 @@ def standard_errors(
     Returns:
       A pytree like ``params`` (float, ≥ 0).
 
+    Warns:
+      UserWarning: ``params`` is not a maximum of the objective: one Newton step from it
+        (``I⁻¹ ∇``) would move some parameter by more than :data:`GRADIENT_SE` (0.1) of its
+        standard errors. The message names the gradient's norm, that parameter and the
+        log-likelihood the step would gain; fit to convergence first.
+
     Raises:
       ValueError: what :func:`fit` rejects; demonstrations that are not ``Demonstrations``; no
         ``params``; ``l2`` not a finite number ≥ 0; traced inputs (it runs eagerly); a singular
@@ -238,9 +296,10 @@ def standard_errors(
         the demonstrations do not determine, e.g. two identical feature columns); an information
         that is not positive definite (``params`` is not a maximum).
     """
-    cov, unravel, _ = covariance(
+    cov, unravel, names, grad = _covariance(
         mdp, demos, params, horizon=horizon, method=method, boundary=boundary, discount=discount,
         reward_model=reward_model, l2=l2, tol=tol, max_iterations=max_iterations,
         receding=receding, goal_batch_size=goal_batch_size, checkpoint_every=checkpoint_every,
         mesh=mesh, rcond=rcond)
+    _warn_if_not_stationary(grad, cov, names)
     return unravel(jnp.asarray(np.sqrt(np.diag(cov))))  # unravel casts to the params' dtypes
