@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from maxent_jax import Demonstrations, log_likelihood, trajectory_log_probs, value_iteration
+from maxent_jax._validation import float_dtype
 
 from .drivers import Trips, route_actions, validate_trips
 from .features import RouteFeatures, route_mdp
@@ -133,7 +134,7 @@ class MaxEntRoutes:
 
 def initial_costs(feats: RouteFeatures, *, per_minute: float = 10.0) -> np.ndarray:
     """A start for the costs: travel time only (``per_minute`` nats per minute)."""
-    theta = np.zeros(feats.num_features, np.float32)
+    theta = np.zeros(feats.num_features, float_dtype())
     theta[feats.index("time")] = per_minute
     return theta
 
@@ -146,9 +147,10 @@ def _minimize(value_and_grad, theta0, *, optimizer: str, steps: int, learning_ra
     Returns (theta, objective per evaluation, gradient norm per evaluation).
     """
     vals, norms = [], []
+    dtype = float_dtype()
 
     def loss(th):
-        val, g = value_and_grad(jnp.asarray(th, jnp.float32))
+        val, g = value_and_grad(jnp.asarray(th, dtype))
         val, g = float(val), np.asarray(g, np.float64)
         th = np.asarray(th, np.float64)
         grad = -g + l2 * th
@@ -168,15 +170,15 @@ def _minimize(value_and_grad, theta0, *, optimizer: str, steps: int, learning_ra
         import optax
 
         opt = optax.adam(learning_rate)
-        theta = jnp.asarray(theta0, jnp.float32)
+        theta = jnp.asarray(theta0, dtype)
         state = opt.init(theta)
         for _ in range(steps):
             _, grad = loss(np.asarray(theta))
-            updates, state = opt.update(jnp.asarray(grad, jnp.float32), state, theta)
+            updates, state = opt.update(jnp.asarray(grad, dtype), state, theta)
             theta = optax.apply_updates(theta, updates)
     else:
         raise ValueError(f"optimizer must be 'lbfgs' or 'adam', got {optimizer!r}")
-    return np.asarray(theta, np.float32), np.array(vals), np.array(norms)
+    return np.asarray(theta, dtype), np.array(vals), np.array(norms)
 
 
 def fit_maxent(net: RoadNetwork, feats: RouteFeatures, trips: Trips, *, steps: int = 100,
@@ -193,8 +195,12 @@ def fit_maxent(net: RoadNetwork, feats: RouteFeatures, trips: Trips, *, steps: i
     Adam steps of ``learning_rate``). ``core_options`` (``goal_batch_size``,
     ``checkpoint_every``, ``mesh``) go to the core, see :func:`objective_fn`.
     """
+    from maxent_jax.train import OPTIMIZERS
+
     if steps < 1:
         raise ValueError(f"fit_maxent: steps must be >= 1, got {steps}")
+    if optimizer not in OPTIMIZERS:  # the names maxent_jax.fit takes too
+        raise ValueError(f"fit_maxent: optimizer must be one of {OPTIMIZERS}, got {optimizer!r}")
     if receding and horizon is None:
         raise ValueError("fit_maxent: receding=True (RHIP) needs the planning horizon H as "
                          "horizon=")
@@ -210,7 +216,7 @@ def fit_objective(value_and_grad, T: int, feats: RouteFeatures, *, steps: int = 
                   boundary: str = "goal", receding: bool = False, theta0=None,
                   progress=None) -> MaxEntRoutes:
     """:func:`fit_maxent` on an objective from :func:`objective_fn` (reuses its compilation)."""
-    theta = initial_costs(feats) if theta0 is None else np.asarray(theta0, np.float32)
+    theta = initial_costs(feats) if theta0 is None else np.asarray(theta0, float_dtype())
     theta, vals, norms = _minimize(value_and_grad, theta, optimizer=optimizer, steps=steps,
                                    learning_rate=learning_rate, l2=l2, progress=progress)
     return MaxEntRoutes(theta, T, vals, norms, boundary, receding)
@@ -228,7 +234,7 @@ def maxent_log_probs(theta, feats: RouteFeatures, net: RoadNetwork, trips: Trips
         raise ValueError("maxent_log_probs: receding=True (RHIP) needs horizon=H")
     demos, T = make_batch(trips, net, feats, horizon=horizon, receding=receding)
     mdp = route_mdp(feats)
-    reward = costs_to_reward(jnp.asarray(theta, jnp.float32), mdp.features)
+    reward = costs_to_reward(jnp.asarray(theta, mdp.features.dtype), mdp.features)
     return np.asarray(trajectory_log_probs(mdp, reward, demos, horizon=T, method="ziebart2008",
                                            boundary=boundary, receding=receding,
                                            **core_options))
@@ -307,7 +313,7 @@ def planned_routes(feats: RouteFeatures, cost_sa, origins, goals, *, horizon: in
     """
     mdp = route_mdp(feats)
     goals = np.asarray(goals)
-    paths = np.asarray(_planned_paths(mdp, jnp.asarray(cost_sa, jnp.float32),
+    paths = np.asarray(_planned_paths(mdp, jnp.asarray(cost_sa, mdp.features.dtype),
                                       jnp.asarray(origins, jnp.int32),
                                       jnp.asarray(goals, jnp.int32), horizon=int(horizon)))
     return tuple(trim_at_goal(p, int(g)) for p, g in zip(paths, goals))

@@ -244,6 +244,9 @@ class RoadNetwork:
 _MAX_SPEED_MS = 70.0
 
 
+_SEGMENT_KEYS = ("id", "length", "speed", "start", "end")  # the keys from_records requires
+
+
 def from_records(segments: Sequence[dict], transitions: Sequence[dict], *,
                  name: str = "network") -> RoadNetwork:
     """Build a network from plain records (segment dicts and transition dicts by segment id).
@@ -266,8 +269,21 @@ def from_records(segments: Sequence[dict], transitions: Sequence[dict], *,
         geometry); an unknown name raises ValueError listing the accepted names;
       - ``signal``: optional bool, a traffic light on the move (default False).
     A transition naming an unknown segment raises ValueError (a dangling reference) naming the
-    transition and the id.
+    transition and the id; a record without a required key (a segment's ``id``, ``length``,
+    ``speed``, ``start`` or ``end``, a transition's ``from`` or ``to``) raises ValueError naming
+    the record and the key.
     """
+    for i, seg in enumerate(segments):
+        missing = [k for k in _SEGMENT_KEYS if k not in seg]
+        if missing:
+            which = f"segment {seg['id']!r}" if "id" in seg else f"segment record {i}"
+            raise ValueError(f"{name}: {which} lacks {', '.join(map(repr, missing))} (every "
+                             f"segment needs {', '.join(_SEGMENT_KEYS)}; start and end are the "
+                             "(x, y) of its junctions in metres)")
+    for k, t in enumerate(transitions):
+        missing = [e for e in ("from", "to") if e not in t]
+        if missing:
+            raise ValueError(f"{name}: transition {k} ({t!r}) lacks {', '.join(map(repr, missing))}")
     ids = [str(s["id"]) for s in segments]
     index = {x: i for i, x in enumerate(ids)}
     if len(index) != len(ids):
