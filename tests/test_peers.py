@@ -149,9 +149,19 @@ def test_generators_are_valid_mdps_and_sample_valid_demos():
         pc.make_mdp("torus", 3)
 
 
-def test_bandwidth_and_bytes_model():
-    bw = pc.memcpy_bandwidth(nbytes=8 * 2**20, reps=2)
-    assert 1e8 < bw < 1e13
+def test_bandwidth_and_bytes_model(monkeypatch):
+    # a fake clock whose copies take 1, 3, 2 and 5 ms: the best copy (1 ms) moves 2 x nbytes
+    ends = iter([1e-3, 3e-3, 2e-3, 5e-3])
+    calls = []
+
+    def clock():
+        calls.append(None)
+        return 0.0 if len(calls) % 2 else next(ends)
+
+    monkeypatch.setattr(pc.time, "perf_counter", clock)
+    nbytes = 8 * 2**20
+    assert pc.memcpy_bandwidth(nbytes=nbytes, reps=4) == pytest.approx(2 * nbytes / 1e-3)
+    assert len(calls) == 8
     m = pc.random_sparse(100, 4, 4)
     assert pc.pass_bytes(m, 10, 4) == 2 * 10 * 100 * 4 * 4 * (4 + 8)
     d = pc.dense_random(8, 2)
