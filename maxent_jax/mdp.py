@@ -78,8 +78,10 @@ def _max_and_sum_exp(terms):
 
 
 def log_probabilities(p: Array) -> Array:
-    """log p, NEG where p = 0 (no NaN or -inf in values or gradients)."""
-    return jnp.where(p > 0, jnp.log(jnp.where(p > 0, p, 1.0)), V.NEG)
+    """log p, NEG where p = 0 (no NaN or -inf in values or gradients for p >= 0); a NaN p
+    stays NaN, as jnp's log would give it."""
+    zero = p <= 0
+    return jnp.where(zero, V.NEG, jnp.log(jnp.where(zero, 1.0, p)))
 
 
 def logsumexp_list(terms):

@@ -165,14 +165,15 @@ def backup_inputs(ops, r_as: Array, discount, method: str):
 def _q_values(reward, cont, discount):
     """Q = reward + discount · continuation, NEG where impossible: at masked actions (reward
     NEG) and where the action leads only to impossible values (Q <= IMPOSSIBLE). Per action
-    (lists) or on planes (arrays)."""
+    (lists) or on planes (arrays). Only Q <= IMPOSSIBLE is snapped: a NaN (from a NaN or an
+    inf - inf in the inputs) stays NaN, as jnp arithmetic would carry it."""
     if not isinstance(reward, list):
         q = reward + discount * cont
-        return jnp.where(q > V.IMPOSSIBLE, q, V.NEG)
+        return jnp.where(q <= V.IMPOSSIBLE, V.NEG, q)
     out = []
     for r, c in zip(reward, cont):
         q = r + discount * c
-        out.append(jnp.where(q > V.IMPOSSIBLE, q, V.NEG))
+        out.append(jnp.where(q <= V.IMPOSSIBLE, V.NEG, q))
     return out
 
 
@@ -426,7 +427,8 @@ def shortest_path_values(mdp, r_sa, discount, is_goal, *, max_iterations: int) -
         def body(c):
             k, v, _ = c
             v_new = bellman(v)
-            return k + 1, v_new, jnp.any(v_new != v)
+            # NaN != NaN: a NaN value that repeats is no change (it would run the sweeps to the cap)
+            return k + 1, v_new, jnp.any((v_new != v) & ~(jnp.isnan(v_new) & jnp.isnan(v)))
 
         return jax.lax.while_loop(cond, body, (jnp.array(0), v0, jnp.array(True)))[1]
 
@@ -701,15 +703,19 @@ def soft_value_iteration(
 
 def _hard_backup(mdp, r_sa, v_next, discount, v_terminal=0.0):
     q = r_sa + discount * mdp.expected_next(v_next)
-    q = jnp.where(mdp.mask & (q > V.IMPOSSIBLE), q, V.NEG)
+    q = jnp.where(~mdp.mask | (q <= V.IMPOSSIBLE), V.NEG, q)  # a NaN stays NaN (see _q_values)
     v = jnp.where(mdp.terminal_mask, v_terminal, q.max(-1))
     return q, v
 
 
 def _greedy(mdp, q):
     ops = mdp.planes()
-    a = jnp.argmax(jnp.where(ops.policy_mask.T, q, -jnp.inf), axis=-1)
-    return jnp.where(ops.dead_end[:, None], 0.0, jax.nn.one_hot(a, q.shape[-1], dtype=q.dtype))
+    x = jnp.where(ops.policy_mask.T, q, -jnp.inf)
+    a = jnp.argmax(x, axis=-1)
+    policy = jax.nn.one_hot(a, q.shape[-1], dtype=q.dtype)
+    # argmax picks some action from a NaN row; the policy of NaN values is NaN
+    policy = jnp.where(jnp.isnan(x).any(-1, keepdims=True), jnp.nan, policy)
+    return jnp.where(ops.dead_end[:, None], 0.0, policy)
 
 
 @functools.partial(jax.jit, static_argnames=("horizon", "boundary", "tol", "max_iterations"))

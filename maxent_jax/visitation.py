@@ -68,8 +68,9 @@ def _check_policy(mdp, policy, ndim: int, batched: bool = False) -> None:
 
 def _decisions(ops, d: Array, pi_as: Array) -> Array:
     """State-action mass ``[A, S]`` of the decisions taken from state mass ``d`` ``[S]``
-    (action planes, ``ops = mdp.planes()``)."""
-    return jnp.where(ops.terminal, 0.0, d * pi_as)
+    (action planes, ``ops = mdp.planes()``); none at terminal states (as d · 0, so that a NaN
+    mass stays NaN)."""
+    return d * jnp.where(ops.terminal, 0.0, pi_as)
 
 
 def _step(ops, d: Array, pi_as: Array):
