@@ -393,6 +393,15 @@ def _library() -> Path:
 
     if existing() is not None:
         return out
+    try:
+        return _build_locked(command, flags, directory, out, existing, failed)
+    except OSError as e:  # the lock or the temporary directory: a full or read-only disk
+        raise _BuildFailure("cache", f"{directory}: {e.strerror or e}") from None
+
+
+def _build_locked(command, flags, directory: Path, out: Path, existing, failed) -> Path:
+    import jax
+
     with _exclusive(out.with_suffix(".lock")):
         if existing() is not None:  # built by another process while this one waited
             return out
@@ -432,6 +441,7 @@ def _library() -> Path:
 
 def _smoke_env(library) -> dict:
     env = dict(os.environ, MAXENT_JAX_NATIVE="1", JAX_PLATFORMS="cpu")
+    env.pop("PYTHONWARNINGS", None)  # "error" would fail the test on any library's deprecation warning
     env[_LIBRARY_VAR] = str(library)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(Path(_PACKAGE_ROOT).parent), env.get("PYTHONPATH")) if p)
     # The test compiles a few small XLA programs; LLVM's optimisations cost most of that time and
