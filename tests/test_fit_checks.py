@@ -123,7 +123,7 @@ def test_standard_errors_warn_away_from_the_optimum(x64):
     mdp = mj.TabularMDP(**random_dense(rng, 4, 2, num_features=2))
     pol = mj.soft_value_iteration(mdp, mdp.features @ jnp.array([1.0, -0.7]), horizon=3).policy
     demos = mj.sample_demonstrations(jax.random.PRNGKey(0), mdp, pol, num_trajectories=40)
-    at = mj.fit(mdp, demos, horizon=3, steps=30, optimizer="lbfgs").params
+    at = mj.fit(mdp, demos, horizon=3, steps=30, optimizer=optax.lbfgs()).params
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         se = mj.standard_errors(mdp, demos, at, horizon=3)
