@@ -2,6 +2,8 @@
 #   python3 -m pip install -e ".[docs]"   (also in the "test" extra)
 #   mkdocs serve                          # http://127.0.0.1:8000, rebuilt on every edit
 #   mkdocs build --strict                 # into site/; tests/test_docs.py runs this
+# The getting-started page is notebooks/quickstart.ipynb (docs/quickstart.ipynb is a link to it),
+# executed at every build by mkdocs-jupyter: an error in a cell fails the build.
 site_name: maxent-jax
 site_description: Differentiable Maximum Entropy and Maximum Causal Entropy IRL in JAX
 docs_dir: docs
@@ -49,7 +51,13 @@ markdown_extensions:
 
 plugins:
   - search
-  - autorefs
+  - autorefs:
+      resolve_closest: true
+  - mkdocs-jupyter:
+      include: ["quickstart.ipynb"]
+      execute: true
+      allow_errors: false
+      include_source: true
   - mkdocstrings:
       default_handler: python
       handlers:
@@ -57,7 +65,7 @@ plugins:
           paths: [.]                  # the package in this checkout, not an installed copy
           options:
             extensions:
-              - docs/_ext/sphinx_roles.py   # :func:`x` in docstrings -> `x`
+              - docs/_ext/sphinx_roles.py   # :func:`x` in docstrings -> a link to x
             docstring_style: google
             docstring_options:
               # the docstrings leave types to the signatures and group parameters ("src, dst:"),
@@ -81,16 +89,25 @@ plugins:
 
 nav:
   - Home: index.md
+  - Getting started: quickstart.ipynb
   - Guides:
       - Overview: overview.md
+      - How to choose: choosing.md
+      - Your own MDP and demonstrations: own_mdp.md
+      - Custom reward models: reward_models.md
+      - Evaluating a learned reward: evaluating.md
+      - Performance and scaling: performance.md
       - Conventions (core contract): api.md
-      - Coming from imitation: imitation.md
       - Researchers' workflow: workflow.md
       - "Hyperparameter gradients, standard errors": hyperparameters.md
       - Several devices: sharding.md
+      - Coming from imitation: imitation.md
+      - FAQ and troubleshooting: faq.md
+  - Results:
       - Route modelling: routing.md
       - "Driving: intersection, objectworld": driving.md
       - "Driving: highway-env, gymnasium": driving_highway.md
+      - Benchmarks: benchmarks.md
   - API reference:
       - reference/index.md
       - MDPs and demonstrations: reference/mdp.md
@@ -105,4 +122,7 @@ nav:
       - Plotting: reference/plotting.md
       - Environments: reference/envs.md
       - Routing: reference/routing.md
-  - Benchmarks: benchmarks.md
+      - Command line: reference/commands.md
+  - About:
+      - Citation: citation.md
+      - Changelog: changelog.md

@@ -22,6 +22,9 @@ import math
 import sys
 from typing import Callable, Optional, Sequence
 
+__all__ = ["SUBCOMMANDS", "check_range", "discount_factor", "main", "nonnegative_float", "nonnegative_int",
+           "positive_float", "positive_int", "probability"]
+
 # --------------------------------------------------------------------------------------------
 # Argument types shared by the subcommands' parsers. An ``argparse`` ``type=`` that raises
 # ``ArgumentTypeError`` gives the usage line, "error: argument --size: ..." and exit status 2;

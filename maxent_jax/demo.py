@@ -22,6 +22,8 @@ import maxent_jax as mj
 from maxent_jax.cli import nonnegative_int, positive_float, positive_int, probability
 from maxent_jax.envs.gridworlds import grid_coordinates, gridworld
 
+__all__ = ["FEATURE_NAMES", "default_features", "main"]
+
 FEATURE_NAMES = ("goal", "puddle", "row / size", "col / size")
 
 

@@ -3,18 +3,21 @@
 * ``mkdocs build --strict`` (mkdocs.yml at the repository root) fails on a broken link between
   docs pages, a missing anchor, a page left out of the nav, or an API-reference entry
   (``::: maxent_jax.x``) that does not resolve or does not render.
-* Every name in ``maxent_jax.__all__`` and in the ``__all__`` of the public submodules has an entry
-  in the built reference.
+* Every name in the ``__all__`` of every public module (tests/test_public_api.py says which those
+  are) has an entry in the built reference, under that module or under one that re-exports it;
+  Sphinx roles in docstrings (:func:`fit`) render as links.
 * Every parameter a docstring's ``Args:`` names exists in the signature (griffe's own check is off
   in mkdocs.yml because the docstrings group parameters: ``horizon, method: as in ...``).
 * The ``Examples:`` sections of the docstrings run as doctests.
+* README.md starts with the set-up commands that .ci/run runs; LICENSE and CITATION.cff match
+  pyproject.toml.
 """
 
 from __future__ import annotations
 
-import ast
 import doctest
 import importlib
+import inspect
 import os
 import pathlib
 import re
@@ -22,28 +25,17 @@ import subprocess
 import sys
 
 import pytest
+from test_public_api import module_paths, public_modules, static_all
 
 import maxent_jax
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "maxent_jax"
-
-# the public submodules with their own reference entries (their __all__ is read from the source)
-SUBMODULES = ("routing", "sweep", "sharding", "plotting", "envs.toy_text")
 # what must carry a runnable example
 MUST_HAVE_EXAMPLES = (
     "soft_value_iteration", "state_visitation", "log_likelihood", "fit", "Demonstrations",
     "TabularMDP", "SparseMDP", "sample_demonstrations", "linear_reward",
 )
-
-
-def _static_all(module: str) -> list[str]:
-    path = PACKAGE.joinpath(*module.split("."))
-    path = path / "__init__.py" if path.is_dir() else path.with_suffix(".py")
-    for node in ast.parse(path.read_text()).body:
-        if isinstance(node, ast.Assign) and any(getattr(t, "id", None) == "__all__" for t in node.targets):
-            return list(ast.literal_eval(node.value))
-    raise AssertionError(f"maxent_jax.{module} has no __all__")
 
 
 @pytest.fixture(scope="module")
@@ -65,13 +57,40 @@ def test_docs_build_strict(site):
     assert (site / "reference" / "index.html").exists()
 
 
-def test_reference_names_every_public_object(site):
+def _reference_ids(site) -> set[str]:
     html = "\n".join(p.read_text() for p in (site / "reference").rglob("*.html"))
-    wanted = [f"maxent_jax.{n}" for n in maxent_jax.__all__]
-    for module in SUBMODULES:
-        wanted += [f"maxent_jax.{module}.{n}" for n in _static_all(module)]
-    missing = [n for n in wanted if f'id="{n}"' not in html]
+    return set(re.findall(r'id="(maxent_jax(?:\.\w+)*)"', html))
+
+
+def test_reference_names_every_public_object(site):
+    """Each name of each public module's __all__ has an entry: under that module's path, or under
+    another public module that exports the same object (``maxent_jax.fit`` for
+    ``maxent_jax.train.fit``)."""
+    ids = _reference_ids(site)
+    paths = module_paths()
+    modules = {m: importlib.import_module(m) for m in public_modules()}
+    missing, checked = [], 0
+    for name, module in modules.items():
+        for n in static_all(paths[name]) or []:
+            obj = getattr(module, n)
+            where = {f"{name}.{n}"} | {f"{other}.{n}" for other, mod in modules.items()
+                                       if getattr(mod, n, None) is obj}
+            if inspect.ismodule(obj):
+                where.add(obj.__name__)
+            checked += 1
+            if not where & ids:
+                missing.append(f"{name}.{n}")
+    assert checked > 150
     assert not missing, f"not in the API reference (docs/reference/*.md): {missing}"
+
+
+def test_docstring_cross_references_are_links(site):
+    """:class:`Demonstrations` in fit's docstring (docs/_ext/sphinx_roles.py) is a link to its
+    entry, not inline code."""
+    html = (site / "reference" / "fit" / "index.html").read_text()
+    links = re.findall(r'<a class="autorefs autorefs-internal"[^>]*href="([^"]+)"[^>]*><code>Demonstrations</code></a>', html)
+    assert links and all("mdp/#maxent_jax.Demonstrations" in h for h in links), links
+    assert ":class:`" not in html and ":func:`" not in html
 
 
 def test_documented_parameters_exist():
@@ -165,3 +184,32 @@ def test_links_outside_the_site_resolve(page):
             if anchor not in slugs:
                 bad.append(f"{target}: no heading with that anchor")
     assert not bad, f"broken links in {page}: {bad}"
+
+
+def test_readme_starts_with_the_commands_ci_runs():
+    """The README's first code block is the two set-up commands, and .ci/run runs the second: the
+    same install and the same test command."""
+    readme = (ROOT / "README.md").read_text()
+    first = re.search(r"```bash\n(.*?)```", readme, re.S)
+    assert first and readme.index(first.group(0)) < readme.index("## "), "the commands come first"
+    commands = [line for line in first.group(1).splitlines() if line and not line.startswith("#")]
+    assert len(commands) == 2
+    assert commands[0].endswith("python3 -m maxent_jax.demo")
+    install, test = commands[1].split(" && ")
+    ci = (ROOT / ".ci" / "run").read_text().splitlines()
+    assert install in [line.replace(" --quiet", "") for line in ci], (install, ci)
+    assert test in ci and test == "python3 -m pytest -n 2 -q"
+
+
+def test_license_and_citation_match_pyproject():
+    import tomllib
+    import yaml
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert project["license"]["text"] == "Apache-2.0"
+    license_text = (ROOT / "LICENSE").read_text()
+    assert "Apache License" in license_text and "Version 2.0, January 2004" in license_text
+    assert "END OF TERMS AND CONDITIONS" in license_text
+    cff = yaml.safe_load((ROOT / "CITATION.cff").read_text())
+    assert cff["license"] == project["license"]["text"]
+    assert cff["version"] == project["version"] == maxent_jax.__version__

@@ -1,9 +1,12 @@
 """Every notebook in notebooks/ runs top to bottom (nbclient), so none of them rots.
 
-Each notebook executes in a fresh python3 kernel whose working directory is notebooks/, with the
+The quickstart notebook is the documentation's getting-started page (docs/quickstart.ipynb links
+to it): ``mkdocs build --strict`` in tests/test_docs.py executes it and fails on an error in any
+cell, so it is not run a second time here. Each other notebook executes in a fresh python3 kernel whose working directory is notebooks/, with the
 repository on PYTHONPATH (so a checkout works without installation) and matplotlib on the
 inline backend (headless, as a reader's kernel: figures become PNG outputs, which are counted). The
-python code blocks of docs/imitation.md run too, in one namespace, in the order they appear.
+python code blocks of the guides in DOC_PAGES run too, each page in one namespace, in the order
+the blocks appear.
 """
 
 import os
@@ -11,21 +14,37 @@ import pathlib
 import re
 
 import pytest
-from conftest import SUITE_LLVM_LEVEL
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
-NOTEBOOKS = sorted((REPO / "notebooks").glob("*.ipynb"))
-DOC_PAGES = [REPO / "docs" / "imitation.md"]
+ALL_NOTEBOOKS = sorted((REPO / "notebooks").glob("*.ipynb"))
+QUICKSTART = REPO / "notebooks" / "quickstart.ipynb"
+NOTEBOOKS = [p for p in ALL_NOTEBOOKS if p != QUICKSTART]
+DOC_PAGES = [REPO / "docs" / name for name in ("imitation.md", "own_mdp.md", "reward_models.md", "evaluating.md")]
 # notebooks whose point is their figures: at least this many PNG outputs
 MIN_IMAGES = {"highway.ipynb": 2}
-# notebooks whose time is running long fits, not compiling: their kernels compile at LLVM level 1,
-# not the suite's level 0 (tests/conftest.py). Measured here, one notebook alone, CPU seconds:
-# intersection 45 at level 0 vs 28 at level 1, routes 32 vs 22.
+# notebooks whose time is running long fits, not compiling: their kernels compile with jax's
+# default optimisations, not the suite's unoptimised LLVM kernels (tests/conftest.py)
 RUNTIME_BOUND = {"intersection.ipynb", "routes.ipynb"}
 
 
-def test_the_quickstart_notebook_exists():
-    assert (REPO / "notebooks" / "quickstart.ipynb") in NOTEBOOKS
+def test_notebooks_are_valid_and_the_site_executes_the_quickstart():
+    """Every notebook is valid nbformat with code cells and a python3 kernel; the site's
+    getting-started page is the quickstart notebook itself, executed by the docs build."""
+    import nbformat
+    import yaml
+
+    assert QUICKSTART in ALL_NOTEBOOKS and len(NOTEBOOKS) >= 3
+    for path in ALL_NOTEBOOKS:
+        nb = nbformat.read(path, as_version=4)
+        nbformat.validate(nb)
+        assert any(c.cell_type == "code" for c in nb.cells), path.name
+        assert nb.metadata.get("kernelspec", {}).get("name") == "python3", path.name
+    assert (REPO / "docs" / "quickstart.ipynb").resolve() == QUICKSTART.resolve()
+    config = yaml.load((REPO / "mkdocs.yml").read_text(), Loader=yaml.BaseLoader)
+    [jupyter] = [p["mkdocs-jupyter"] for p in config["plugins"] if isinstance(p, dict) and "mkdocs-jupyter" in p]
+    assert jupyter["execute"] == "true" and jupyter["allow_errors"] == "false", jupyter
+    assert "quickstart.ipynb" in jupyter["include"]
+    assert {"Getting started": "quickstart.ipynb"} in config["nav"]
 
 
 @pytest.mark.slow
@@ -38,9 +57,8 @@ def test_notebook_runs_top_to_bottom(path, monkeypatch):
     # not Agg: under Agg plt.show() renders nothing, and MIN_IMAGES checks the figures exist
     monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
     monkeypatch.setenv("JAX_PLATFORMS", os.environ.get("JAX_PLATFORMS", "cpu"))
-    if path.name in RUNTIME_BOUND:  # replaces the suite's own flag only: a user's level is kept
-        monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", "").replace(
-            f"--xla_backend_optimization_level={SUITE_LLVM_LEVEL}", "--xla_backend_optimization_level=1"))
+    if path.name in RUNTIME_BOUND:
+        monkeypatch.setenv("JAX_DISABLE_MOST_OPTIMIZATIONS", "0")
     nb = nbformat.read(path, as_version=4)
     client = NotebookClient(nb, timeout=600, kernel_name="python3",
                             resources={"metadata": {"path": str(path.parent)}})

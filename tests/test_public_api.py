@@ -1,0 +1,203 @@
+"""The public surface: which modules are public, that each declares it with ``__all__``, that every
+name in it exists, and that no module reaches into another public module's underscore names.
+
+A module is public when no part of its dotted name starts with ``_``. Its ``__all__`` is what a
+user may rely on; tests/test_docs.py checks that each of those names has an entry in the built
+API reference. The source is read with ``ast``, so an import inside a function counts too.
+
+Two lists record what is not yet clean. Each may only shrink: a test fails when a new entry
+would be needed and also when an entry is no longer needed (then delete it from the list).
+"""
+
+from __future__ import annotations
+
+import ast
+import importlib
+import pathlib
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1] / "maxent_jax"
+
+# scripts run as ``python3 -m maxent_jax.experiments.<name>`` (documented by their --help and the
+# guides), not imported: no __all__ needed
+SCRIPTS = ("maxent_jax.experiments",)
+
+# public modules without __all__ (their public names are re-exported by maxent_jax or
+# maxent_jax.routing, where the reference documents them)
+MISSING_ALL = {
+    "maxent_jax.demonstrations",
+    "maxent_jax.metrics",
+    "maxent_jax.rewards",
+    "maxent_jax.sampling",
+    "maxent_jax.routing.baselines",
+    "maxent_jax.routing.city",
+    "maxent_jax.routing.destination",
+    "maxent_jax.routing.drivers",
+    "maxent_jax.routing.features",
+    "maxent_jax.routing.metrics",
+    "maxent_jax.routing.network",
+}
+
+# (importing module, public module, underscore name) for the imports that reach into another
+# public module's private names: engine code that belongs in a private module
+KNOWN_PRIVATE_IMPORTS = {
+    ('maxent_jax._batched_fit', 'maxent_jax.batched', '_log_probs_batch'),
+    ('maxent_jax._batched_fit', 'maxent_jax.batched', '_soft_batch'),
+    ('maxent_jax._batched_fit', 'maxent_jax.visitation', '_forward_batched'),
+    ('maxent_jax._batching', 'maxent_jax.mdp', '_DensePlanes'),
+    ('maxent_jax._batching', 'maxent_jax.mdp', '_SparsePlanes'),
+    ('maxent_jax._batching', 'maxent_jax.mdp', '_UNROLL'),
+    ('maxent_jax._inference', 'maxent_jax.rewards', '_linear_apply'),
+    ('maxent_jax._inference', 'maxent_jax.rewards', '_linear_bias_apply'),
+    ('maxent_jax._inference', 'maxent_jax.rewards', '_linear_bias_inert_apply'),
+    ('maxent_jax._inference', 'maxent_jax.train', '_setup'),
+    ('maxent_jax.batched', 'maxent_jax.likelihood', '_finite_log_probs_batched'),
+    ('maxent_jax.batched', 'maxent_jax.likelihood', '_finite_log_probs_plain'),
+    ('maxent_jax.batched', 'maxent_jax.likelihood', '_finite_log_probs_stacked'),
+    ('maxent_jax.batched', 'maxent_jax.likelihood', '_prepare'),
+    ('maxent_jax.batched', 'maxent_jax.planning', '_soft_finite_batched'),
+    ('maxent_jax.batched', 'maxent_jax.planning', '_soft_finite_plain'),
+    ('maxent_jax.batched', 'maxent_jax.planning', '_soft_finite_stacked'),
+    ('maxent_jax.batched', 'maxent_jax.planning', '_soft_infinite'),
+    ('maxent_jax.batched', 'maxent_jax.visitation', '_check_policy'),
+    ('maxent_jax.batched', 'maxent_jax.visitation', '_forward_batched'),
+    ('maxent_jax.batched', 'maxent_jax.visitation', '_forward_plain'),
+    ('maxent_jax.batched', 'maxent_jax.visitation', '_forward_stacked'),
+    ('maxent_jax.batched', 'maxent_jax.visitation', '_initial'),
+    ('maxent_jax.envs.binaryworld', 'maxent_jax.envs.objectworld', '_check_int'),
+    ('maxent_jax.likelihood', 'maxent_jax.planning', '_soft_infinite'),
+    ('maxent_jax.planning', 'maxent_jax.mdp', '_SparsePlanes'),
+    ('maxent_jax.routing.baselines', 'maxent_jax.routing.maxent', '_minimize'),
+    ('maxent_jax.sampling', 'maxent_jax.visitation', '_check_policy'),
+    ('maxent_jax.sampling', 'maxent_jax.visitation', '_initial'),
+    ('maxent_jax.sweep', 'maxent_jax.likelihood', '_prepare'),
+    ('maxent_jax.sweep', 'maxent_jax.train', '_checked_features'),
+    ('maxent_jax.sweep', 'maxent_jax.train', '_checked_params'),
+    ('maxent_jax.sweep', 'maxent_jax.train', '_chunk_done'),
+    ('maxent_jax.sweep', 'maxent_jax.train', '_chunking'),
+    ('maxent_jax.sweep', 'maxent_jax.train', '_optimizer_key'),
+    ('maxent_jax.sweep', 'maxent_jax.train', '_progress_bar'),
+    ('maxent_jax.train', 'maxent_jax.likelihood', '_prepare'),
+    ('maxent_jax.train', 'maxent_jax.rewards', '_LINEAR_BIAS'),
+    ('maxent_jax.train', 'maxent_jax.rewards', '_LINEAR_BIAS_INERT'),
+    ('maxent_jax.train', 'maxent_jax.rewards', '_linear_apply'),
+    ('maxent_jax.visitation', 'maxent_jax.planning', '_fixed_point_iterate'),
+    ('maxent_jax.visitation', 'maxent_jax.planning', '_float_flag'),
+}
+
+
+def module_paths() -> dict[str, pathlib.Path]:
+    out = {}
+    for path in sorted(ROOT.rglob("*.py")):
+        parts = ("maxent_jax",) + path.relative_to(ROOT).with_suffix("").parts
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        out[".".join(parts)] = path
+    return out
+
+
+def is_public(name: str) -> bool:
+    return not any(part.startswith("_") for part in name.split("."))
+
+
+def public_modules() -> list[str]:
+    return [m for m in module_paths() if is_public(m) and not m.startswith(SCRIPTS)]
+
+
+def static_all(path: pathlib.Path):
+    for node in ast.parse(path.read_text()).body:
+        if isinstance(node, ast.Assign) and any(getattr(t, "id", None) == "__all__" for t in node.targets):
+            return list(ast.literal_eval(node.value))
+    return None
+
+
+def test_public_modules_are_found():
+    mods = public_modules()
+    for name in ("maxent_jax", "maxent_jax.batched", "maxent_jax.checkpoint", "maxent_jax.sweep",
+                 "maxent_jax.envs.gridworlds", "maxent_jax.envs.highway", "maxent_jax.routing.plot"):
+        assert name in mods
+    assert not any(m.startswith("maxent_jax._") for m in mods)
+
+
+def test_every_public_module_has_all():
+    paths = module_paths()
+    missing = {m for m in public_modules() if static_all(paths[m]) is None}
+    assert not missing - MISSING_ALL, f"public modules without __all__: {sorted(missing - MISSING_ALL)}"
+    assert not MISSING_ALL - missing, f"these now have __all__: delete them from MISSING_ALL: {sorted(MISSING_ALL - missing)}"
+
+
+@pytest.mark.parametrize("module", public_modules())
+def test_all_names_exist_and_are_unique(module):
+    names = static_all(module_paths()[module])
+    if names is None:
+        pytest.skip("no __all__ (MISSING_ALL)")
+    mod = importlib.import_module(module)
+    assert len(names) == len(set(names)), f"{module}.__all__ repeats a name"
+    absent = [n for n in names if not hasattr(mod, n)]
+    assert not absent, f"{module}.__all__ names what it does not define: {absent}"
+    private = [n for n in names if n.startswith("_")]
+    assert not private, f"{module}.__all__ exports underscore names: {private}"
+
+
+def _target(importer: str, path: pathlib.Path, node: ast.ImportFrom) -> str:
+    if not node.level:
+        return node.module or ""
+    package = importer if path.name == "__init__.py" else importer.rsplit(".", 1)[0]
+    base = package.split(".")[: len(package.split(".")) - node.level + 1]
+    return ".".join(base + ([node.module] if node.module else []))
+
+
+def private_imports(paths: dict[str, pathlib.Path]) -> set[tuple[str, str, str]]:
+    """``(importer, public module, name)`` for every ``from public import _name`` and every
+    ``public_alias._name`` in the package, the importer being another module."""
+    found = set()
+    for importer, path in paths.items():
+        tree = ast.parse(path.read_text())
+        aliases = {}  # local name -> the package module it is bound to
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                for a in node.names:
+                    if a.name in paths and a.asname:
+                        aliases[a.asname] = a.name
+            elif isinstance(node, ast.ImportFrom):
+                target = _target(importer, path, node)
+                for a in node.names:
+                    sub = f"{target}.{a.name}"
+                    if sub in paths:
+                        aliases[a.asname or a.name] = sub
+                    elif (target in paths and target != importer and is_public(target)
+                          and a.name.startswith("_") and not a.name.startswith("__")):
+                        found.add((importer, target, a.name))
+        for node in ast.walk(tree):
+            if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name)
+                    and node.attr.startswith("_") and not node.attr.startswith("__")):
+                target = aliases.get(node.value.id)
+                if (target and target != importer and is_public(target)
+                        and f"{target}.{node.attr}" not in paths):  # a private submodule
+                    found.add((importer, target, node.attr))
+    return found
+
+
+def test_the_private_import_finder_finds_both_forms(tmp_path):
+    pkg = tmp_path / "maxent_jax"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "planning.py").write_text("def _helper(): pass\n")
+    (pkg / "_engine.py").write_text("def _inner(): pass\n")
+    (pkg / "a.py").write_text("from maxent_jax.planning import _helper\n")
+    (pkg / "b.py").write_text("from maxent_jax import planning\nplanning._helper()\n")
+    (pkg / "c.py").write_text("from . import _engine\n_engine._inner()\nfrom maxent_jax._engine import _inner\n")
+    paths = {"maxent_jax": pkg / "__init__.py", **{f"maxent_jax.{p.stem}": p for p in pkg.glob("[!_]*.py")},
+             "maxent_jax._engine": pkg / "_engine.py"}
+    assert private_imports(paths) == {("maxent_jax.a", "maxent_jax.planning", "_helper"),
+                                      ("maxent_jax.b", "maxent_jax.planning", "_helper")}
+
+
+def test_no_module_imports_another_public_modules_private_names():
+    found = private_imports(module_paths())
+    new = found - KNOWN_PRIVATE_IMPORTS
+    gone = KNOWN_PRIVATE_IMPORTS - found
+    assert not new, ("imports of another public module's underscore names (move the name to a "
+                     f"private module, or make it public): {sorted(new)}")
+    assert not gone, f"fixed: delete these from KNOWN_PRIVATE_IMPORTS: {sorted(gone)}"
