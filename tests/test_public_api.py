@@ -201,3 +201,21 @@ def test_no_module_imports_another_public_modules_private_names():
     assert not new, ("imports of another public module's underscore names (move the name to a "
                      f"private module, or make it public): {sorted(new)}")
     assert not gone, f"fixed: delete these from KNOWN_PRIVATE_IMPORTS: {sorted(gone)}"
+
+
+def test_import_paths_in_use_keep_working():
+    from maxent_jax.envs.gridworld import grid_coordinates  # the module's former name
+    from maxent_jax.envs.gridworld import gridworld as gridworld_too
+
+    import maxent_jax
+    from maxent_jax import batched, checkpoint, envs, plotting, routing, sharding, sweep  # noqa: F401
+    from maxent_jax.envs import gridworld
+    from maxent_jax.routing import plot
+
+    assert callable(gridworld) and gridworld is gridworld_too is envs.gridworlds.gridworld
+    assert envs.gridworld is gridworld  # the function, not a module, as before
+    assert envs.gridworlds.grid_coordinates is grid_coordinates
+    assert importlib.import_module("maxent_jax.envs.gridworlds") is envs.gridworlds
+    assert routing.plot is plot and "plot" in routing.__all__
+    assert {"time_costs", "candidate_log_partitions"} <= set(routing.__all__)
+    assert maxent_jax.batched is batched
