@@ -209,7 +209,7 @@ def _log_probs_scan(ops, r_as, v_T, discount, xs, *, horizon, method, every, pol
 
     def step(v_next, x):
         s_t, a_t, m_t = x
-        if policy_at is None and ops.per_action:
+        if policy_at is None and (ops.per_action or value is not None):
             # the step's value alone: the native backup where it applies, and the log-policy at
             # the demonstrated states from V_{t+1}
             lp = log_policy_from_next(ops, inputs, v_next, discount, s_t, a_t, method)

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from maxent_jax import _backup, _batching
+from maxent_jax import _backup, _kernels, _batching
 from maxent_jax import _goals
 from maxent_jax import _validation as V
 from maxent_jax.mdp import _SparsePlanes, max_exps_and_total
@@ -224,7 +224,8 @@ def soft_value_per_action(ops, inputs, discount, method: str, v_terminal=0.0):
     """``v_next -> soft_backup(ops, ..., v_next, ...).v``, the value of the backup alone, as a
     function whose forward and reverse steps are one native loop each on CPU
     (``maxent_jax/_backup.py``), for a sparse MDP whose backups run per action (``inputs``: its
-    :func:`backup_inputs`, one array ``[S]`` per action): plain planes (values ``[S]``), or batch
+    :func:`backup_inputs`, one array ``[S]`` per action) or, where the kernels take its sizes on
+    CPU, on stacked planes (``inputs`` ``[A, S]``): plain planes (values ``[S]``), or batch
     planes of G columns sharing the reward and the discount (values ``[S, G]``: the destinations
     of a goal chunk, ``inputs`` ``[S, 1]`` each); None where that does not apply (stacked
     planes, a dense MDP, ``ziebart2008`` with several successors per action, a reward or
@@ -233,13 +234,16 @@ def soft_value_per_action(ops, inputs, discount, method: str, v_terminal=0.0):
     Why: the backward scans of the likelihood keep only V of each step, and XLA:CPU ran reverse
     mode of the jnp backup as ~17 loops over the states per step (benchmarks/README.md)."""
     batch = type(ops) is _batching._SparseBatchPlanes
-    if not (batch or type(ops) is _SparsePlanes) or not ops.per_action:
+    if not (batch or type(ops) is _SparsePlanes):
         return None
     succ = ops.successors
     causal = method == "causal"
     if not causal and succ.shape[0] != 1:
         return None
-    reward = jnp.stack(inputs)
+    if not ops.per_action and not (_kernels.available()
+                                   and _backup.kernels_cover(ops.num_actions, succ.shape[0], method)):
+        return None  # the planes' jnp backup, which XLA runs faster than the primitive's jnp lowering
+    reward = jnp.stack(inputs) if isinstance(inputs, list) else inputs
     S, dtype = ops.num_states, reward.dtype
     d = jnp.asarray(discount, dtype)
     v_T = jnp.asarray(v_terminal, dtype)
