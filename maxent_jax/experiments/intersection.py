@@ -92,7 +92,7 @@ def learn(env: ix.Intersection, demos, *, method: str, horizon: int, steps: int 
     tried = []
     t0 = time.perf_counter()
     if starts is None:
-        start = jnp.asarray(START + (0.0,) * (K - len(START)), jnp.float32)
+        start = jnp.asarray(START + (0.0,) * (K - len(START)), mdp.features.dtype)
         with warnings.catch_warnings():  # the starts disagree (two basins): reported as spread
             warnings.simplefilter("ignore", mj.RestartsWarning)
             res = mj.fit(mdp, demos, horizon=horizon, method=method, params=start,

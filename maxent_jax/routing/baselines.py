@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from maxent_jax import value_iteration
-from maxent_jax._validation import IMPOSSIBLE, NEG
+from maxent_jax._validation import IMPOSSIBLE, NEG, float_dtype
 
 from .drivers import Trips
 from .features import RouteFeatures, route_mdp
@@ -41,12 +41,12 @@ from .network import RoadNetwork
 
 def time_costs(feats: RouteFeatures) -> np.ndarray:
     """`[S, A]` transition costs of the time-based model (minutes of the entered segment)."""
-    return feats.features[..., feats.index("time")]
+    return feats.features[..., feats.index("time")].astype(float_dtype())
 
 
 def linear_costs(theta, feats: RouteFeatures) -> np.ndarray:
     """`[S, A]` costs ``theta . f(s, a)``."""
-    return np.einsum("sak,k->sa", feats.features, np.asarray(theta, np.float32))
+    return np.einsum("sak,k->sa", feats.features, np.asarray(theta, float_dtype()))
 
 
 def _route_counts(demos, features):
@@ -105,13 +105,14 @@ def fit_mmp(net: RoadNetwork, feats: RouteFeatures, trips: Trips, *, steps: int 
     demos, T = make_batch(trips, net, feats, horizon=horizon)
     mdp = route_mdp(feats)
     counts = _route_counts(demos, mdp.features)
-    length_km = jnp.asarray(net.length / 1000.0, jnp.float32)
-    theta = jnp.asarray(initial_costs(feats) if theta0 is None else theta0, jnp.float32)
+    dtype = mdp.features.dtype
+    length_km = jnp.asarray(net.length / 1000.0, dtype)
+    theta = jnp.asarray(initial_costs(feats) if theta0 is None else theta0, dtype)
     avg = jnp.zeros_like(theta)
     hist = []
     for k in range(steps):
         g, hinge = _mmp_subgradient(theta, mdp, demos, counts, length_km,
-                                    jnp.float32(loss_per_km), horizon=T)
+                                    jnp.asarray(loss_per_km, dtype), horizon=T)
         hist.append(float(hinge + 0.5 * l2 * theta @ theta))
         theta = theta - learning_rate / np.sqrt(k + 1.0) * (l2 * theta + g)
         avg = avg + (theta - avg) / (k + 1.0)
@@ -138,7 +139,7 @@ def _action_log_policy(theta, mdp, v_star):
     """`[S, A]` log pi(a | s) ∝ Q*(s, a) = -theta . f(s, a) + V*(s') (impossible moves: NEG)."""
     succ = mdp.successors[..., 0]
     q = costs_to_reward(theta, mdp.features) + v_star[succ]
-    ok = mdp.action_mask & (v_star[succ] > IMPOSSIBLE)
+    ok = mdp.action_mask & ~(v_star[succ] <= IMPOSSIBLE)  # a NaN value stays NaN
     return jax.nn.log_softmax(jnp.where(ok, q, NEG), axis=-1)
 
 
@@ -168,7 +169,7 @@ def fit_action(net: RoadNetwork, feats: RouteFeatures, trips: Trips, *, steps: i
     demos, T = make_batch(trips, net, feats, horizon=horizon)
     mdp = route_mdp(feats)
     unique, index = _goal_index(demos)
-    theta = initial_costs(feats) if theta0 is None else np.asarray(theta0, np.float32)
+    theta = initial_costs(feats) if theta0 is None else np.asarray(theta0, float_dtype())
 
     vg = jax.jit(jax.value_and_grad(  # arrays as arguments: no constant folding
         lambda x, m, d, u, i: jnp.mean(action_log_probs(x, m, d, u, i, horizon=T))))
@@ -194,7 +195,7 @@ def action_best_routes(theta, feats: RouteFeatures, origins, goals, *, horizon: 
     (the cheapest route under the costs -log pi)."""
     mdp = route_mdp(feats)
     unique, index = np.unique(np.asarray(goals), return_inverse=True)
-    nll = _action_nll(jnp.asarray(theta, jnp.float32), mdp, jnp.asarray(unique, jnp.int32),
+    nll = _action_nll(jnp.asarray(theta, mdp.features.dtype), mdp, jnp.asarray(unique, jnp.int32),
                       horizon=int(horizon))
     return planned_routes(feats, nll[jnp.asarray(index.ravel())], origins, goals,
                           horizon=horizon)
@@ -205,5 +206,6 @@ def action_route_log_probs(theta, feats: RouteFeatures, net: RoadNetwork, trips:
     """`[N]` log-probability of ``trips`` under the action-based model."""
     demos, T = make_batch(trips, net, feats, horizon=horizon)
     unique, index = _goal_index(demos)
-    return np.asarray(action_log_probs(jnp.asarray(theta, jnp.float32), route_mdp(feats), demos,
+    mdp = route_mdp(feats)
+    return np.asarray(action_log_probs(jnp.asarray(theta, mdp.features.dtype), mdp, demos,
                                        unique, index, horizon=T))

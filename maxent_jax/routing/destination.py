@@ -44,7 +44,8 @@ def candidate_log_partitions(theta, feats: RouteFeatures, candidates, *, horizon
     The core's :func:`maxent_jax.soft_value_iteration` (``method="ziebart2008"``,
     ``boundary="goal"``, ``goal=g``), one backward pass per candidate.
     """
-    return np.asarray(_log_partitions(jnp.asarray(theta, jnp.float32), route_mdp(feats),
+    mdp = route_mdp(feats)
+    return np.asarray(_log_partitions(jnp.asarray(theta, mdp.features.dtype), mdp,
                                       jnp.asarray(candidates, jnp.int32), horizon=int(horizon)))
 
 
