@@ -50,7 +50,7 @@ from jax.extend.core import Primitive
 from jax.interpreters import ad, batching, mlir
 from jax.interpreters import partial_eval as pe
 
-from maxent_jax import _kernels
+from maxent_jax import _kernels, _spmd
 from maxent_jax import _validation as V
 from maxent_jax._push import take_rows
 from maxent_jax.mdp import SparseMDP, backs_up_per_action, max_exps_and_total
@@ -266,6 +266,9 @@ def _native_lowering(kind, plain_lowering, split):
         if parts is not None and native_lowering_on(ctx) and kernel_runs(*parts[0], causal=causal, more=parts[1]):
             targets = _kernels.targets()
             if targets is not None:
+                sharded = _spmd.lower_sharded(ctx, kind, args, dict(causal=causal, batch=batch, **params), plain_lowering)
+                if sharded is not None:
+                    return sharded
                 dtype = "f32" if np.dtype(ctx.avals_in[0].dtype) == np.float32 else "f64"
                 attrs = dict(causal=np.int32(causal), threads=np.int32(_kernels.threads()), batched=batch_mask(flags))
                 if kind == "policy":
@@ -273,9 +276,25 @@ def _native_lowering(kind, plain_lowering, split):
                 if kind == "vjp":
                     return _vjp_kernel_lowering(targets[kind, dtype], ctx, args, attrs, parts[0], causal=causal)
                 return jax.ffi.ffi_lowering(targets[kind, dtype])(ctx, *args, **attrs)
+        elif any(flags) and native_lowering_on(ctx):
+            warn_batch_falls_off(kind, ctx.avals_in)
         return plain_lowering(ctx, *args, causal=causal, batch=batch, **params)
 
     return lowering
+
+
+_WARNED_BATCHES = set()
+
+
+def warn_batch_falls_off(kind: str, avals) -> None:
+    """One warning per kernel and process where a vmapped call runs the jnp definition although
+    the kernels are on (shapes or dtypes the kernel does not take; docs/api.md, "Batching")."""
+    if kind in _WARNED_BATCHES:
+        return
+    _WARNED_BATCHES.add(kind)
+    shapes = ", ".join(f"{a.dtype}{list(a.shape)}" for a in avals)
+    _kernels._warn(f"maxent_jax: a vmapped {kind} step of these operands ({shapes}) runs XLA's jnp definition, "
+                   "not the native kernel, which does not take them (docs/api.md, 'Batching')")
 
 
 # The reverse step runs in two chunks of states (on two threads where XLA has them) from this
@@ -377,6 +396,7 @@ mlir.register_lowering(_policy_p, _native_lowering(
     platform="cpu")
 mlir.register_lowering(_vjp_p, _native_lowering(
     "vjp", _plain_vjp_lowering, lambda a: (a[1:], (a[0],))), platform="cpu")
+_spmd.register(_value_p, _policy_p, _vjp_p)  # under SPMD the lowerings partition the kernels
 
 
 def _unbatch(ct, batched, out_batched):

@@ -222,3 +222,16 @@ def test_non_finite_inputs_give_what_jnp_gives_in_every_lane(kind, bad, dtype, x
         np.testing.assert_allclose(np.where(np.isnan(a), 0, a), np.where(np.isnan(b), 0, b), rtol=tol, atol=tol)
 
     jax.tree.map(same, got, want)
+
+
+def test_a_vmapped_call_the_kernels_do_not_take_warns_once_and_runs_jnp(x64, monkeypatch):
+    """Nine actions (the kernels take at most eight): the vmapped value step runs the jnp
+    definition, with one warning naming the operands, and equals the loop."""
+    monkeypatch.setattr(_backup, "_WARNED_BATCHES", set())
+    p = _problem(6, 20, 9, 2, dtype="float64", N=3)
+    axes = ({k: (0 if k in BATCHED_KEYS else None) for k in p},)
+    with pytest.warns(RuntimeWarning, match="vmapped value step"):
+        f = jax.jit(jax.vmap(_value, in_axes=axes))
+        text = f.lower(p).as_text()
+    assert "MjSoftBackupValue" not in text
+    np.testing.assert_allclose(f(p), _loop(_value, p, 3, BATCHED_KEYS), rtol=1e-12, atol=1e-12)
