@@ -212,3 +212,17 @@ def test_sweep_takes_what_fit_takes_and_reports_finite(problem):
         sweep(mdp, demos, horizon=T, optimizer=opt, learning_rate=[0.1, 0.2], steps=STEPS)
     with pytest.raises(ValueError, match="GradientTransformation"):
         sweep(mdp, demos, horizon=T, optimizer=optax.adam, steps=STEPS)
+
+
+def test_an_equal_optimizer_built_anew_reuses_the_compiled_sweep(problem):
+    """``optimizer=optax.sgd(0.1)`` written again finds the first sweep's programs (no trace, no
+    compile), and its table equals the first's."""
+    import optax
+    from test_fit_recompile import compile_events
+
+    mdp, demos, _ = problem
+    first = sweep(mdp, demos, horizon=T, optimizer=optax.sgd(0.1), l2=[0.0, 0.5], steps=STEPS)
+    with compile_events() as counts:
+        again = sweep(mdp, demos, horizon=T, optimizer=optax.sgd(0.1), l2=[0.0, 0.5], steps=STEPS)
+    assert not counts, f"the second sweep compiled: {dict(counts)}"
+    assert again.rows == first.rows
