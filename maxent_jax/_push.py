@@ -21,7 +21,7 @@ import numpy as np
 from jax.extend.core import Primitive
 from jax.interpreters import ad, batching, mlir
 
-from maxent_jax import _kernels
+from maxent_jax import _kernels, _spmd
 
 Array = jax.Array
 
@@ -92,12 +92,17 @@ def _push_lowering_cpu(ctx, x, prob, succ, *, num_rows, batch=()):
             and ax.shape == asucc.shape[1:] and num_rows >= 1):
         targets = _kernels.targets()
         if targets is not None:
+            sharded = _spmd.lower_sharded(ctx, "push", (x, prob, succ), {"num_rows": num_rows, "batch": batch},
+                                          _plain_push_lowering)
+            if sharded is not None:
+                return sharded
             return jax.ffi.ffi_lowering(targets["push", "f32" if dtype == np.float32 else "f64"])(
                 ctx, x, prob, succ, threads=np.int32(_kernels.threads()), batched=batch_mask(flags))
     return _plain_push_lowering(ctx, x, prob, succ, num_rows=num_rows, batch=batch)
 
 
 mlir.register_lowering(_push_p, _push_lowering_cpu, platform="cpu")
+_spmd.register(_push_p)  # under SPMD the lowering partitions the kernel
 
 
 def _jvp(primals, tangents, *, num_rows, batch=()):

@@ -34,7 +34,6 @@ from __future__ import annotations
 import re
 
 import jax
-import jax.numpy as jnp
 from jax._src import dispatch, sharding_impls
 from jax.experimental.custom_partitioning import custom_partitioning
 from jax.interpreters import mlir
@@ -86,16 +85,33 @@ def _terminal(aval, S):
     return ("s",) if aval.shape == (S,) else _value_like(aval, "s")
 
 
+def _element(aval, batched):
+    return jax.core.ShapedArray(aval.shape[1:], aval.dtype) if batched else aval
+
+
 def _roles(kind, avals, params):
     """(operand roles, result roles, results partial over the state axis, results partial over
     the columns) for one primitive's abstract operands; None where the layout is not one this
-    module knows (the caller then lowers the jnp definition)."""
+    module knows (the caller then lowers the jnp definition). Under a ``batch`` (one flag per
+    operand: a leading batch axis, the primitives' own batching) the flagged operands and every
+    result lead with a batch dimension "n", which stays as the partitioner splits it."""
+    flags = tuple(params.get("batch") or ()) or (False,) * len(avals)
+    if len(flags) != len(avals):
+        return None
+    one = _element_roles(kind, [_element(a, f) for a, f in zip(avals, flags)], params)
+    if one is None or not any(flags):
+        return one
+    ins, outs, partial_s, partial_g = one
+    return ([("n", *r) if f else r for r, f in zip(ins, flags)], [("n", *r) for r in outs], partial_s, partial_g)
+
+
+def _element_roles(kind, avals, params):
     if kind == "push":
         x, prob, succ = avals
         if x.ndim < 2 or prob.shape != succ.shape or x.shape[:2] != succ.shape[1:]:
             return None
         tail = tuple(f"g{k}" for k in range(x.ndim - 2))
-        return ([("a", "s") + tail, ("b", "a", "s"), ("b", "a", "s")], [("r",) + tail], (0,), ())
+        return ([("a", "s", *tail), ("b", "a", "s"), ("b", "a", "s")], [("r", *tail)], (0,), ())
     v, r, d, succ, prob, pmask, term = ((avals[1], *avals[2:]) if kind == "vjp"
                                         else (*avals[:3], *avals[4:8]))
     _, A, S = succ.shape
@@ -128,20 +144,18 @@ def _rule(in_roles, out_roles):
 
 def _local(kind, params):
     """The computation on one device's blocks (the value vector whole, every per-state array its
-    own rows, successor indices global): the primitive itself, whose lowering there is the kernel."""
-    from maxent_jax import _backup
+    own rows, successor indices global; ``rows``: the value vector's): the primitive itself, whose
+    lowering there is the kernel's."""
+    from maxent_jax import _backup, _push
 
-    if kind == "push":
-        def push(x, prob, succ, *, rows):
-            tail = x.shape[2:]
-            updates = (prob.reshape(prob.shape + (1,) * (x.ndim - 2)) * x[None]).reshape((-1,) + tail)
-            return [jnp.zeros((rows,) + tail, x.dtype).at[succ.reshape(-1)].add(updates)]
-        return push
-    if kind == "value":
-        return lambda *a, rows: [_backup._plain_value(*a, **params)]
-    if kind == "vjp":
-        return lambda *a, rows: list(_backup._plain_vjp(*a, **params))
-    return lambda *a, rows: list(_backup.plain_soft_policy(*a, **params))
+    prim = {"value": _backup._value_p, "vjp": _backup._vjp_p, "policy": _backup._policy_p,
+            "push": _push._push_p}[kind]
+
+    def call(*args, rows):
+        out = prim.bind(*args, **(dict(params, num_rows=rows) if kind == "push" else params))
+        return list(out) if prim.multiple_results else [out]
+
+    return call
 
 
 def _spec_axes(sharding, dim):
@@ -190,7 +204,7 @@ def _partition_fn(kind, params, rows, in_roles, out_roles, partial_s, partial_g)
         xs = _pick("s", [shapes[i] for i in order], [roles[i] for i in order], size["s"], mesh)
         axes = {"s": xs, "r": ()}
         taken = set(xs)
-        for role in sorted(k for k in size if k.startswith("g")):
+        for role in sorted(k for k in size if k == "n" or k.startswith("g")):  # batch, columns
             axes[role] = _pick(role, shapes, roles, size[role], mesh, taken)
             taken |= set(axes[role])
 
@@ -207,7 +221,7 @@ def _partition_fn(kind, params, rows, in_roles, out_roles, partial_s, partial_g)
             outs = local(*args, rows=rows)
             for i in partial_s:
                 if xs:
-                    outs[i] = jax.lax.psum_scatter(outs[i], xs, scatter_dimension=0, tiled=True)
+                    outs[i] = jax.lax.psum_scatter(outs[i], xs, scatter_dimension=out_roles[i].index("r"), tiled=True)
             for i in partial_g:
                 if cols:
                     outs[i] = jax.lax.psum(outs[i], cols)
@@ -220,7 +234,8 @@ def _partition_fn(kind, params, rows, in_roles, out_roles, partial_s, partial_g)
 
 
 def _global(kind, params, rows):
-    """The primitive's jnp definition on the global arrays (the custom call's reference body)."""
+    """The primitive on the global arrays: the custom call's body wherever it is not partitioned
+    (one device, or every mesh axis manual), where the primitive lowers as on one device."""
     local = _local(kind, params)
     return lambda *args: tuple(local(*args, rows=rows))
 
@@ -234,17 +249,22 @@ def lower_sharded(ctx, kind, args, params, plain):
     with ``params`` where ``ctx`` is an SPMD program over several devices, or None where the
     kernel lowers as on one device (:func:`mode` ``"local"``). ``plain``: the primitive's jnp
     lowering, which runs where this module cannot partition the call (XLA's partitioner then
-    splits it): :func:`mode` ``"plain"``, an operand layout it does not know, or S not a
-    multiple of the device count (then every group of mesh axes divides S)."""
+    splits it): :func:`mode` ``"plain"``, an operand layout it does not know, or S or the value
+    vector's rows not a multiple of the device count (where they are, every group of mesh axes
+    divides them)."""
     how = mode(ctx)
     if how == "local":
         return None
     roles = _roles(kind, ctx.avals_in, params)
-    if how == "plain" or roles is None or _states(ctx.avals_in, roles[0]) % ctx.module_context.axis_context.num_devices:
+    if how == "plain" or roles is None:
         return plain(ctx, *args, **params)
     in_roles, out_roles, partial_s, partial_g = roles
-    rows = next((a.shape[rs.index("r")] for a, rs in zip(ctx.avals_in, in_roles) if "r" in rs),
-                ctx.avals_out[0].shape[0] if isinstance(ctx.avals_out, (list, tuple)) else None)
+    # the value vector's rows: those the push scatters into, or v_next's
+    rows = params["num_rows"] if kind == "push" else next(
+        a.shape[rs.index("r")] for a, rs in zip(ctx.avals_in, in_roles) if "r" in rs)
+    n = ctx.module_context.axis_context.num_devices
+    if _states(ctx.avals_in, in_roles) % n or rows % n:
+        return plain(ctx, *args, **params)
     cp = custom_partitioning(_global(kind, params, rows))
     rule, replicated = _rule(in_roles, out_roles)
     cp.def_partition(partition=_partition_fn(kind, params, rows, in_roles, out_roles, partial_s, partial_g),

@@ -14,9 +14,11 @@ a vmap with its batch axis split across the devices of a one-axis ``Mesh``:
   ``state_visitation(..., goal=, mesh=)`` and ``log_likelihood(..., mesh=)`` with
   ``Demonstrations(goals=)`` split their destinations over a mesh with ``sharded_vmap``.
 * ``shard_states(mdp, mesh)`` / ``spatial_order(positions, parts)``: the state axis of one very
-  large ``SparseMDP`` split across devices (XLA's SPMD partitioner inserts the all-gather of the
-  value vector each backup needs); ``spatial_order`` relabels states so that each device holds a
-  spatially compact region of a road graph.
+  large ``SparseMDP`` split across devices: each device computes the backups and forward steps of
+  its own states (on CPU the native kernels on its rows, ``maxent_jax/_spmd.py``; elsewhere XLA's
+  SPMD partitioner splits the jnp steps), with one all-gather of the value vector per backup;
+  ``spatial_order`` relabels states so that each device holds a spatially compact region of a
+  road graph.
 
 On one host with several GPUs, ``jax.devices()`` lists them all and the code is unchanged. On a
 multi-host TPU or GPU cluster, call ``jax.distributed.initialize()`` first in every process;
@@ -105,26 +107,30 @@ def shard_batch(tree: Any, mesh: Optional[Mesh] = None, *, axis_name: str = AXIS
     return jax.tree_util.tree_map(lambda x: jax.device_put(x, sharding), tree)
 
 
-def _every_process_sharding(mesh: Mesh, axis_name: str) -> Optional[NamedSharding]:
-    """The sharding ``sharded_vmap`` gives its outputs: None (its ``P(axis_name)`` blocks) on a
-    mesh of one process; on a mesh over several processes (``jax.distributed``), the batch split
+def _every_process_layout(mesh: Mesh, axis_name: str):
+    """(the mesh ``sharded_vmap`` maps over, the mesh axes its batch is split over, the sharding
+    of its outputs): ``mesh``, ``axis_name`` and None (its ``P(axis_name)`` blocks) on a mesh of
+    one process; on a mesh over several processes (``jax.distributed``), the outputs' batch split
     over each process's own devices and replicated across processes.
 
     Each device computes its block of the batch without communication; only the outputs are
     all-gathered across processes once, so that every process holds the whole result (as in one
     process, ``np.asarray`` / ``jax.device_get`` / ``sweep``'s table work on every process) while a
     device still holds only ``1 / local_device_count`` of it. Devices are grouped by process in
-    mesh order; a mesh whose processes hold different numbers of devices replicates fully.
+    mesh order, on a mesh ``("process", axis_name)`` over the same devices that the map runs on
+    too (a program's shardings name one mesh; the native kernels' partitioning,
+    ``maxent_jax/_spmd.py``, checks that they do). A mesh of several axes, or whose processes hold
+    different numbers of devices, replicates its outputs fully.
     """
     devices = list(mesh.devices.flat)
     procs = sorted({d.process_index for d in devices})
     if len(procs) == 1:
-        return None
+        return mesh, axis_name, None
     by_proc = [[d for d in devices if d.process_index == p] for p in procs]
-    if len({len(g) for g in by_proc}) != 1:
-        return NamedSharding(mesh, P())
+    if len({len(g) for g in by_proc}) != 1 or len(mesh.shape) != 1:
+        return mesh, axis_name, NamedSharding(mesh, P())
     grid = Mesh(np.array(by_proc, dtype=object), ("process", axis_name))
-    return NamedSharding(grid, P(axis_name))
+    return grid, ("process", axis_name), NamedSharding(grid, P(axis_name))
 
 
 def _normalise_in_axes(in_axes, nargs: int) -> tuple:
@@ -177,10 +183,11 @@ def sharded_vmap(fn: Callable, *, in_axes: Union[int, None, Sequence[Optional[in
                     return fn(*(next(it) if ax == 0 else a for a, ax in zip(args, axes)))
                 return jax.lax.map(one, tuple(a for a, ax in zip(args, axes) if ax == 0),
                                    batch_size=batch_size)
-        specs = tuple(P(axis_name) if a == 0 else P() for a in axes)
-        mapped = jax.shard_map(local, mesh=mesh_, in_specs=specs, out_specs=P(axis_name),
+        run_mesh, split, out_sharding = _every_process_layout(mesh_, axis_name)
+        specs = tuple(P(split) if a == 0 else P() for a in axes)
+        mapped = jax.shard_map(local, mesh=run_mesh, in_specs=specs, out_specs=P(split),
                                check_vma=False)
-        return jax.jit(mapped, out_shardings=_every_process_sharding(mesh_, axis_name))
+        return jax.jit(mapped, out_shardings=out_sharding)
 
     def wrapper(*args):
         axes = _normalise_in_axes(in_axes, len(args))
@@ -270,9 +277,12 @@ def permute_states(mdp, order):
 def shard_states(mdp, mesh: Optional[Mesh] = None, *, axis_name: str = AXIS):
     """Place a ``SparseMDP``'s per-state arrays split along the state axis over ``mesh``.
 
-    ``S`` must be a multiple of the device count. Jitted planners and visitation run on the
-    result unchanged; XLA partitions the per-state work and all-gathers the ``[S]`` value vector
-    once per backup.
+    ``S`` must be a multiple of the device count. Jitted planners, visitation and the likelihood
+    run on the result unchanged, each device on its own ``S / n`` states: the ``[S]`` value vector
+    is all-gathered once per backup, and the rows that the reverse step and the forward push
+    scatter into are reduce-scattered back to ``[S / n]``. On CPU the native kernels run on each
+    device's rows (``maxent_jax/_spmd.py``); where they cannot (docs/sharding.md lists the cases)
+    the jnp steps run and XLA's SPMD partitioner splits them.
     """
     mesh = batch_mesh(axis_name=axis_name) if mesh is None else mesh
     k = mesh.shape[axis_name]

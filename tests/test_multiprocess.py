@@ -99,6 +99,42 @@ WORKER = textwrap.dedent(
     fit = mj.fit(sp, gd, horizon=H, boundary="goal", steps=5, learning_rate=0.1, mesh=mesh)
     res["fit_params"], res["fit_loss"] = np.asarray(fit.params), np.asarray(fit.history.loss)
 
+    # 4. one graph's states split over the 4 devices of both processes, kernels on: in each
+    # process's compiled program the kernels take S / 4 rows and only the value vector is
+    # gathered (tests/test_sharding_placement.py's check_placement); the likelihood's per-action kernels
+    # run at this S with the per-action threshold lowered
+    import maxent_jax.mdp
+    from jax.experimental import multihost_utils
+    sys.path.insert(0, "tests")
+    from test_sharding_placement import check_placement
+    from jax.sharding import NamedSharding, PartitionSpec as P
+    maxent_jax.mdp.PER_ACTION_MIN_ELEMENTS = 1
+    S, A, B, T, N = 256, 4, 4, 5, 8
+    big = mj.SparseMDP(rng.integers(S, size=(S, A, B)), rng.dirichlet(np.ones(B), size=(S, A)),
+                       np.full(S, 1 / S), features=rng.normal(size=(S, 2)))
+    sd = mj.Demonstrations(rng.integers(S, size=(N, T + 1)), rng.integers(A, size=(N, T)))
+    r = jnp.asarray(rng.normal(size=S))
+
+    def state_grad(m, r):
+        return jax.value_and_grad(lambda r: mj.log_likelihood(m, r, sd, horizon=T))(r)
+
+    def state_forward(m, r):
+        res = mj.soft_value_iteration(m, r, horizon=T)
+        return res.v, mj.state_visitation(m, res.policy)
+
+    if mesh is not None:
+        big, r = sharding.shard_states(big, mesh), jax.device_put(r, NamedSharding(mesh, P("batch")))
+    for name, f, kinds in (("state_grad", state_grad, ("SoftBackupValue", "SoftBackupVjp")),
+                           ("state_forward", state_forward, ("SoftBackupPolicy", "Push"))):
+        f = jax.jit(f)
+        if mesh is not None:
+            check_placement(f.lower(big, r).compile().as_text(), S, 4, kinds, "f64")
+        outs = f(big, r)
+        if mesh is not None:
+            outs = multihost_utils.process_allgather(outs, tiled=True)
+        for i, x in enumerate(jax.tree_util.tree_leaves(outs)):
+            res[f"{name}_{i}"] = np.asarray(x)
+
     np.savez(out, **res)
     print("DONE", role, flush=True)
     """
