@@ -842,7 +842,7 @@ def _chunk_done(bar, i: int, chunk: int, *, loss=None) -> None:
     """Advance the bar by one chunk; after the first (compiling) one, its rate and ETA restart
     from the steps that follow, so they measure running, not compiling."""
     bar.update(chunk)
-    if i == 0:
+    if i == 0 and not bar.disable:  # a disabled bar (TQDM_DISABLE=1) keeps no clock
         bar.initial = bar.n  # tqdm's rate is (n - initial) / elapsed
         bar.start_t = bar.last_print_t = bar._time()
         bar.last_print_n = bar.n
