@@ -80,8 +80,8 @@ def main(argv=None):
     for name, make in (("optax.lbfgs()", lambda: optax.lbfgs()),
                        ("optax.adam(1e-2)", lambda: optax.adam(1e-2))):
         opt = make()
-        first, w1, c1 = _timed(lambda: fit(opt))
-        _, w2, c2 = _timed(lambda: fit(opt))
+        first, w1, c1 = _timed(lambda opt=opt: fit(opt))
+        _, w2, c2 = _timed(lambda opt=opt: fit(opt))
         again, w3, c3 = _timed(lambda: fit(make()))
         np.testing.assert_array_equal(np.asarray(first), np.asarray(again))
         before, n0 = _rss_mb(), COMPILES[0]
