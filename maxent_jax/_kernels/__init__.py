@@ -480,8 +480,9 @@ def _smoke_main() -> None:
     """The child of :func:`_smoke`: public calls that reach each kernel (``soft_value_iteration``,
     the gradient of ``log_likelihood``, ``state_visitation``) on a small per-action sparse MDP, in
     float32 and float64, with the kernels on and off; exits non-zero where they differ. Prints
-    (JSON, last line) the kernels the programs called. About 7 s of CPU here, most of it
-    compiling the reference programs."""
+    (JSON, last line) the kernels the programs called. It took 10.4 s of CPU (the child's rusage)
+    on this project's 2-core AMD EPYC, ~3.5 s of it importing jax, most of the rest compiling
+    the four programs."""
     import numpy as np
 
     import jax
