@@ -23,6 +23,7 @@ import pathlib
 import re
 import subprocess
 import sys
+import warnings
 
 import pytest
 from test_public_api import module_paths, public_modules, static_all
@@ -158,7 +159,9 @@ def test_quickstart_runs():
     assert codes[0][1] == codes[1][1], "README.md and docs/index.md have different quickstarts"
     for page, code in codes:
         namespace: dict = {}
-        exec(compile(code, f"{page} (quickstart)", "exec"), namespace)
+        with warnings.catch_warnings():  # a newcomer's first example runs without a warning
+            warnings.simplefilter("error", UserWarning)
+            exec(compile(code, f"{page} (quickstart)", "exec"), namespace)
         assert namespace["result"].reward.shape == (namespace["mdp"].num_states,)
         assert bool(namespace["result"].history.finite.all())
 
