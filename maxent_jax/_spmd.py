@@ -19,9 +19,10 @@ body binds the same primitive on local blocks:
 
 Inside ``shard_map`` with every mesh axis manual (``sharded_vmap``: goal sharding) the program is
 already per device and the kernel lowers as on one device. Where a program cannot be partitioned
-this way (a ``shard_map`` with only some axes manual, shardings without a named mesh, lowering
-without devices as ``jax.export`` does) the primitive lowers its jnp definition, which XLA's
-partitioner splits: :func:`mode` says which.
+this way (a ``shard_map`` with only some axes manual, shardings without a named mesh) the
+primitive lowers its jnp definition, which XLA's partitioner splits: :func:`mode` says which. A
+program lowered for ``jax.export`` lowers the jnp definitions before this module is asked
+(``_backup.native_lowering_on``).
 
 The partition rule reads the shardings the partitioner proposes: the state axis is split over
 the mesh axes that split the state dimension of the first per-state operand (then of the
@@ -48,7 +49,9 @@ _NEED_REPLICATION = ("a", "b", "o")
 
 def register(*prims) -> None:
     """Mark ``prims`` as needing the devices when lowered (their lowering may emit a
-    ``custom_partitioning`` call, which needs the device assignment and the mesh)."""
+    ``custom_partitioning`` call, which needs the device assignment and the mesh). JAX then
+    also requires one mesh for all of a program's shardings, and refuses ``jax.export`` with
+    shardings on an ``AbstractMesh`` of a program that uses them (docs/sharding.md)."""
     dispatch.prim_requires_devices_during_lowering.update(prims)
 
 
