@@ -10,7 +10,8 @@ of the reverse step and of the forward push add the same terms per device and th
 devices, a reordering that float64 leaves at ~1e-16 relative).
 
 The same holds under ``jax.vmap`` over rewards (the kernels run the batch on each device's
-rows, the value vector gathered ``[M, S]``). Goal sharding (``mesh=`` with destinations) runs the
+rows, the value vector gathered ``[M, S]``), and for a chunk of destinations on the state-sharded
+graph (values ``[S, G]``: each device its rows of every column). Goal sharding (``mesh=`` with destinations) runs the
 kernels on each device's own destinations, with no all-gather of the MDP or of values.
 
 The checks run in one subprocess (``XLA_FLAGS`` must name the device count before jax starts its
@@ -29,16 +30,16 @@ import pytest
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def check_placement(hlo, S, n, kinds, dtype, batch=()):
+def check_placement(hlo, S, n, kinds, dtype, value=None):
     """Assert that in the compiled per-device program ``hlo`` the kernels ``kinds`` (target name
     prefixes after "Mj") run, each on ``[S / n]`` rows (``S`` only in the value vector they gather
-    and the rows they scatter into, ``[*batch, S]``), and that the only all-gathers are of the
-    value vector (``dtype`` ``[*batch, S]``) and no collective moves more than ``batch · S``
-    elements (no array of the MDP, ``[A, S]`` or ``[B, A, S]``, crosses devices). Returns the
-    number of kernel calls. Also run by tests/test_multiprocess.py's workers."""
+    and the rows they scatter into: shaped ``value``, default ``[S]``), and that the only
+    all-gathers are of the value vector (``dtype``) and no collective moves more elements than it
+    (no array of the MDP, ``[A, S]`` or ``[B, A, S]``, crosses devices). Returns the number of
+    kernel calls. Also run by tests/test_multiprocess.py's workers."""
     from maxent_jax._spmd import collectives, kernel_calls
 
-    value = (*batch, S)
+    value = (S,) if value is None else tuple(value)
     calls = kernel_calls(hlo)
     found = {t for t, _, _ in calls}
     for kind in kinds:
@@ -81,6 +82,7 @@ EIGHT_DEVICES = textwrap.dedent(
     import sys
     sys.path.insert(0, "tests")
     from test_sharding_placement import check_goal_placement, check_placement
+    from maxent_jax._spmd import kernel_calls
     import jax
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp, numpy as np
@@ -130,7 +132,7 @@ EIGHT_DEVICES = textwrap.dedent(
     rs8 = jax.device_put(rs, NamedSharding(mesh, P(None, "batch")))
     f = jax.jit(jax.vmap(lambda m, r: (grad(m, r), forward(m, r)), in_axes=(None, 0)))
     n = check_placement(f.lower(sharded, rs8).compile().as_text(), S, 8,
-                        ("SoftBackupValue", "SoftBackupVjp", "SoftBackupPolicy", "Push"), "f64", batch=(M,))
+                        ("SoftBackupValue", "SoftBackupVjp", "SoftBackupPolicy", "Push"), "f64", value=(M, S))
     close(f(sharded, rs8), f(mdp, rs), "vmap over rewards")
     print("ok: vmap over rewards", n, "kernel calls", flush=True)
 
@@ -143,6 +145,17 @@ EIGHT_DEVICES = textwrap.dedent(
         path[:, t + 1] = np.asarray(mdp.successors)[path[:, t], acts[:, t], rng.integers(B, size=G)]
     goals = np.setdiff1d(np.arange(S), path)[:G]  # no trajectory passes its goal
     gd = mj.Demonstrations(path, acts, lengths=np.full(G, 2), goals=goals)
+
+    # the same destinations on the state-sharded graph (no mesh=): the values [S, G'] of a chunk
+    # of G' goals, each device its rows of all the columns
+    f = jax.jit(lambda m, r: jax.value_and_grad(
+        lambda r: mj.log_likelihood(m, r, gd, horizon=T, boundary="goal"))(r))
+    hlo = f.lower(sharded, r8).compile().as_text()
+    value = next(ins[0][1] for t, _, ins in kernel_calls(hlo) if t.startswith("MjSoftBackupValue"))
+    assert len(value) == 2 and value[0] == S, value
+    n = check_placement(hlo, S, 8, ("SoftBackupValue", "SoftBackupVjp"), "f64", value=value)
+    close(f(sharded, r8), f(mdp, r), "goal columns on the state-sharded graph")
+    print("ok: goal columns on the state-sharded graph", n, "kernel calls", value, flush=True)
 
     def goal_grad(r, mesh):
         return jax.value_and_grad(lambda r: mj.log_likelihood(mdp, r, gd, horizon=T, boundary="goal",
