@@ -17,9 +17,9 @@ Times are medians of ``--repeats`` calls after a warm-up call, each ``block_unti
 wall time and in this process's CPU time (all threads); compile time (``lower().compile()``)
 apart. ``kernels`` counts the native kernels' custom calls in the compiled program, and
 ``rows`` the state rows of the largest per-state operand they take (S / n where the kernels
-split the work). The likelihood's backups run per action (the value and reverse kernels) from
-S·A = 65,536 on (``mdp.PER_ACTION_MIN_ELEMENTS``): at S = 4096 its step is jnp either way.
-``agreement`` = max |sharded - one device| of the gradient, relative to its largest entry.
+split the work; S on one device). ``agreement`` = max |sharded - one device| of the gradient,
+relative to its largest entry. Each way compiles its own function: jax caches a lowering by the
+function and its arguments, not by ``MAXENT_JAX_NATIVE``.
 
 Simulated devices share this machine's cores: the sharded program cannot beat one device here,
 and the figures say what the partitioning costs (collectives, one thread per device) rather than
