@@ -10,12 +10,13 @@ body binds the same primitive on local blocks:
 - the per-state arrays (reward, successors, probabilities, masks, boundary values, the
   cotangent) stay split along the state axis: each device takes its rows ``[S / n]``, whose
   successor indices are global rows of the value vector;
-- the value vector ``v_next`` is gathered whole, one all-gather of
-  ``[S]`` (``[S, G]``) per backup, which the partitioner inserts;
+- the value vector ``v_next`` is gathered whole, one all-gather of ``[S]`` (``[S, G]``,
+  ``[N, S]``) per backup, which the partitioner inserts;
 - outputs scattered into rows of ``v_next`` (the reverse step's ``ct_v_next``, the forward push)
   are each device's partial sums over its own states, reduce-scattered back to ``[S / n]`` rows;
-- a column axis of ``v_next`` (destinations) sharded over other mesh axes stays split, and the
-  reward's cotangent (a sum over the columns) is summed over them.
+- a column axis of ``v_next`` (destinations) or a batch axis (the primitives' ``batch``, from
+  ``jax.vmap``) sharded over other mesh axes stays split; the reward's cotangent, a sum over
+  the columns, is summed over theirs.
 
 Inside ``shard_map`` with every mesh axis manual (``sharded_vmap``: goal sharding) the program is
 already per device and the kernel lowers as on one device. Where a program cannot be partitioned
