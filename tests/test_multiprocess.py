@@ -124,16 +124,15 @@ WORKER = textwrap.dedent(
 
     if mesh is not None:
         big, r = sharding.shard_states(big, mesh), jax.device_put(r, NamedSharding(mesh, P("batch")))
-    for name, f, kinds in (("state_grad", state_grad, ("SoftBackupValue", "SoftBackupVjp")),
-                           ("state_forward", state_forward, ("SoftBackupPolicy", "Push"))):
-        f = jax.jit(f)
-        if mesh is not None:
-            check_placement(f.lower(big, r).compile().as_text(), S, 4, kinds, "f64")
-        outs = f(big, r)
-        if mesh is not None:
-            outs = multihost_utils.process_allgather(outs, tiled=True)
-        for i, x in enumerate(jax.tree_util.tree_leaves(outs)):
-            res[f"{name}_{i}"] = np.asarray(x)
+    f = jax.jit(lambda m, r: (state_grad(m, r), state_forward(m, r)))  # one program, all four kernels
+    if mesh is not None:
+        check_placement(f.lower(big, r).compile().as_text(), S, 4,
+                        ("SoftBackupValue", "SoftBackupVjp", "SoftBackupPolicy", "Push"), "f64")
+    outs = f(big, r)
+    if mesh is not None:
+        outs = multihost_utils.process_allgather(outs, tiled=True)
+    for i, x in enumerate(jax.tree_util.tree_leaves(outs)):
+        res[f"state_{i}"] = np.asarray(x)
 
     np.savez(out, **res)
     print("DONE", role, flush=True)

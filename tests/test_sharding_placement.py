@@ -116,23 +116,22 @@ EIGHT_DEVICES = textwrap.dedent(
         res = mj.soft_value_iteration(m, r, horizon=T)
         return res.v, res.policy, mj.state_visitation(m, res.policy)
 
-    for name, f, kinds in (("log-likelihood and gradient", grad, ("SoftBackupValue", "SoftBackupVjp")),
-                           ("values and visitation", forward, ("SoftBackupPolicy", "Push"))):
-        f = jax.jit(f)
-        n = check_placement(f.lower(sharded, r8).compile().as_text(), S, 8, kinds, "f64")
-        one = f(mdp, r)
-        assert all(len(x.sharding.device_set) == 1 for x in jax.tree_util.tree_leaves(one))
-        got = f(sharded, r8)
-        close(got, one, name)
-        print("ok:", name, n, "kernel calls", flush=True)
+    # the log-likelihood's gradient (value and reverse kernels), soft values and visitation
+    # (policy and push kernels), in one program
+    kinds = ("SoftBackupValue", "SoftBackupVjp", "SoftBackupPolicy", "Push")
+    f = jax.jit(lambda m, r: (grad(m, r), forward(m, r)))
+    n = check_placement(f.lower(sharded, r8).compile().as_text(), S, 8, kinds, "f64")
+    one = f(mdp, r)
+    assert all(len(x.sharding.device_set) == 1 for x in jax.tree_util.tree_leaves(one))
+    close(f(sharded, r8), one, "state-sharded")
+    print("ok: state-sharded", n, "kernel calls", flush=True)
 
     # jax.vmap over M rewards of both: the kernels run the batch on each device's rows
     M = 3
     rs = jnp.asarray(rng.normal(size=(M, S)))
     rs8 = jax.device_put(rs, NamedSharding(mesh, P(None, "batch")))
     f = jax.jit(jax.vmap(lambda m, r: (grad(m, r), forward(m, r)), in_axes=(None, 0)))
-    n = check_placement(f.lower(sharded, rs8).compile().as_text(), S, 8,
-                        ("SoftBackupValue", "SoftBackupVjp", "SoftBackupPolicy", "Push"), "f64", value=(M, S))
+    n = check_placement(f.lower(sharded, rs8).compile().as_text(), S, 8, kinds, "f64", value=(M, S))
     close(f(sharded, rs8), f(mdp, rs), "vmap over rewards")
     print("ok: vmap over rewards", n, "kernel calls", flush=True)
 
