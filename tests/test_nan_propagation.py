@@ -13,7 +13,9 @@ jits a fresh function).
 
 +inf is injected where jnp arithmetic turns it into NaN: into a reward that the softmax then
 meets as inf - inf, into positive features and parameters (so that the reward is +inf, or
-0 · inf), and into a probability whose successor values are >= 0 (inf · V, inf · 0).
+0 · inf), and into a probability whose successor values are >= 0 under the positive rewards
+(causal: inf · V, inf · 0; ziebart2008: log inf). A Q of -inf (inf times a negative value) is an
+impossible action, NEG, as a -inf reward is: finite by design.
 """
 
 from __future__ import annotations
