@@ -78,7 +78,9 @@ def linear_reward(bias: bool = False) -> RewardModel:
     dead ends, ``boundary="goal"``, per-trajectory goals). Where it cannot change ``fit``'s
     objective (none of those, and for the MCE dual of ``gradient="feature_matching"`` also
     demonstrated counts of full mass: every trajectory T decisions long, or an occupancy summing
-    to Σ_t γ^t over its rows), ``fit`` and ``loss_and_grad`` give the bias exactly zero gradient
+    to Σ_t γ^t over its rows; the dual of a state occupancy ``[S]`` also with terminal states and
+    ``boundary="goal"``, since it counts an absorbed state at every row it sits in), ``fit`` and
+    ``loss_and_grad`` give the bias exactly zero gradient
     (``stop_gradient``; its L2 term is kept), so it stays at its start under any optimizer:
     computed, its gradient would be float rounding noise, which Adam scales to full-size steps.
 

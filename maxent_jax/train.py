@@ -627,12 +627,18 @@ def _bias_is_inert(mdp, target, kind, *, horizon, boundary, discount, gradient, 
     only; False when unsure): no path stops early (no terminal state, no dead end, the fixed
     boundary, no per-trajectory goal, no RHIP), so every soft-optimal policy and the likelihood
     are unchanged, and for the MCE dual the demonstrated counts have the model's mass (c times
-    which is what the shift adds to each side)."""
-    if goals or receding or (horizon is not None and boundary != "fixed"):
+    which is what the shift adds to each side). The dual of a state occupancy ``[S]`` also with
+    terminal states and ``boundary="goal"``: it counts an absorbed terminal state at every row it
+    sits in (:func:`_state_form`), so every possible path collects T + 1 rows of reward (1 / (1 - γ)
+    discounted) and a shift adds the same to each; not under "shortest_path", whose boundary
+    counts the moves of each best path."""
+    state_form = kind == "state"
+    if goals or receding or (horizon is not None and boundary not in (("fixed", "goal") if state_form
+                                                                       else ("fixed",))):
         return False
     if not V.is_concrete(mdp.terminal, mdp.action_mask, target, discount):
         return False
-    if np.asarray(mdp.terminal_mask).any() or not np.asarray(mdp.mask).any(-1).all():
+    if not np.asarray(mdp.mask).any(-1).all() or (np.asarray(mdp.terminal_mask).any() and not state_form):
         return False
     if kind == "demos" and gradient == "likelihood":
         return True

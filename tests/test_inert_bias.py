@@ -25,15 +25,6 @@ from conftest import random_dense
 T = 4
 B0 = 0.7  # a start that is not 0, so that "unchanged" is not "stayed at zero by symmetry"
 
-# maxent_jax.train._bias_is_inert returns False for every MDP with a terminal state (and every
-# boundary but "fixed"), so fit computes the bias's rounding-noise gradient there; strict: these
-# pass, and the marker must go, once it returns True for the state-occupancy dual with terminal
-# states and boundary="goal"
-_NEEDS_TRAIN_CHANGE = pytest.mark.xfail(
-    strict=True, reason="train._bias_is_inert: False with terminal states and boundary='goal', where the "
-                        "state-occupancy dual is unchanged by a shift")
-
-
 def _chain():
     """Six states in a row, the last terminal (the goal), deterministic moves: +2, +1, -1
     (clamped), so that every state reaches the goal within T = 4 moves and ``boundary="goal"``
@@ -84,7 +75,6 @@ CASES = [
 ]
 
 
-@_NEEDS_TRAIN_CHANGE
 @pytest.mark.parametrize("horizon,discount,boundary,optimizer,dtype", CASES)
 def test_bias_stays_put_with_a_terminal_state(horizon, discount, boundary, optimizer, dtype):
     with jax.enable_x64(dtype == "float64"):
