@@ -124,6 +124,7 @@ def test_default_compiler_settings_give_the_suites_values(x64):
                    env.get("XLA_FLAGS", ""))
     env["XLA_FLAGS"] = " ".join(flags.split())
     env["JAX_PLATFORMS"] = env.get("JAX_PLATFORMS", "cpu")
+    env.pop("JAX_DISABLE_MOST_OPTIMIZATIONS", None)  # the suite's own setting (tests/conftest.py)
     proc = subprocess.run([sys.executable, "-c", WORKER], capture_output=True, text=True, env=env,
                           timeout=300, cwd=TESTS.parent)
     assert proc.returncode == 0, proc.stderr[-4000:]
