@@ -12,6 +12,8 @@ import numpy as np
 from maxent_jax import _validation as V
 from maxent_jax._pytree import pytree_dataclass
 
+__all__ = ["Demonstrations"]
+
 Array = jax.Array
 
 

@@ -10,6 +10,8 @@ import jax.numpy as jnp
 from maxent_jax.planning import reward_to_sa, value_iteration
 from maxent_jax.visitation import discounted_state_action_occupancy, state_action_visitation
 
+__all__ = ["expected_value_difference", "policy_evaluation"]
+
 Array = jax.Array
 
 

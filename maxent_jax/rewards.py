@@ -19,6 +19,8 @@ import jax.numpy as jnp
 
 from maxent_jax import _validation as V
 
+__all__ = ["RewardModel", "linear_reward", "mlp_reward"]
+
 Array = jax.Array
 
 

@@ -12,6 +12,8 @@ from maxent_jax import _validation as V
 from maxent_jax.demonstrations import Demonstrations
 from maxent_jax.visitation import _check_policy, _initial
 
+__all__ = ["sample_demonstrations"]
+
 Array = jax.Array
 
 

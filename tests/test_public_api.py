@@ -26,10 +26,6 @@ SCRIPTS = ("maxent_jax.experiments",)
 # public modules without __all__ (their public names are re-exported by maxent_jax or
 # maxent_jax.routing, where the reference documents them)
 MISSING_ALL = {
-    "maxent_jax.demonstrations",
-    "maxent_jax.metrics",
-    "maxent_jax.rewards",
-    "maxent_jax.sampling",
     "maxent_jax.routing.baselines",
     "maxent_jax.routing.city",
     "maxent_jax.routing.destination",
