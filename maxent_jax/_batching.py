@@ -63,7 +63,7 @@ class _SparseBatchPlanes(_SparsePlanes):
     def push_forward(self, d_as):  # [A, S, M] -> [S, M]
         # A scatter-add of whole rows: M contiguous values per index (0.4 ns per value at S = 4096,
         # M = 64, against 3.5 ns for the per-element scatters of a plain vmap; see
-        # benchmarks/README.md). A gather over predecessor lists would need their longest length
+        # benchmarks/HISTORY.md). A gather over predecessor lists would need their longest length
         # as a static shape, which a traced MDP (inside jit, as in fit and sweep) does not give.
         succ, prob = self.successors, self.probabilities
         M = d_as.shape[-1]

@@ -40,11 +40,11 @@ def check_goals(goal, num_states: int, name: str = "goal"):
 # gather, each goal's trajectories scored at their own states). Where the native CPU kernels run
 # that pass (maxent_jax/_backup.py: a sparse MDP whose backups run per action), a chunk of 8 goals
 # is one kernel call per step that reads the MDP once for all 8, 8 float32 values per vector
-# register: gradient step, 8 goals, CPU time (one process, alternating; benchmarks/README.md round
-# 6): 20k segments 0.516 s one at a time, 0.332 s in one chunk; 300k 9.04 s against 6.07 s. With
+# register: gradient step, 8 goals, CPU time (one process, alternating; benchmarks/HISTORY.md):
+# 20k segments 0.516 s one at a time, 0.332 s in one chunk; 300k 9.04 s against 6.07 s. With
 # XLA's jnp backup instead (the kernels off, or smaller MDPs), a chunk costs about what one goal at
 # a time does at 20,000 segments and more at 300k, where the [S, G] arrays no longer fit the cache
-# (round 5: at 300k 18.6 s one at a time, 20.8 s in chunks of 2, 23.0 s in one chunk of 8): there
+# (benchmarks/HISTORY.md: at 300k 18.6 s one at a time, 20.8 s in chunks of 2, 23.0 s in one chunk of 8): there
 # CPU runs goals one at a time. Accelerators take chunks of 8: a guess, not measured (no
 # accelerator was lent to time it).
 AUTO_BATCH_NATIVE = 8

@@ -69,8 +69,8 @@ AUTO_STORE_ELEMENTS = 1 << 20
 # recomputed backup and its transpose from one stored [S] vector, where a segment's rematerialised
 # forward writes and reads back ~9 arrays [S] per step; and the program compiles faster (one scan
 # instead of the segments' two). The 300k city against segments (benchmarks/routing_ab.py;
-# benchmarks/README.md, round 4): the first step 35-43 % shorter for one destination and up to
-# 32 % for 8; the step's CPU within this machine's noise; for 8 destinations peak RSS
+# benchmarks/HISTORY.md): the first step 35-43 % shorter for one destination and up to
+# 32 % for 8; the step's CPU within the timing noise; for 8 destinations peak RSS
 # 1.2 -> 2.45 GiB.
 AUTO_STORE_VALUES_ELEMENTS = 400_000_000
 

@@ -11,7 +11,7 @@ through three linear maps, which each class implements in its own storage format
 Inside their ``lax.scan`` loops the planners use the same maps on *action planes*: ``[A, S]``
 arrays, one contiguous ``[S]`` vector per action (``mdp.planes()``). XLA:CPU runs elementwise work
 and gathers on contiguous ``[S]`` vectors several times faster than on an ``[S, A]`` array with a
-short minor axis (see benchmarks/README.md); the public ``[S, A]`` shapes are transposes taken
+short minor axis (see benchmarks/HISTORY.md); the public ``[S, A]`` shapes are transposes taken
 once, outside the loops.
 
 The dense form costs O(S²·A) per call, the sparse form O(S·A·B).
@@ -37,10 +37,10 @@ _ROW_ATOL = 1e-4  # float32 rows of thousands of entries sum to 1 within ~1e-6; 
 _UNROLL = 16  # short trailing axes (successors, actions) up to this size are unrolled
 # Backups run per action (one array [S] each) from this many state-action pairs on, on stacked
 # [A, S] planes below it. Per action is what fuses at scale (the 300,000-segment city's gradient
-# step, one destination: 2.4-2.5 -> 1.7-1.8 s wall; benchmarks/README.md, round 3); on small MDPs
+# step, one destination: 2.4-2.5 -> 1.7-1.8 s wall; benchmarks/HISTORY.md); on small MDPs
 # the run time is fixed costs and the per-action program compiles 1.3-1.8x slower
 # (benchmarks/compile_times.py). Around 2^16 the two are close (peers.py's sparse MDPs, B = 4,
-# T = 50, benchmarks/README.md round 4): at S = 4096 the planes' gradient was faster (31 vs
+# T = 50, benchmarks/HISTORY.md): at S = 4096 the planes' gradient was faster (31 vs
 # 34-39 ms), at S = 16,384 (2^16 pairs) the per-action pass was (52-54 vs 59-64 ms).
 PER_ACTION_MIN_ELEMENTS = 1 << 16
 
@@ -57,7 +57,7 @@ def max_exps_and_total(terms, *, finite_max=False):
 
     The reductions are n - 1 elementwise ops, not ``jnp.max`` / ``jnp.sum`` over a stacked axis:
     XLA:CPU hands those to a library kernel that took 6 ms per call at S = 100,000 (16 ns per
-    element; see benchmarks/README.md)."""
+    element; see benchmarks/HISTORY.md)."""
     m = terms[0]
     for x in terms[1:]:
         m = jnp.maximum(m, x)
@@ -142,7 +142,7 @@ class Planes:
     # instead of stacked planes; XLA:CPU then fuses a whole backup step into one loop over states
     # (the stacked [A, S] form made it materialise the planes and recompute the max over actions
     # in the reverse pass, and the reward's cotangent became pads of a stacked plane;
-    # benchmarks/README.md, round 3). Small MDPs keep the planes: a smaller program to compile.
+    # benchmarks/HISTORY.md). Small MDPs keep the planes: a smaller program to compile.
 
     def continuation_offsets(self, method: str):
         """The part of each action's continuation that does not depend on the values (A arrays
@@ -196,7 +196,7 @@ class _DensePlanes(Planes):
         if self.transposed is not None:
             return self.transposed @ d_as.reshape(-1)
         # A vector-matrix product over the contiguous [S·A, S] view: the einsum form made XLA:CPU
-        # copy P into an [A, S, S] layout on every step (see benchmarks/README.md).
+        # copy P into an [A, S, S] layout on every step (see benchmarks/HISTORY.md).
         S = self.num_states
         return jnp.dot(d_as.T.reshape(-1), self.transitions.reshape(-1, S))
 

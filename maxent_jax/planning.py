@@ -232,7 +232,7 @@ def soft_value_per_action(ops, inputs, discount, method: str, v_terminal=0.0):
     discount per column), which keeps ``soft_backup``.
 
     Why: the backward scans of the likelihood keep only V of each step, and XLA:CPU ran reverse
-    mode of the jnp backup as ~17 loops over the states per step (benchmarks/README.md)."""
+    mode of the jnp backup as ~17 loops over the states per step (benchmarks/HISTORY.md)."""
     batch = type(ops) is _batching._SparseBatchPlanes
     if not (batch or type(ops) is _SparsePlanes):
         return None
@@ -540,7 +540,7 @@ def _fixed_point_iterate(step, x0, discount, tol, max_iterations, norm: str = "i
       ``(x, converged)``, ``converged`` False when ``max_iterations`` stopped it.
 
     Why not optimistix / lineax: ``optimistix.FixedPointIteration`` stops on the step size
-    (|Δy| <= atol + rtol·|y|), the rule that left V off by 7.7e-2 at γ = 0.99 (issue 11); we would
+    (|Δy| <= atol + rtol·|y|), the rule that leaves V off by 7.7e-2 at γ = 0.99 (tests/test_planning.py); we would
     still have to derive atol = tol·(1-γ)/γ here, and its implicit adjoint is the same
     custom_root-style linear solve we do with the same contraction. A Newton step (lineax) needs
     the [S, S] Jacobian or a Krylov solve, which does not scale to ``SparseMDP`` graphs of 10^5

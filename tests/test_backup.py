@@ -491,8 +491,7 @@ def test_likelihood_gradient_native_equals_xla(method, x64, monkeypatch):
 
 def test_auto_goal_chunks_follow_the_kernels(monkeypatch):
     """``goal_batch_size="auto"`` on CPU: chunks of 8 destinations where the kernels run the
-    backups (a per-action sparse MDP), one goal at a time where XLA does (benchmarks/README.md,
-    rounds 5 and 6)."""
+    backups (a per-action sparse MDP), one goal at a time where XLA does (maxent_jax/_goals.py)."""
     from maxent_jax.likelihood import check_likelihood_options
 
     small = make_sparse(random_dense(np.random.default_rng(0), 8, 3, num_successors=1, deterministic=True))

@@ -1,4 +1,4 @@
-"""What fit's documentation promises (issue #18): any optax optimizer, a loss whose gradient is
+"""What fit's documentation promises: any optax optimizer, a loss whose gradient is
 the one followed, an inert bias that stays put, restarts that say when they disagree.
 
 References are independent of fit's loop: a plain optax loop (the optax docs' L-BFGS loop with

@@ -354,7 +354,7 @@ def test_per_action_continuations_equal_the_planes(x64, mdp_kind, method, succes
 
 
 # ----------------------------------------------------------------------------------------------
-# The infinite-horizon stopping rule: tol bounds the error of what is returned (issue 11, item 1).
+# The infinite-horizon stopping rule: tol bounds the error of what is returned.
 
 
 def _solver_case(seed, S=8, A=3):

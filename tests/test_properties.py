@@ -378,7 +378,7 @@ def test_malformed_call_arguments_raise_value_error(case, which):
 
 
 # --------------------------------------------------------------------------------------------
-# Fuzz of the checks added for issue 11: malformed policies, features and parameters.
+# Fuzz of the input checks: malformed policies, features and parameters.
 
 POLICY_CORRUPTIONS = ("scale", "negative", "masked", "nan", "zero_row")
 

@@ -183,7 +183,7 @@ def test_per_trajectory_goals_are_rejected_not_ignored():
 
 
 def test_sweep_takes_what_fit_takes_and_reports_finite(problem):
-    """A plain reward_fn with params=, an optimizer, and a finite column (issue #18 item 4)."""
+    """A plain reward_fn with params=, an optimizer, and a finite column."""
     import jax.numpy as jnp
     import optax
 

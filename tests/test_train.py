@@ -156,7 +156,7 @@ def test_fit_rejects_bad_options(grid_problem):
 
 
 # ----------------------------------------------------------------------------------------------
-# Discounted feature matching and imitation's MCE IRL (issue 11, items 2 and 7).
+# Discounted feature matching and imitation's MCE IRL.
 
 
 @pytest.fixture(scope="module")
@@ -346,7 +346,7 @@ def test_sample_demonstrations_from_a_stationary_policy():
 
 
 # --------------------------------------------------------------------------------------------
-# Restarts (issue 11, item 4).
+# Restarts.
 
 
 @pytest.fixture(scope="module")

@@ -149,7 +149,7 @@ def test_edges_out_of_range():
 
 
 # --------------------------------------------------------------------------------------------
-# Inputs that used to give a silently wrong answer (issue 11, item 3).
+# Inputs that would give a silently wrong answer without a check.
 
 
 @pytest.fixture(scope="module")
