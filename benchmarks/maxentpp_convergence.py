@@ -136,10 +136,10 @@ def main(argv=None):
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
     results = [run_map(m, args) for m in args.maps]
-    print(f"\n| map | segments | trips / destinations | rho at c = 1 | cost scale c | "
-          f"longest trip L | MaxEnt: steps T | "
-          f"MaxEnt++: steps T (+ Bellman-Ford sweeps) | speed-up in backward steps | "
-          f"grad step at that T: MaxEnt / MaxEnt++ |")
+    print("\n| map | segments | trips / destinations | rho at c = 1 | cost scale c | "
+          "longest trip L | MaxEnt: steps T | "
+          "MaxEnt++: steps T (+ Bellman-Ford sweeps) | speed-up in backward steps | "
+          "grad step at that T: MaxEnt / MaxEnt++ |")
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for r in results:
         (_, n_goal), (_, n_pp) = r["rows"]

@@ -52,7 +52,7 @@ def test_objectworld_reward_and_features_match_brute_force():
     cont = objectworld_from_objects(n, objects, num_colours=2, feature_type="continuous")
     for y, x in itertools.product(range(n), range(n)):
         s = y * n + x
-        dist = lambda colour, col: min(
+        dist = lambda colour, col: min(  # noqa: E731
             [math.hypot(x - ox, y - oy) for ox, oy, o, i in objects if (o, i)[col] == colour] or [math.sqrt(2) * n])
         d_out = [dist(c, 0) for c in range(2)]
         d_in = [dist(c, 1) for c in range(2)]

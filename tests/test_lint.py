@@ -1,0 +1,16 @@
+"""The linter's rules (pyproject.toml, [tool.ruff.lint]) hold over the package, its tests and its
+benchmarks: pyflakes (unused or undefined names, imports) and pycodestyle's error-level checks."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_ruff_check_is_clean():
+    proc = subprocess.run([sys.executable, "-m", "ruff", "check", "--no-cache", "maxent_jax", "tests", "benchmarks"],
+                          cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 0, f"ruff check found problems:\n{proc.stdout}{proc.stderr}"
