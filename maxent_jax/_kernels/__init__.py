@@ -343,7 +343,6 @@ def _describe_exit(returncode: int) -> str:
 def _library() -> Path:
     """The path of a built, tested library for this source, compiler and CPU: from the cache, or
     built now. Raises :class:`_BuildFailure`."""
-    import jax
     import jaxlib
 
     command = _command()
