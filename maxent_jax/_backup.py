@@ -51,6 +51,9 @@ from jax.interpreters import ad, batching, mlir
 from jax.interpreters import partial_eval as pe
 
 from maxent_jax import _kernels, _spmd
+from maxent_jax._primitive_batch import batch_mask, batch_operands, native_lowering_on
+from maxent_jax._primitive_batch import element as _element
+from maxent_jax._primitive_batch import flags as _flags
 from maxent_jax import _validation as V
 from maxent_jax._push import take_rows
 from maxent_jax.mdp import SparseMDP, backs_up_per_action, max_exps_and_total
@@ -133,15 +136,6 @@ def _plain_vjp(ct, v_next, reward, discount, succ, prob, pmask, terminal, *, cau
 # operand's batch moves to axis 0 (where a scan's carry already has it), the kernels run the N
 # elements in one call (each as an unbatched call computes it, bit for bit), and the outputs
 # stay batched on axis 0 for the next step. Nested vmaps fold into one batch axis.
-
-
-def _flags(batch, n):
-    return tuple(batch) if batch else (False,) * n
-
-
-def _element(aval, batched):
-    """The abstract value of one batch element of an operand."""
-    return jax.core.ShapedArray(aval.shape[1:], aval.dtype) if batched else aval
 
 
 def _prefix(flags, avals, args):
@@ -238,21 +232,6 @@ def kernel_runs(v_next, reward, discount, succ, prob, pmask, terminal, *, causal
             and all(x.shape == out for x in more)
             and reward.shape == pmask.shape == (A, S) and prob.shape == succ.shape
             and discount.shape in ((1,), (S,)))
-
-
-def native_lowering_on(ctx) -> bool:
-    """Whether a CPU lowering may call a native kernel: the kernels on, and the program not being
-    exported (an exported program carries no custom call, so it runs wherever jax does)."""
-    lowering_enabled = getattr(_kernels, "lowering_enabled", None)
-    if lowering_enabled is not None:
-        return lowering_enabled(ctx)
-    params = getattr(ctx.module_context, "lowering_parameters", None)
-    return _kernels.enabled() and not getattr(params, "for_export", False)
-
-
-def batch_mask(flags) -> np.int32:
-    """The kernels' ``batched`` attribute: bit i set where operand i has the leading batch axis."""
-    return np.int32(sum(1 << i for i, b in enumerate(flags) if b))
 
 
 def _native_lowering(kind, plain_lowering, split):
@@ -396,7 +375,7 @@ mlir.register_lowering(_policy_p, _native_lowering(
     platform="cpu")
 mlir.register_lowering(_vjp_p, _native_lowering(
     "vjp", _plain_vjp_lowering, lambda a: (a[1:], (a[0],))), platform="cpu")
-_spmd.register(_value_p, _policy_p, _vjp_p)  # under SPMD the lowerings partition the kernels
+_spmd.register(value=_value_p, policy=_policy_p, vjp=_vjp_p)  # under SPMD the lowerings partition the kernels
 
 
 def _unbatch(ct, batched, out_batched):
@@ -456,35 +435,6 @@ ad.primitive_jvps[_value_p] = _jvp_of(_with_batch(_plain_value))
 ad.primitive_jvps[_policy_p] = _jvp_of(_with_batch(plain_soft_policy))
 ad.primitive_jvps[_jvp_p] = _jvp_of(_with_batch(_plain_jvp))
 ad.primitive_jvps[_vjp_p] = _jvp_of(_with_batch(_plain_vjp))
-
-
-def batch_operands(args, dims, batch):
-    """The operands of a primitive call that ``jax.vmap`` batches on ``dims`` (None: unbatched),
-    for a call with its own ``batch`` flags (see above): every batched operand's batch on axis 0,
-    folded with the call's batch (axis 0 too) into one axis of N_vmap · N_call where the call is
-    already batched (an operand batched in only one of the two is broadcast to both). Returns the
-    operands, their flags, and the map from one batched output to the output with the vmap's
-    batch on axis 0."""
-    old = _flags(batch, len(args))
-    size = next(a.shape[d] for a, d in zip(args, dims) if d is not None)
-    if not any(old):
-        moved = [a if d is None else jnp.moveaxis(a, d, 0) for a, d in zip(args, dims)]
-        return moved, tuple(d is not None for d in dims), lambda out: out
-    inner = next(a.shape[1 if d == 0 else 0] for a, d, b in zip(args, dims, old) if b)
-    out_args = []
-    for a, d, b in zip(args, dims, old):
-        if d is None and not b:
-            out_args.append(a)
-            continue
-        if d is not None:
-            a = jnp.moveaxis(a, d, 0)  # [size, inner, ...] (both batches) or [size, ...]
-            if not b:
-                a = jnp.broadcast_to(a[:, None], (size, inner) + a.shape[1:])
-        else:
-            a = jnp.broadcast_to(a[None], (size,) + a.shape)
-        out_args.append(a.reshape((size * inner,) + a.shape[2:]))
-    flags = tuple((d is not None) or b for d, b in zip(dims, old))
-    return out_args, flags, lambda out: out.reshape((size, inner) + out.shape[1:])
 
 
 def _batch_rule(prim):

@@ -22,6 +22,9 @@ from jax.extend.core import Primitive
 from jax.interpreters import ad, batching, mlir
 
 from maxent_jax import _kernels, _spmd
+from maxent_jax._primitive_batch import batch_mask, batch_operands, native_lowering_on
+from maxent_jax._primitive_batch import element as _element
+from maxent_jax._primitive_batch import flags as _flags
 
 Array = jax.Array
 
@@ -82,8 +85,6 @@ def _push_lowering_cpu(ctx, x, prob, succ, *, num_rows, batch=()):
     # loop and scattered them in another: in XLA's order of additions, or, from 65,536 updates
     # (and 16 R) on, in chunks of that order on XLA's threads, each into its own [R], added in
     # order. A batch's elements run on XLA's threads, each as an unbatched call.
-    from maxent_jax._backup import _element, _flags, batch_mask, native_lowering_on
-
     flags = _flags(batch, 3)
     ax, ap, asucc = (_element(a, f) for a, f in zip(ctx.avals_in, flags))
     dtype = np.dtype(ax.dtype)
@@ -102,7 +103,7 @@ def _push_lowering_cpu(ctx, x, prob, succ, *, num_rows, batch=()):
 
 
 mlir.register_lowering(_push_p, _push_lowering_cpu, platform="cpu")
-_spmd.register(_push_p)  # under SPMD the lowering partitions the kernel
+_spmd.register(push=_push_p)  # under SPMD the lowering partitions the kernel
 
 
 def _jvp(primals, tangents, *, num_rows, batch=()):
@@ -157,8 +158,6 @@ def _transpose(ct, x, prob, succ, *, num_rows, batch=()):
 def _batch(args, dims, *, num_rows, batch=()):
     # The same primitive on the batch (on axis 0, as the forward scan's carry has it), which the
     # CPU lowering runs in one native call.
-    from maxent_jax._backup import batch_operands
-
     args, flags, unfold = batch_operands(args, dims, batch)
     return unfold(_push_p.bind(*args, num_rows=num_rows, batch=flags)), 0
 

@@ -23,7 +23,7 @@ already per device and the kernel lowers as on one device. Where a program canno
 this way (a ``shard_map`` with only some axes manual, shardings without a named mesh) the
 primitive lowers its jnp definition, which XLA's partitioner splits: :func:`mode` says which. A
 program lowered for ``jax.export`` lowers the jnp definitions before this module is asked
-(``_backup.native_lowering_on``).
+(``_primitive_batch.native_lowering_on``).
 
 The partition rule reads the shardings the partitioner proposes: the state axis is split over
 the mesh axes that split the state dimension of the first per-state operand (then of the
@@ -48,12 +48,18 @@ from jax.sharding import PartitionSpec as P
 _NEED_REPLICATION = ("a", "b", "o")
 
 
-def register(*prims) -> None:
-    """Mark ``prims`` as needing the devices when lowered (their lowering may emit a
-    ``custom_partitioning`` call, which needs the device assignment and the mesh). JAX then
-    also requires one mesh for all of a program's shardings, and refuses ``jax.export`` with
-    shardings on an ``AbstractMesh`` of a program that uses them (docs/sharding.md)."""
-    dispatch.prim_requires_devices_during_lowering.update(prims)
+_PRIMITIVES = {}  # kind ("value", "vjp", "policy", "push") -> the kernel's primitive
+
+
+def register(**prims) -> None:
+    """Record the kernel primitives by kind (``value=``, ``vjp=``, ``policy=``, ``push=``: what
+    the per-device bodies bind) and mark them as needing the devices when lowered (their
+    lowering may emit a ``custom_partitioning`` call, which needs the device assignment and the
+    mesh). JAX then also requires one mesh for all of a program's shardings, and refuses
+    ``jax.export`` with shardings on an ``AbstractMesh`` of a program that uses them
+    (docs/sharding.md)."""
+    _PRIMITIVES.update(prims)
+    dispatch.prim_requires_devices_during_lowering.update(prims.values())
 
 
 def mode(ctx) -> str:
@@ -150,10 +156,7 @@ def _local(kind, params):
     """The computation on one device's blocks (the value vector whole, every per-state array its
     own rows, successor indices global; ``rows``: the value vector's): the primitive itself, whose
     lowering there is the kernel's."""
-    from maxent_jax import _backup, _push
-
-    prim = {"value": _backup._value_p, "vjp": _backup._vjp_p, "policy": _backup._policy_p,
-            "push": _push._push_p}[kind]
+    prim = _PRIMITIVES[kind]
 
     def call(*args, rows):
         out = prim.bind(*args, **(dict(params, num_rows=rows) if kind == "push" else params))

@@ -307,7 +307,7 @@ def test_the_smoke_test_passes_on_the_real_library_and_reaches_every_kernel():
     run that gates a new build, and that run's programs call every kernel: a kernel it did not
     reach would go untested before use."""
     library = _kernels._library()
-    run = subprocess.run([sys.executable, "-c", "from maxent_jax._kernels import _smoke_main; _smoke_main()"],
+    run = subprocess.run([sys.executable, "-c", "from maxent_jax._kernels._smoke import main; main()"],
                          env=_kernels._smoke_env(library), capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-3000:]
     assert json.loads(run.stdout.splitlines()[-1]) == sorted(_kernels.TARGETS.values())
