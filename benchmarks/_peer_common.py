@@ -439,3 +439,13 @@ def dump_json(obj, path=None):
 
 def env_threads_note() -> str:
     return f"{os.cpu_count()} CPUs"
+
+
+def timed_call(f):
+    """``(f(), wall seconds, CPU seconds of this process)``, the result blocked on (jax's
+    ``block_until_ready``)."""
+    import jax
+
+    t, c = time.perf_counter(), time.process_time()
+    out = jax.block_until_ready(f())
+    return out, time.perf_counter() - t, time.process_time() - c

@@ -19,9 +19,9 @@ import argparse
 import os
 import platform
 import sys
-import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -29,6 +29,7 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
 import maxent_jax as mj  # noqa: E402
+from _peer_common import timed_call as _timed  # noqa: E402
 from maxent_jax.cli import positive_int  # noqa: E402
 
 COMPILES = [0]
@@ -42,12 +43,6 @@ def _count(name, secs, **kwargs):
 def _rss_mb() -> float:
     with open("/proc/self/statm") as f:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
-
-
-def _timed(f):
-    t, c = time.perf_counter(), time.process_time()
-    out = jax.block_until_ready(f())
-    return out, time.perf_counter() - t, time.process_time() - c
 
 
 def main(argv=None):

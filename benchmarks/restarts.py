@@ -16,23 +16,18 @@ import argparse
 import os
 import platform
 import sys
-import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import maxent_jax as mj  # noqa: E402
+from _peer_common import timed_call as _timed  # noqa: E402
 from maxent_jax.cli import positive_int  # noqa: E402
 from maxent_jax.envs import intersection as ix  # noqa: E402
 from maxent_jax.experiments.intersection import demonstrations  # noqa: E402
-
-
-def _timed(f):
-    t, c = time.perf_counter(), time.process_time()
-    out = jax.block_until_ready(f())
-    return out, time.perf_counter() - t, time.process_time() - c
 
 
 def main(argv=None):

@@ -201,3 +201,15 @@ def mdp_kind(request):
 def no_nan_debug():
     with jax.debug_nans(True):
         yield
+
+
+@pytest.fixture(scope="module")
+def problem():
+    """A 3x3 grid world and three short demonstrations to its corner: ``(mdp, demos)``, for
+    tests of fit's checks and its compiled-loop reuse."""
+    from maxent_jax.envs import gridworld
+
+    mdp = gridworld(3)
+    demos = mj.Demonstrations([[0, 1, 2, 5, 8], [0, 3, 6, 7, 8], [4, 5, 8]],
+                              [[1, 1, 2, 2], [2, 2, 1, 1], [1, 2]])
+    return mdp, demos

@@ -13,18 +13,9 @@ import optax
 import pytest
 
 import maxent_jax as mj
-from maxent_jax.envs import gridworld
 from maxent_jax.sweep import sweep
 
 T = 4
-
-
-@pytest.fixture(scope="module")
-def problem():
-    mdp = gridworld(3)
-    demos = mj.Demonstrations([[0, 1, 2, 5, 8], [0, 3, 6, 7, 8], [4, 5, 8]],
-                              [[1, 1, 2, 2], [2, 2, 1, 1], [1, 2]])
-    return mdp, demos
 
 
 @pytest.mark.parametrize("lr", [-0.05, 0.0, float("nan"), float("inf"), [0.1, -0.1]])

@@ -18,7 +18,6 @@ import pytest
 
 import maxent_jax as mj
 from maxent_jax import train
-from maxent_jax.envs import gridworld
 
 T = 4
 EVENTS = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/backend_compile_duration")
@@ -37,14 +36,6 @@ def compile_events():
         yield counts
     finally:
         jax.monitoring.unregister_event_duration_listener(listener)
-
-
-@pytest.fixture(scope="module")
-def problem():
-    mdp = gridworld(3)
-    demos = mj.Demonstrations([[0, 1, 2, 5, 8], [0, 3, 6, 7, 8], [4, 5, 8]],
-                              [[1, 1, 2, 2], [2, 2, 1, 1], [1, 2]])
-    return mdp, demos
 
 
 def _fit(problem, optimizer, **kw):
