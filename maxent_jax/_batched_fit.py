@@ -22,23 +22,18 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from maxent_jax import batched as B
 from maxent_jax import likelihood as L
-from maxent_jax import visitation as _vis
+from maxent_jax._batch_kernels import log_probs_batch, soft_batch
+from maxent_jax._fit_loop import unwrap
+from maxent_jax._forward_pass import forward_batched
 from maxent_jax.planning import reward_to_sa
 
 Array = jax.Array
 
 
-def _unwrap(optimizer):
-    """The optax transformation of ``train._OptimizerKey`` (the compiled loops' static form of an
-    optimizer, equal for optimizers built alike), or ``optimizer`` itself."""
-    return getattr(optimizer, "optimizer", optimizer)
-
-
 def covers(*, kind, groups, horizon, gradient, optimizer, ll_opts) -> bool:
     """Whether the batched loop serves this configuration (else: ``jax.vmap`` of the fit)."""
-    optimizer = _unwrap(optimizer)
+    optimizer = unwrap(optimizer)
     opts = dict(ll_opts)
     return (kind == "demos" and groups is None and horizon is not None and gradient == "likelihood"
             and not opts.get("receding") and opts.get("mesh") is None
@@ -49,7 +44,7 @@ def objective(mdp, demos, emp, discount, l2, scale, *, apply_fn, horizon, method
               every):
     """``P -> (loss [K], grads, feature_gap [K])`` for parameters ``P`` with a leading ``[K]``: the
     per-element ``train._objective`` (likelihood gradient) of K fits at once. ``emp``: the
-    demonstrations' discounted state-action counts ``[S, A]`` (``train._empirical_sa``); ``l2``
+    demonstrations' discounted state-action counts ``[S, A]`` (``_fit_setup.empirical_sa``); ``l2``
     and ``scale`` (a reward multiplier, 1 / temperature in sweeps) are scalars or ``[K]``."""
     S = mdp.num_states
     d0 = demos.initial_distribution(S)
@@ -65,8 +60,8 @@ def objective(mdp, demos, emp, discount, l2, scale, *, apply_fn, horizon, method
         K = jax.tree_util.tree_leaves(P)[0].shape[0]
         R = rewards(P)
         g = jnp.broadcast_to(discount, (K,))
-        lp = B._log_probs_batch(mdp, R, g, demos, horizon=horizon, method=method, boundary=boundary,
-                                every=every, max_iterations=max_iterations, stacked=False, demos_stacked=False)
+        lp = log_probs_batch(mdp, R, g, demos, horizon=horizon, method=method, boundary=boundary,
+                             every=every, max_iterations=max_iterations, stacked=False, demos_stacked=False)
         sq = sum(jnp.sum(x.reshape(K, -1) ** 2, axis=1) for x in jax.tree_util.tree_leaves(P))
         loss = -jnp.mean(lp, axis=-1) + 0.5 * jnp.broadcast_to(l2, (K,)) * sq
         return jnp.sum(loss), (loss, R)
@@ -75,9 +70,9 @@ def objective(mdp, demos, emp, discount, l2, scale, *, apply_fn, horizon, method
         (_, (loss, R)), grads = jax.value_and_grad(losses, has_aux=True)(P)
         K = loss.shape[0]
         g = jnp.broadcast_to(discount, (K,))
-        sv = B._soft_batch(mdp, jax.lax.stop_gradient(R), g, horizon=horizon, method=method, boundary=boundary,
-                           max_iterations=max_iterations, stacked=False)
-        d_as = _vis._forward_batched(mdp, sv.policy, jnp.broadcast_to(d0, (K, S)))[1]
+        sv = soft_batch(mdp, jax.lax.stop_gradient(R), g, horizon=horizon, method=method, boundary=boundary,
+                        max_iterations=max_iterations, stacked=False)
+        d_as = forward_batched(mdp, sv.policy, jnp.broadcast_to(d0, (K, S)))[1]
         diff = emp - jnp.einsum("t,ktsa->ksa", w, d_as)
         if f is not None:
             gap = jax.vmap(lambda d: jnp.linalg.norm(jnp.tensordot(d, f, axes=2)))(diff)
@@ -109,7 +104,7 @@ def run(params, opt_state, mdp, demos, emp, learning_rate, l2, discount, scale, 
     lr = jnp.broadcast_to(learning_rate, (K,))
 
     def update(g, s, p, lr):
-        opt = _unwrap(optimizer) if optimizer is not None else optax.adam(lr)
+        opt = unwrap(optimizer) if optimizer is not None else optax.adam(lr)
         return opt.update(g, s, p)
 
     def step(carry, _):

@@ -22,7 +22,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from maxent_jax.mdp import _UNROLL, Planes, TabularMDP, _DensePlanes, _SparsePlanes
+from maxent_jax._planes import UNROLL, DensePlanes, Planes, SparsePlanes
+from maxent_jax.mdp import TabularMDP, backs_up_per_action
 
 Array = jax.Array
 
@@ -40,12 +41,12 @@ def _add_batch_axis(planes) -> None:
     planes.dead_end = planes.dead_end[:, None]
 
 
-class _SparseBatchPlanes(_SparsePlanes):
+class _SparseBatchPlanes(SparsePlanes):
     def __init__(self, mdp):
-        super().__init__(mdp)
+        super().__init__(mdp, backs_up_per_action(mdp))
         _add_batch_axis(self)
 
-    # _SparsePlanes' maps and continuations on rows of M values: [S, M] -> [A, S, M]
+    # SparsePlanes' maps and continuations on rows of M values: [S, M] -> [A, S, M]
     _take = staticmethod(lambda v, idx: v[idx])
 
     def _column(self, x):
@@ -54,7 +55,7 @@ class _SparseBatchPlanes(_SparsePlanes):
     def continuation_at(self, v, s, a, method):
         """Shared states ``s``, ``a`` ``[N]``: ``[N, M]``; or each batch element's own, ``[N, M]``
         (element m reads column m of ``v``)."""
-        if s.ndim == 1 or self.successors.shape[0] > _UNROLL:
+        if s.ndim == 1 or self.successors.shape[0] > UNROLL:
             return super().continuation_at(v, s, a, method)
         column = jnp.arange(v.shape[-1])
         return self._continuation(v, self.successors[:, a, s], self.probabilities[:, a, s], method,
@@ -68,18 +69,18 @@ class _SparseBatchPlanes(_SparsePlanes):
         succ, prob = self.successors, self.probabilities
         M = d_as.shape[-1]
         out = jnp.zeros((self.num_states, M), d_as.dtype)
-        if succ.shape[0] > _UNROLL:
+        if succ.shape[0] > UNROLL:
             return out.at[succ.reshape(-1)].add((prob[..., None] * d_as).reshape(-1, M))
         for b in range(succ.shape[0]):
             out = out.at[succ[b].reshape(-1)].add((prob[b][..., None] * d_as).reshape(-1, M))
         return out
 
 
-class _DenseBatchPlanes(_DensePlanes):
+class _DenseBatchPlanes(DensePlanes):
     # The batch turns the matrix-vector products into matrix-matrix products (P read once per
     # step for all M); the forward needs no transposed copy of P.
     def __init__(self, mdp):
-        super().__init__(mdp)
+        super().__init__(mdp, backs_up_per_action(mdp))
         _add_batch_axis(self)
 
     def expected_next(self, v):
@@ -89,7 +90,7 @@ class _DenseBatchPlanes(_DensePlanes):
 
     def log_expected_next(self, log_z):
         # No matrix form: log Σ_t P exp(z_t) per batch column, as the plain planes compute it.
-        return jax.vmap(lambda z: _DensePlanes.log_expected_next(self, z), in_axes=1, out_axes=2)(log_z)
+        return jax.vmap(lambda z: DensePlanes.log_expected_next(self, z), in_axes=1, out_axes=2)(log_z)
 
     def push_forward(self, d_as):
         return jnp.einsum("sat,asm->tm", self.transitions, d_as)

@@ -21,7 +21,7 @@ matrix: meant for linear rewards and other models of a few hundred parameters at
 from __future__ import annotations
 
 import functools
-from typing import Callable, Optional
+from typing import Callable, Literal, Optional
 
 import jax
 import jax.numpy as jnp
@@ -29,11 +29,12 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from maxent_jax import _validation as V
+from maxent_jax._fit_setup import setup
+from maxent_jax._linear import linear_apply, linear_bias_apply, linear_bias_inert_apply
 from maxent_jax.demonstrations import Demonstrations
 from maxent_jax.likelihood import log_probs
 from maxent_jax.planning import reward_to_sa, warn_unconverged
-from maxent_jax.rewards import RewardModel, _linear_apply, _linear_bias_apply, _linear_bias_inert_apply
-from maxent_jax.train import _setup
+from maxent_jax.rewards import RewardModel
 
 Array = jax.Array
 
@@ -121,9 +122,9 @@ def parameter_names(params) -> list:
 
 def _feature_columns(apply_fn, indices, num_params) -> Optional[str]:
     """For the linear reward models, the feature columns the flat ``indices`` weight."""
-    if apply_fn is _linear_apply:
+    if apply_fn is linear_apply:
         cols = list(indices)
-    elif apply_fn in (_linear_bias_apply, _linear_bias_inert_apply):  # fit's _setup may swap in the inert one
+    elif apply_fn in (linear_bias_apply, linear_bias_inert_apply):  # setup may swap in the inert one
         cols = [i for i in indices if i < num_params - 1]
         if len(cols) < len(indices):
             return (f"feature columns {', '.join(map(str, cols))} and the bias" if cols
@@ -215,7 +216,7 @@ def _covariance(mdp, demos, params, *, horizon, method, boundary, discount, rewa
                 max_iterations, receding, goal_batch_size, checkpoint_every, mesh, rcond):
     """:func:`covariance` and the flat gradient of the total objective at ``params``."""
     _checked_inputs(demos, params, l2, rcond)
-    mdp, demos, _, reward_model, params, groups, ll_opts = _setup(
+    mdp, demos, _, reward_model, params, groups, ll_opts = setup(
         mdp, demos, horizon=horizon, method=method, boundary=boundary, discount=discount,
         reward_model=reward_model, params=params, gradient="likelihood", key=None,
         receding=receding, goal_batch_size=goal_batch_size, checkpoint_every=checkpoint_every,
@@ -246,16 +247,16 @@ def standard_errors(
     params,
     *,
     horizon: Optional[int],
-    method: str = "causal",
-    boundary: str = "fixed",
+    method: Literal["causal", "ziebart2008"] = "causal",
+    boundary: Literal["fixed", "goal", "shortest_path"] = "fixed",
     discount=1.0,
     reward_model: RewardModel | Callable | None = None,
     l2=0.0,
     tol: float = 1e-6,
     max_iterations: int = 10_000,
     receding: bool = False,
-    goal_batch_size="auto",
-    checkpoint_every="auto",
+    goal_batch_size: int | Literal["auto"] | None = "auto",
+    checkpoint_every: int | Literal["auto"] | None = "auto",
     mesh=None,
     rcond: Optional[float] = None,
 ):

@@ -186,3 +186,37 @@ def np_terminal(mdp) -> np.ndarray:
     if mdp.terminal is None:
         return np.zeros(mdp.num_states, bool)
     return np.asarray(mdp.terminal)
+
+
+def start_distribution(mdp, initial):
+    """``initial`` ``[S]`` checked as a distribution over the states (when concrete), or
+    ``mdp.initial`` for None."""
+    if initial is None:
+        return mdp.initial
+    d0 = as_float(initial, "initial") if is_concrete(initial) else initial
+    if is_concrete(d0):
+        check_shape(d0.shape, "initial", (mdp.num_states,), "[S]")
+        check_distribution(d0, "initial")
+    return d0
+
+
+def check_policy(mdp, policy, ndim: int, batched: bool = False) -> None:
+    """A policy ``[T, S, A]`` (``ndim=3``; ``batched``: also ``[G, T, S, A]``) or ``[S, A]`` for
+    ``mdp``: its shape, and when concrete a distribution over the valid actions at every state
+    whose row the forward pass reads."""
+    S, A = mdp.num_states, mdp.num_actions
+    if policy.ndim not in ((ndim, ndim + 1) if batched else (ndim,)) or policy.shape[-2:] != (S, A):
+        doc = "[T, S, A]" if ndim == 3 else "[S, A]"
+        raise ValueError(f"policy must have shape {doc} with S={S}, A={A}, got {tuple(policy.shape)}")
+    if not is_concrete(policy):
+        return
+    names = ("time", "state", "action")[-ndim:]
+    if not is_concrete(mdp.terminal, mdp.action_mask):
+        check_finite(policy, "policy", names)
+    else:
+        # Rows of terminal states and of dead ends (no valid action) are never read as a
+        # distribution: the forward pass keeps mass at a terminal state and drops it at a dead end.
+        unread = mdp.terminal_mask | ~mdp.mask.any(-1)
+        if policy_needs_a_look(policy, mdp.mask, unread):
+            check_finite(policy, "policy", names)
+            check_policy_rows(policy, np_mask(mdp), np.asarray(unread), names)

@@ -21,8 +21,7 @@ leading ``[M]``.
 
 from __future__ import annotations
 
-import functools
-from typing import Optional
+from typing import Literal, Optional
 
 import jax
 import jax.numpy as jnp
@@ -30,19 +29,15 @@ import jax.numpy as jnp
 from maxent_jax import _validation as V
 from maxent_jax import likelihood as _lik
 from maxent_jax import planning as _plan
-from maxent_jax import visitation as _vis
+from maxent_jax._batch_kernels import forward_batch, log_probs_batch, soft_batch
+from maxent_jax._likelihood_core import prepare
+from maxent_jax._soft_values import soft_infinite
 from maxent_jax.demonstrations import Demonstrations
-from maxent_jax.mdp import SparseMDP
 
 Array = jax.Array
 
 __all__ = ["log_likelihood", "soft_value_iteration", "state_action_visitation", "state_visitation",
            "trajectory_log_probs"]
-
-
-def _flags(mdp):
-    """An MDP-shaped pytree of True: every leaf of a stacked MDP carries the batch."""
-    return jax.tree_util.tree_map(lambda _: True, mdp)
 
 
 def _batch_size(mdp, x, stacked: bool, name: str) -> int:
@@ -88,30 +83,10 @@ def _discounts(discount, M: int, dtype) -> Array:
     return d
 
 
-def _boundaries(mdp, r_sa, discount, *, boundary, max_iterations, stacked) -> Array:
-    """V_T ``[M, S]`` per batch element: a reward-free constant, or MaxEnt++'s best-path solve."""
-    def one(m, r, g):
-        return _plan.goal_boundary(m, r, g, boundary, None, max_iterations=max_iterations)[1]
-
-    return jax.vmap(one, in_axes=(0 if stacked else None, 0, 0))(mdp, r_sa, discount)
-
-
-@functools.partial(jax.jit, static_argnames=("horizon", "method", "boundary", "max_iterations", "stacked"))
-def _soft_batch(mdp, r_sa, discount, *, horizon, method, boundary, max_iterations, stacked):
-    v_T = _boundaries(mdp, r_sa, discount, boundary=boundary, max_iterations=max_iterations, stacked=stacked)
-    if not stacked:
-        return _plan._soft_finite_batched(mdp, r_sa, discount, v_T, horizon=horizon, method=method)
-    if isinstance(mdp, SparseMDP):
-        xs = (mdp, r_sa, discount, v_T)
-        return _plan._soft_finite_stacked(r_sa.shape[0], (_flags(mdp), True, True, True), xs,
-                                          horizon=horizon, method=method)
-    return jax.vmap(lambda m, r, g, v: _plan._soft_finite_plain(m, r, g, v, horizon=horizon, method=method))(
-        mdp, r_sa, discount, v_T)
-
-
-def soft_value_iteration(mdp, rewards, *, horizon: Optional[int], discount=1.0, method: str = "causal",
-                         boundary: str = "fixed", tol: float = 1e-6, max_iterations: int = 10_000,
-                         stacked: bool = False) -> _plan.SoftValues:
+def soft_value_iteration(mdp, rewards, *, horizon: Optional[int], discount=1.0,
+                         method: Literal["causal", "ziebart2008"] = "causal",
+                         boundary: Literal["fixed", "goal", "shortest_path"] = "fixed", tol: float = 1e-6,
+                         max_iterations: int = 10_000, stacked: bool = False) -> _plan.SoftValues:
     """:func:`maxent_jax.soft_value_iteration` for M rewards at once.
 
     Args:
@@ -142,22 +117,13 @@ def soft_value_iteration(mdp, rewards, *, horizon: Optional[int], discount=1.0, 
     discount = _discounts(discount, M, r_sa.dtype)
     if horizon is None:
         def one(m, r, g):
-            return _plan._soft_infinite(m, r, g, method=method, tol=float(tol), max_iterations=int(max_iterations))
+            return soft_infinite(m, r, g, method=method, tol=float(tol), max_iterations=int(max_iterations))
 
         out = jax.vmap(one, in_axes=(0 if stacked else None, 0, 0))(mdp, r_sa, discount)
         _plan.warn_unconverged(out.converged, "batched.soft_value_iteration", max_iterations, discount)
         return out
-    return _soft_batch(mdp, r_sa, discount, horizon=int(horizon), method=method, boundary=boundary,
+    return soft_batch(mdp, r_sa, discount, horizon=int(horizon), method=method, boundary=boundary,
                        max_iterations=int(max_iterations), stacked=stacked)
-
-
-@functools.partial(jax.jit, static_argnames=("stacked",))
-def _forward_batch(mdp, policies, d0, *, stacked):
-    if not stacked:
-        return _vis._forward_batched(mdp, policies, d0)
-    if isinstance(mdp, SparseMDP):
-        return _vis._forward_stacked(policies.shape[0], (_flags(mdp), True, True), (mdp, policies, d0))
-    return jax.vmap(_vis._forward_plain)(mdp, policies, d0)
 
 
 def _visitations(mdp, policies, initial, stacked):
@@ -169,16 +135,16 @@ def _visitations(mdp, policies, initial, stacked):
     M = _batch_size(mdp, pol, stacked, "policies")
     if V.is_concrete(pol) and not stacked:
         for m in range(M):
-            _vis._check_policy(mdp, pol[m], 3)
+            V.check_policy(mdp, pol[m], 3)
     if initial is None:
         d0 = mdp.initial if stacked else jnp.broadcast_to(mdp.initial, (M, S))
     else:
         d0 = jnp.asarray(initial)
         if d0.ndim == 1:
-            d0 = jnp.broadcast_to(_vis._initial(mdp1, d0), (M, S))
+            d0 = jnp.broadcast_to(V.start_distribution(mdp1, d0), (M, S))
         elif d0.shape != (M, S):
             raise ValueError(f"initial must have shape [S] or [M, S] = ({M}, {S}), got {tuple(d0.shape)}")
-    return _forward_batch(mdp, pol, d0, stacked=stacked)
+    return forward_batch(mdp, pol, d0, stacked=stacked)
 
 
 def state_visitation(mdp, policies, *, initial=None, stacked: bool = False) -> Array:
@@ -192,28 +158,12 @@ def state_action_visitation(mdp, policies, *, initial=None, stacked: bool = Fals
     return _visitations(mdp, policies, initial, stacked)[1]
 
 
-@functools.partial(jax.jit, static_argnames=("horizon", "method", "boundary", "every", "max_iterations",
-                                             "stacked", "demos_stacked"))
-def _log_probs_batch(mdp, r_sa, discount, demos, *, horizon, method, boundary, every, max_iterations, stacked,
-                     demos_stacked):
-    opts = dict(horizon=horizon, method=method, every=every)
-    v_T = _boundaries(mdp, r_sa, discount, boundary=boundary, max_iterations=max_iterations, stacked=stacked)
-    if not stacked:
-        return _lik._finite_log_probs_batched(mdp, r_sa, discount, v_T, demos.states, demos.actions,
-                                              demos.step_mask, demos_batched=demos_stacked, **opts)
-    xs = (mdp, r_sa, discount, v_T, demos.states, demos.actions, demos.step_mask)
-    if isinstance(mdp, SparseMDP):
-        flags = (_flags(mdp), True, True, True) + (demos_stacked,) * 3
-        return _lik._finite_log_probs_stacked(r_sa.shape[0], flags, xs, **opts)
-    d_axis = 0 if demos_stacked else None
-    return jax.vmap(functools.partial(_lik._finite_log_probs_plain, **opts),
-                    in_axes=(0, 0, 0, 0, d_axis, d_axis, d_axis))(*xs)
-
-
 def trajectory_log_probs(mdp, rewards, demos: Demonstrations, *, horizon: Optional[int], discount=1.0,
-                         method: str = "causal", boundary: str = "fixed", receding: bool = False,
-                         tol: float = 1e-6, max_iterations: int = 10_000, goal_batch_size="auto",
-                         checkpoint_every="auto", stacked: bool = False) -> Array:
+                         method: Literal["causal", "ziebart2008"] = "causal",
+                         boundary: Literal["fixed", "goal", "shortest_path"] = "fixed", receding: bool = False,
+                         tol: float = 1e-6, max_iterations: int = 10_000,
+                         goal_batch_size: int | Literal["auto"] | None = "auto",
+                         checkpoint_every: int | Literal["auto"] | None = "auto", stacked: bool = False) -> Array:
     """:func:`maxent_jax.trajectory_log_probs` for M rewards: ``[M, N]``.
 
     ``demos`` are shared by the batch, or (``stacked=True`` only) a :class:`Demonstrations` whose
@@ -248,15 +198,15 @@ def trajectory_log_probs(mdp, rewards, demos: Demonstrations, *, horizon: Option
         if V.is_concrete(demos.states):
             for m in range(M):
                 one = Demonstrations(demos.states[m], demos.actions[m], demos.lengths[m])
-                _lik._prepare(jax.tree_util.tree_map(lambda x: x[m], mdp), one, horizon)
+                prepare(jax.tree_util.tree_map(lambda x: x[m], mdp), one, horizon)
         demos = _stack_prepared(demos, int(horizon))
     else:
         if not stacked:
             _plan.check_goal_boundary(mdp, boundary)
-        demos = _lik._prepare(mdp1, demos, horizon)
-    return _log_probs_batch(mdp, r_sa, discount, demos, horizon=int(horizon), method=method, boundary=boundary,
-                            every=every, max_iterations=int(max_iterations), stacked=stacked,
-                            demos_stacked=demos_stacked)
+        demos = prepare(mdp1, demos, horizon)
+    return log_probs_batch(mdp, r_sa, discount, demos, horizon=int(horizon), method=method, boundary=boundary,
+                           every=every, max_iterations=int(max_iterations), stacked=stacked,
+                           demos_stacked=demos_stacked)
 
 
 class _StackedDemos:

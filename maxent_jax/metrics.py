@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Literal, Optional
 
 import jax
 import jax.numpy as jnp
@@ -37,7 +37,7 @@ def expected_value_difference(
     *,
     horizon: Optional[int],
     discount=1.0,
-    boundary: str = "fixed",
+    boundary: Literal["fixed", "goal", "shortest_path"] = "fixed",
     initial=None,
 ) -> Array:
     """EVD (Levine et al. 2011): V*(true) minus the true-reward value of the optimal policy for

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from maxent_jax import _validation as V
+from maxent_jax._linear import linear_apply, linear_bias_apply, linear_bias_init, linear_init
 
 __all__ = ["RewardModel", "linear_reward", "mlp_reward"]
 
@@ -31,44 +32,8 @@ class RewardModel(NamedTuple):
     apply: Callable
 
 
-def _linear_init(key, features):
-    del key
-    # Floating features keep their dtype; integer or boolean ones get the float dtype, as
-    # jax.grad needs inexact parameters.
-    dtype = features.dtype if jnp.issubdtype(features.dtype, jnp.floating) else V.float_dtype()
-    return jnp.zeros(features.shape[-1], dtype)
-
-
-def _linear_apply(params, features):
-    if not jnp.issubdtype(features.dtype, jnp.floating):
-        features = features.astype(params.dtype)
-    return features @ params
-
-
-_LINEAR = RewardModel(_linear_init, _linear_apply)
-
-
-def _linear_bias_init(key, features):
-    w = _linear_init(key, features)
-    return (w, jnp.zeros((), w.dtype))
-
-
-def _linear_bias_apply(params, features):
-    w, b = params
-    return _linear_apply(w, features) + b
-
-
-_LINEAR_BIAS = RewardModel(_linear_bias_init, _linear_bias_apply)
-
-
-def _linear_bias_inert_apply(params, features):
-    """:func:`_linear_bias_apply` whose bias gets exactly zero gradient: what ``fit`` uses where
-    a constant shift of the reward cannot change its objective (``train._bias_is_inert``)."""
-    w, b = params
-    return _linear_apply(w, features) + jax.lax.stop_gradient(b)
-
-
-_LINEAR_BIAS_INERT = RewardModel(_linear_bias_init, _linear_bias_inert_apply)
+_LINEAR = RewardModel(linear_init, linear_apply)
+_LINEAR_BIAS = RewardModel(linear_bias_init, linear_bias_apply)
 
 
 def linear_reward(bias: bool = False) -> RewardModel:

@@ -10,7 +10,6 @@ import numpy as np
 
 from maxent_jax import _validation as V
 from maxent_jax.demonstrations import Demonstrations
-from maxent_jax.visitation import _check_policy, _initial
 
 __all__ = ["sample_demonstrations"]
 
@@ -131,8 +130,8 @@ def sample_demonstrations(key, mdp, policy, *, num_trajectories: int, initial=No
                              f"N = num_trajectories = {num_trajectories}, got {tuple(policy.shape)}")
         if horizon is not None and horizon != policy.shape[1]:
             raise ValueError(f"horizon={horizon} does not match the policy's {policy.shape[1]} steps")
-        _check_policy(mdp, policy[0], 3)
-        d0 = _initial(mdp, initial)
+        V.check_policy(mdp, policy[0], 3)
+        d0 = V.start_distribution(mdp, initial)
         s, a, lengths = _rollout(key, mdp, policy, d0, goals, num_trajectories=int(num_trajectories),
                                  horizon=int(policy.shape[1]), per_trajectory=True)
         return Demonstrations(s, a, lengths, goals=goals)
@@ -142,14 +141,14 @@ def sample_demonstrations(key, mdp, policy, *, num_trajectories: int, initial=No
             raise ValueError("a stationary policy [S, A] needs horizon= (the number of actions to sample)")
         if not isinstance(horizon, (int, np.integer)) or isinstance(horizon, bool) or horizon < 1:
             raise ValueError(f"horizon must be a positive int, got {horizon!r}")
-    _check_policy(mdp, policy, 2 if stationary else 3)
+    V.check_policy(mdp, policy, 2 if stationary else 3)
     if not stationary:
         if horizon is not None and horizon != policy.shape[0]:
             raise ValueError(f"horizon={horizon} does not match the policy's {policy.shape[0]} steps")
         horizon = policy.shape[0]
     if num_trajectories < 1:
         raise ValueError(f"num_trajectories must be positive, got {num_trajectories}")
-    d0 = _initial(mdp, initial)
+    d0 = V.start_distribution(mdp, initial)
     s, a, lengths = _rollout(key, mdp, policy, d0, goals, num_trajectories=int(num_trajectories),
                              horizon=int(horizon))
     return Demonstrations(s, a, lengths, goals=goals if per_goal else None)

@@ -30,16 +30,17 @@ from __future__ import annotations
 import functools
 import itertools
 import math
-from typing import Any, NamedTuple, Optional, Sequence
+from typing import Any, Literal, NamedTuple, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
-from maxent_jax.likelihood import _prepare
-from maxent_jax.train import _chunk_done, _chunking, _optimizer_key, _progress_bar, checked_steps
-from maxent_jax.train import resolve_optimizer
+from maxent_jax._fit_loop import chunk_done, chunking, optimizer_key, progress_bar
+from maxent_jax._fit_setup import checked_features, checked_params, empirical_sa
+from maxent_jax._likelihood_core import prepare
+from maxent_jax.train import checked_steps, resolve_optimizer
 
 __all__ = ["sweep", "SweepResult", "GRID_COLUMNS", "METRIC_COLUMNS"]
 
@@ -88,7 +89,7 @@ class SweepResult(NamedTuple):
 
         return pd.DataFrame(self.rows)
 
-    def best(self, metric: str = "final_loss", *, mode: str = "min") -> dict:
+    def best(self, metric: str = "final_loss", *, mode: Literal["min", "max"] = "min") -> dict:
         """The row with the smallest (``mode="min"``) or largest (``"max"``) finite ``metric``."""
         if mode not in ("min", "max"):
             raise ValueError(f"best: mode must be 'min' or 'max', got {mode!r}")
@@ -149,7 +150,6 @@ def _model_and_params(reward_model, params, mdp):
     ``reward_fn(params, features)`` with ``params``; initial params checked as ``fit`` checks
     them. Returns ``(RewardModel, params or None)``."""
     import maxent_jax as mj
-    from maxent_jax.train import _checked_features, _checked_params
 
     if reward_model is None:
         reward_model = mj.linear_reward()
@@ -161,7 +161,7 @@ def _model_and_params(reward_model, params, mdp):
             raise ValueError("sweep: a plain reward_fn(params, features) needs initial params=")
         reward_model = mj.RewardModel(None, reward_model)
     if params is not None:
-        params = _checked_params(params, reward_model, _checked_features(mdp))
+        params = checked_params(params, reward_model, checked_features(mdp))
     return reward_model, params
 
 
@@ -172,13 +172,15 @@ def _chunk_size(steps: int, chunk_steps: Optional[int], progress: bool) -> int:
         if steps % chunk_steps:
             raise ValueError(f"sweep: chunk_steps={chunk_steps} must divide steps={steps}")
         return chunk_steps
-    return _chunking(steps, progress)
+    return chunking(steps, progress)
 
 
 def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, temperature=1.0,
-          seeds=0, steps: int = 200, method: str = "causal", boundary: str = "fixed",
-          discount=1.0, reward_model=None, params=None, optimizer=None,
-          gradient: str = "likelihood", true_reward=None,
+          seeds=0, steps: int = 200, method: Literal["causal", "ziebart2008"] = "causal",
+          boundary: Literal["fixed", "goal", "shortest_path"] = "fixed",
+          discount=1.0, reward_model=None, params=None,
+          optimizer: optax.GradientTransformation | Literal["adam", "lbfgs"] | None = None,
+          gradient: Literal["likelihood", "feature_matching"] = "likelihood", true_reward=None,
           eval_demos=None, mesh=None, chunk_steps: Optional[int] = None,
           progress: bool = False) -> SweepResult:
     """Fit the full grid learning_rate x l2 x temperature x seeds (x MDPs) as one compiled vmap.
@@ -259,7 +261,7 @@ def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, tem
             m.validate()
         if not isinstance(d, mj.Demonstrations):
             raise ValueError(f"sweep: {what} {i} must be a maxent_jax.Demonstrations")
-        return _prepare(m, d, horizon)
+        return prepare(m, d, horizon)
 
     demos_l = [prepared(m, d, "demos", i) for i, (m, d) in enumerate(zip(mdps, demos_l))]
     if any(getattr(d, "goals", None) is not None for d in demos_l + list(eval_l or [])):
@@ -314,10 +316,10 @@ def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, tem
     # an equal optimizer built anew (optax.lbfgs() inline) finds the same compiled programs
     init_fn, chunk_fn, eval_fn = _compiled(reward_model, many, horizon, method, boundary,
                                            gradient, chunk, mesh, float(d),
-                                           _optimizer_key(optimizer))
+                                           optimizer_key(optimizer))
     params, opt_state = init_fn(hyper[0], keys, idx, env, params)
     histories = []
-    bar = _progress_bar(steps, f"sweep ({B} fits)") if progress else None
+    bar = progress_bar(steps, f"sweep ({B} fits)") if progress else None
     try:
         for i in range(steps // chunk):
             params, opt_state, hist = chunk_fn(params, opt_state, hyper[0], hyper[1], hyper[2],
@@ -325,7 +327,7 @@ def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, tem
             histories.append(hist)
             if bar is not None:
                 jax.block_until_ready(hist)
-                _chunk_done(bar, i, chunk)
+                chunk_done(bar, i, chunk)
     finally:
         if bar is not None:
             bar.close()
@@ -417,11 +419,11 @@ def _compiled(reward_model, many: bool, horizon, method: str, boundary: str, gra
         def batched_chunk(params, opt_state, lr, l2_, temp, i, env):
             del i
             m, d, _, _ = env
-            m = mj.train._checked_features(m)
-            d = _prepare(m, d, horizon)
+            m = checked_features(m)
+            d = prepare(m, d, horizon)
             g = jnp.asarray(discount, lr.dtype)
             params, opt_state, hist = _batched_fit.run(
-                params, opt_state, m, d, mj.train._empirical_sa(m, d, horizon, g), lr, l2_, g, 1.0 / temp,
+                params, opt_state, m, d, empirical_sa(m, d, horizon, g), lr, l2_, g, 1.0 / temp,
                 apply_fn=reward_model.apply, optimizer=opt_key, horizon=horizon, method=method, boundary=boundary,
                 num_steps=chunk, max_iterations=10_000, every=segment_length(horizon, "auto", m))
             return params, opt_state, mj.History(*hist)

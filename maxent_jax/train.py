@@ -26,8 +26,7 @@ from __future__ import annotations
 
 import collections
 import functools
-import types
-from typing import Any, Callable, NamedTuple, Optional
+from typing import Any, Callable, Literal, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -35,19 +34,23 @@ import numpy as np
 import optax
 from jax.flatten_util import ravel_pytree
 
-from maxent_jax import _batched_fit
+from maxent_jax import _batched_fit, _fit_loop
 from maxent_jax import _validation as V
+from maxent_jax._fit_loop import KEYS_KEPT, OptimizerKey, chunk_done, chunking, optimizer_key, progress_bar
+from maxent_jax._fit_loop import structure, unwrap
+from maxent_jax._fit_setup import GRADIENTS as GRADIENTS  # re-exported: importable from here
+from maxent_jax._fit_setup import empirical_s, empirical_sa, setup
+from maxent_jax._likelihood_core import prepare
 from maxent_jax.demonstrations import Demonstrations
-from maxent_jax.likelihood import _prepare, check_likelihood_options, goal_groups, log_probs
+from maxent_jax.likelihood import log_probs
 from maxent_jax.planning import (
-    check_goal_boundary,
     check_options,
     goal_boundary,
     reward_to_sa,
     soft_backup,
     soft_value_iteration,
 )
-from maxent_jax.rewards import _LINEAR_BIAS, _LINEAR_BIAS_INERT, RewardModel, _linear_apply, linear_reward
+from maxent_jax.rewards import RewardModel
 from maxent_jax.visitation import (
     discounted_occupancy,
     discounted_state_action_occupancy,
@@ -66,8 +69,6 @@ __all__ = [
 ]
 
 Array = jax.Array
-
-GRADIENTS = ("likelihood", "feature_matching")
 
 
 OPTIMIZERS = ("adam", "lbfgs")
@@ -93,130 +94,6 @@ def resolve_optimizer(optimizer, where: str = "fit") -> Optional[optax.GradientT
                          f"optax.adam(0.05), optax.lbfgs()) or one of {OPTIMIZERS}, got "
                          f"{type(optimizer).__name__}")
     return optimizer
-
-
-class _Identity:
-    """A part of an optimizer compared by identity (what the structure cannot see into)."""
-
-    __slots__ = ("obj",)
-
-    def __init__(self, obj):
-        self.obj = obj
-
-    def __hash__(self):
-        return id(self.obj)
-
-    def __eq__(self, other):
-        return isinstance(other, _Identity) and other.obj is self.obj
-
-
-_ARRAY_BY_VALUE = 4096  # larger arrays in an optimizer's closures are compared by identity
-_DEPTH = 64
-
-
-def _structure(x, found, depth=0, active=()):
-    """A hashable description of ``x`` that is equal for two objects that compute alike.
-
-    Functions (optax's ``init`` / ``update`` are closures) by code object, globals, defaults and
-    the contents of their closure cells, recursively; numbers and strings by type and value; NumPy
-    and concrete jax arrays up to ``_ARRAY_BY_VALUE`` entries by dtype, shape and bytes; tuples
-    (named ones with their type), lists, dicts and ``functools.partial`` element by element.
-    Anything else (tracers, larger arrays, objects of other classes) is compared by identity;
-    tracers are also appended to ``found``.
-    """
-    if isinstance(x, (type(None), bool, int, str, bytes)):
-        return (type(x), x)
-    if isinstance(x, float):
-        return (float, x.hex())  # -0.0 and NaN distinct from 0.0 and equal to themselves
-    if isinstance(x, complex):
-        return (complex, x.real.hex(), x.imag.hex())
-    if isinstance(x, jax.core.Tracer):
-        found.append(x)
-        return _Identity(x)
-    if depth > _DEPTH:
-        return _Identity(x)
-    if id(x) in active:
-        return ("cycle", active.index(id(x)))
-    active = active + (id(x),)
-    rec = functools.partial(_structure, found=found, depth=depth + 1, active=active)
-    if isinstance(x, types.FunctionType):
-        cells = []
-        for c in x.__closure__ or ():
-            try:
-                cells.append(rec(c.cell_contents))
-            except ValueError:  # an empty cell
-                cells.append(("empty",))
-        return ("function", x.__code__, _Identity(x.__globals__), rec(x.__defaults__),
-                rec(x.__kwdefaults__), tuple(cells))
-    if isinstance(x, functools.partial):
-        return ("partial", type(x), rec(x.func), rec(x.args), rec(x.keywords))
-    if isinstance(x, types.MethodType):
-        return ("method", rec(x.__func__), rec(x.__self__))
-    if isinstance(x, (tuple, list)):
-        return (type(x), tuple(rec(v) for v in x))
-    if isinstance(x, dict):
-        return (type(x), tuple((rec(k), rec(v)) for k, v in x.items()))
-    if isinstance(x, np.dtype):
-        return (np.dtype, x.str)
-    if isinstance(x, (np.ndarray, np.generic, jax.Array)) and np.size(x) <= _ARRAY_BY_VALUE:
-        a = np.asarray(x)
-        return (type(x), a.dtype.str, a.shape, a.tobytes())
-    return _Identity(x)
-
-
-class _OptimizerKey:
-    """An optimizer as a static argument of the compiled loops: two optimizers built alike
-    (``optax.lbfgs()`` written twice, ``optax.adam(1e-2)`` in a loop) hash and compare equal, so
-    the second ``fit`` reuses the first's compiled program. Equality is that of
-    :func:`_structure`: an optimizer whose closures hold something it cannot compare (an object
-    of another class, an array of more than ``_ARRAY_BY_VALUE`` entries, a tracer) equals
-    another only where they share that very object."""
-
-    __slots__ = ("optimizer", "structure", "tracers", "_hash")
-
-    def __init__(self, optimizer):
-        found = []
-        self.optimizer = optimizer
-        self.structure = _structure(optimizer, found)
-        self.tracers = bool(found)
-        self._hash = hash(self.structure)
-
-    def __hash__(self):
-        return self._hash
-
-    def __eq__(self, other):
-        return isinstance(other, _OptimizerKey) and (
-            other.optimizer is self.optimizer or other.structure == self.structure)
-
-
-_KEYS_KEPT = 32  # distinct optimizers whose compiled loops are kept
-_keys_seen: "collections.OrderedDict[_OptimizerKey, None]" = collections.OrderedDict()
-
-
-def _optimizer_key(optimizer) -> Optional[_OptimizerKey]:
-    """The static-argument form of ``optimizer`` (None stays None). The compiled loops are kept
-    for the last ``_KEYS_KEPT`` distinct optimizers: one more drops the loops' caches (jax keeps
-    each static argument's programs until then), so memory stays bounded however many distinct
-    optimizers a long session builds."""
-    if optimizer is None:
-        return None
-    key = _OptimizerKey(optimizer)
-    if key.tracers:  # built inside a trace: no program outlives it, nothing to remember
-        return key
-    if key in _keys_seen:
-        _keys_seen.move_to_end(key)
-        return key
-    _keys_seen[key] = None
-    if len(_keys_seen) > _KEYS_KEPT:
-        _keys_seen.clear()
-        _keys_seen[key] = None
-        for fn in (_run, _run_restarts, _batched_fit.run):
-            fn.clear_cache()
-    return key
-
-
-def _unwrap(optimizer):
-    return optimizer.optimizer if isinstance(optimizer, _OptimizerKey) else optimizer
 
 
 class History(NamedTuple):
@@ -302,41 +179,11 @@ class FitResult(NamedTuple):
     restarts: Optional[Restarts] = None
 
 
-def _empirical_sa(mdp, demos: Demonstrations, horizon, discount):
-    """Empirical discounted state-action counts per trajectory, Σ_{t < length} γ^t ``[S, A]``."""
-    S, A = mdp.num_states, mdp.num_actions
-    w_t = jnp.asarray(discount, V.float_dtype()) ** jnp.arange(demos.horizon)
-    w = jnp.where(demos.step_mask, w_t[None, :], 0.0).astype(V.float_dtype())
-    counts = jnp.zeros((S, A), w.dtype).at[demos.states[:, :-1], demos.actions].add(w)
-    return counts / demos.num_trajectories
-
-
-def _empirical_s(mdp, demos: Demonstrations, horizon, discount):
-    """Empirical discounted state counts per trajectory ``[S]`` in imitation's convention: every
-    state of the trajectory, t = 0..length, weighted γ^t; with a finite horizon a trajectory that
-    ended in a terminal state keeps counting it up to row T (terminal states absorb, as in the
-    model's ``state_visitation``), so full or absorbed trajectories count T + 1 rows."""
-    dtype = V.float_dtype()
-    T = demos.horizon
-    t = jnp.arange(T + 1)
-    w_t = jnp.asarray(discount, dtype) ** t
-    real = t[None, :] <= demos.lengths[:, None]
-    if horizon is not None:
-        last = jnp.take_along_axis(demos.states, demos.lengths[:, None], axis=1)[:, 0]
-        real = real | mdp.terminal_mask[last][:, None]
-        states = jnp.where(t[None, :] <= demos.lengths[:, None], demos.states, last[:, None])
-    else:
-        states = demos.states
-    w = jnp.where(real, w_t[None, :], 0.0).astype(dtype)
-    counts = jnp.zeros(mdp.num_states, dtype).at[states].add(w)
-    return counts / demos.num_trajectories
-
-
 KINDS = ("state", "state_action")
 
 
 def demonstration_occupancy(mdp, demos: Demonstrations, *, horizon: Optional[int], discount=1.0,
-                            kind: str = "state") -> Array:
+                            kind: Literal["state", "state_action"] = "state") -> Array:
     """The demonstrations' (discounted) occupancy measure, per trajectory.
 
     ``kind="state"``: ``[S]``, Σ_t γ^t [s_t = s] over t = 0..T (T + 1 rows, the state reached after
@@ -351,8 +198,8 @@ def demonstration_occupancy(mdp, demos: Demonstrations, *, horizon: Optional[int
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
     check_options("causal", "fixed", horizon, discount)
-    demos = _prepare(mdp, demos, horizon)
-    fn = _empirical_s if kind == "state" else _empirical_sa
+    demos = prepare(mdp, demos, horizon)
+    fn = empirical_s if kind == "state" else empirical_sa
     return fn(mdp, demos, horizon, jnp.asarray(discount, V.float_dtype()))
 
 
@@ -421,7 +268,7 @@ def _objective(mdp, demos, discount, l2, groups=None, *, apply_fn, horizon, meth
                 max_iterations=max_iterations)
     if kind == "demos":
         d0 = demos.initial_distribution(mdp.num_states)
-        emp = _empirical_sa(mdp, demos, horizon, discount)
+        emp = empirical_sa(mdp, demos, horizon, discount)
     else:
         d0 = mdp.initial
         emp = demos
@@ -491,7 +338,7 @@ def _objective(mdp, demos, discount, l2, groups=None, *, apply_fn, horizon, meth
 def _run(params, opt_state, mdp, demos, learning_rate, l2, discount, groups=None, *, apply_fn,
          optimizer, horizon, method, boundary, gradient, kind, num_steps, tol, max_iterations,
          ll_opts=()):
-    opt = _unwrap(optimizer) if optimizer is not None else optax.adam(learning_rate)
+    opt = unwrap(optimizer) if optimizer is not None else optax.adam(learning_rate)
     objective = _objective(mdp, demos, discount, l2, groups, apply_fn=apply_fn, horizon=horizon,
                            method=method, boundary=boundary, gradient=gradient, kind=kind, tol=tol,
                            max_iterations=max_iterations, ll_opts=ll_opts)
@@ -536,7 +383,7 @@ def _batched_options(static, mdp):
     """The keyword arguments of the explicit-batch loop (``_batched_fit``) for ``static`` on
     ``mdp``, or None where it does not cover the configuration."""
     if not _batched_fit.covers(kind=static["kind"], groups=None, horizon=static["horizon"],
-                               gradient=static["gradient"], optimizer=_unwrap(static.get("optimizer")),
+                               gradient=static["gradient"], optimizer=unwrap(static.get("optimizer")),
                                ll_opts=static["ll_opts"]):
         return None
     return dict(apply_fn=static["apply_fn"], horizon=static["horizon"], method=static["method"],
@@ -551,11 +398,21 @@ def _run_restarts(params, opt_state, mdp, demos, learning_rate, l2, discount, gr
     opts = _batched_options(static, mdp) if groups is None else None
     if opts is not None:
         params, opt_state, hist = _batched_fit.run(
-            params, opt_state, mdp, demos, _empirical_sa(mdp, demos, static["horizon"], discount), learning_rate,
+            params, opt_state, mdp, demos, empirical_sa(mdp, demos, static["horizon"], discount), learning_rate,
             l2, discount, 1.0, optimizer=static["optimizer"], num_steps=static["num_steps"], **opts)
         return params, opt_state, History(*hist)
     return jax.vmap(lambda p, s: _run(p, s, mdp, demos, learning_rate, l2, discount, groups,
                                       **static))(params, opt_state)
+
+
+def _clear_compiled_loops() -> None:
+    """Drop the programs of the loops that take an optimizer key (called when too many distinct
+    optimizers have been seen: ``_fit_loop.optimizer_key``)."""
+    for fn in (_run, _run_restarts, _batched_fit.run):
+        fn.clear_cache()
+
+
+_fit_loop.on_eviction(_clear_compiled_loops)
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC)
@@ -563,7 +420,7 @@ def _final_losses(params, mdp, demos, l2, discount, groups=None, **static):
     """The objective (``History.loss``'s definition) at each of the ``[K]`` parameter sets: ``[K]``."""
     opts = _batched_options(static, mdp) if groups is None else None
     if opts is not None:
-        emp = _empirical_sa(mdp, demos, static["horizon"], discount)
+        emp = empirical_sa(mdp, demos, static["horizon"], discount)
         return _batched_fit.objective(mdp, demos, emp, discount, l2, 1.0, **opts)(params)[0]
     return jax.vmap(lambda p: _objective(mdp, demos, discount, l2, groups, **static)(p)[0])(params)
 
@@ -573,158 +430,23 @@ def _loss_and_grad(params, mdp, demos, l2, discount, groups=None, **static):
     return _objective(mdp, demos, discount, l2, groups, **static)(params)[:2]
 
 
-def _as_target(mdp, occupancy, *, horizon, discount, gradient):
-    """Check an occupancy measure given in place of demonstrations; returns ``(target, kind)``.
-
-    Accepted: ``[S]`` (state, imitation's T + 1 rows), ``[S, A]`` (state-action, T decisions),
-    and with a finite horizon the time-indexed ``[T + 1, S]`` (imitation's ``D``) or ``[T, S, A]``,
-    which are discounted (γ^t) and summed here.
-    """
-    if gradient != "feature_matching":
-        raise ValueError('an occupancy measure in place of Demonstrations needs gradient="feature_matching" '
-                         "(the likelihood needs trajectories)")
-    S, A = mdp.num_states, mdp.num_actions
-    if not V.is_concrete(occupancy):
-        raise ValueError("the occupancy measure must be a concrete array (call fit outside jit)")
-    occ = V.as_float(occupancy, "occupancy")
-    shapes = {(S,): "state", (S, A): "state_action"}
-    if horizon is not None:
-        shapes.setdefault((horizon + 1, S), "state_t")
-        shapes.setdefault((horizon, S, A), "state_action_t")
-        if (S, A) == (horizon + 1, S):
-            raise ValueError(f"an occupancy of shape {tuple(occ.shape)} is ambiguous ([S, A] or "
-                             "[T + 1, S]): sum the time-indexed one over time first")
-    kind = shapes.get(tuple(occ.shape))
-    if kind is None:
-        doc = "[S], [S, A]" + ("" if horizon is None else ", [T + 1, S] or [T, S, A]")
-        raise ValueError(f"the occupancy measure must have shape {doc} with S={S}, A={A}, "
-                         f"T={horizon}; got {tuple(occ.shape)}")
-    V.check_finite(occ, "occupancy", ("time", "state", "action")[-occ.ndim:] if kind.endswith("_t")
-                   else ("state", "action")[: occ.ndim])
-    a = np.asarray(occ)
-    if (a < 0).any():
-        idx = tuple(int(i) for i in np.argwhere(a < 0)[0])
-        raise ValueError(f"the occupancy measure is negative at index {idx}: {a[idx]}")
-    if not V.is_concrete(discount):
-        raise ValueError("fit with an occupancy measure needs a concrete discount (not under vmap/jit)")
-    g = float(np.max(np.asarray(discount)))
-    if kind.endswith("_t"):
-        a = np.tensordot(g ** np.arange(a.shape[0]), a, axes=1)
-        kind = kind[:-2]
-    rows = None if horizon is None else (horizon + 1 if kind == "state" else horizon)
-    total = 1 / (1 - g) if rows is None else float(np.sum(g ** np.arange(rows)))
-    if a.sum() > total * (1 + 1e-5):
-        raise ValueError(
-            f"the occupancy measure sums to {a.sum():.6g}, more than one trajectory can visit "
-            f"({total:.6g} = Σ_t γ^t over {'all' if rows is None else rows} rows for a "
-            f"{kind.replace('_', '-')} occupancy): give it per trajectory, discounted by the same γ")
-    return jnp.asarray(a, V.float_dtype()), kind
-
-
-def _bias_is_inert(mdp, target, kind, *, horizon, boundary, discount, gradient, goals,
-                   receding) -> bool:
-    """Whether a constant added to the reward leaves the objective unchanged (concrete inputs
-    only; False when unsure): no path stops early (no terminal state, no dead end, the fixed
-    boundary, no per-trajectory goal, no RHIP), so every soft-optimal policy and the likelihood
-    are unchanged, and for the MCE dual the demonstrated counts have the model's mass (c times
-    which is what the shift adds to each side). The dual of a state occupancy ``[S]`` also with
-    terminal states and ``boundary="goal"``: it counts an absorbed terminal state at every row it
-    sits in (:func:`_state_form`), so every possible path collects T + 1 rows of reward (1 / (1 - γ)
-    discounted) and a shift adds the same to each; not under "shortest_path", whose boundary
-    counts the moves of each best path."""
-    state_form = kind == "state"
-    if goals or receding or (horizon is not None and boundary not in (("fixed", "goal") if state_form
-                                                                       else ("fixed",))):
-        return False
-    if not V.is_concrete(mdp.terminal, mdp.action_mask, target, discount):
-        return False
-    if not np.asarray(mdp.mask).any(-1).all() or (np.asarray(mdp.terminal_mask).any() and not state_form):
-        return False
-    if kind == "demos" and gradient == "likelihood":
-        return True
-    g = float(np.max(np.asarray(discount)))
-    if horizon is None:
-        if kind == "demos":
-            return False  # finite trajectories never have the 1 / (1 - γ) of the model
-        return bool(np.isclose(float(np.sum(np.asarray(target, np.float64))), 1 / (1 - g), rtol=1e-5))
-    if kind == "demos":
-        return bool(np.all(np.asarray(target.lengths) == horizon))
-    rows = horizon + 1 if kind == "state" else horizon
-    total = float(np.sum(g ** np.arange(rows)))
-    return bool(np.isclose(float(np.sum(np.asarray(target, np.float64))), total, rtol=1e-5))
-
-
-def _setup(mdp, demos, *, horizon, method, boundary, discount, reward_model, params, gradient, key,
-           receding=False, goal_batch_size="auto", checkpoint_every="auto", mesh=None):
-    """The checks and defaults shared by :func:`fit` and :func:`loss_and_grad`; returns
-    ``(mdp, demos or target, kind, reward_model, params, groups, ll_opts)`` (the MDP with float
-    features)."""
-    goal_batch_size = check_likelihood_options(method, boundary, horizon, discount, receding,
-                                               goal_batch_size, mdp)
-    if gradient not in GRADIENTS:
-        raise ValueError(f"gradient must be one of {GRADIENTS}, got {gradient!r}")
-    if reward_model is None:
-        reward_model = linear_reward()
-    elif not isinstance(reward_model, RewardModel):
-        if not callable(reward_model):
-            raise ValueError("reward_model must be a RewardModel or a callable reward_fn(params, features)")
-        if params is None:
-            raise ValueError("a custom reward_fn(params, features) needs initial params=")
-        reward_model = RewardModel(None, reward_model)
-    if mdp.features is None and params is None:
-        raise ValueError("the MDP has no features: give it features=[S, K] or [S, A, K], or pass params=")
-    mdp = _checked_features(mdp)
-    groups = None
-    if isinstance(demos, Demonstrations):
-        demos, kind = _prepare(mdp, demos, horizon, receding), "demos"
-        groups = goal_groups(demos)
-        if gradient == "feature_matching" and (groups is not None or receding):
-            raise ValueError('gradient="feature_matching" supports neither per-trajectory goals nor '
-                             'receding=True: use gradient="likelihood"')
-        if mesh is not None and groups is None:
-            raise ValueError("mesh= splits destinations over devices: it needs Demonstrations(goals=)")
-    elif not isinstance(demos, (np.ndarray, jax.Array)):
-        raise ValueError("demos must be a maxent_jax.Demonstrations (or, with gradient=\"feature_matching\", "
-                         f"an occupancy measure array), got {type(demos).__name__}")
-    else:
-        demos, kind = _as_target(mdp, demos, horizon=horizon, discount=discount, gradient=gradient)
-    if params is None:
-        params = reward_model.init(jax.random.PRNGKey(0) if key is None else key, mdp.features)
-    params = _checked_params(params, reward_model, mdp)
-    if kind == "state":
-        out = jax.eval_shape(reward_model.apply, params, mdp.features)
-        if out.shape != (mdp.num_states,):
-            raise ValueError(f"a state occupancy [S] needs a state reward [S]; the reward model gives "
-                             f"shape {tuple(out.shape)}: pass a state-action occupancy [S, A]")
-    if reward_model is _LINEAR_BIAS and _bias_is_inert(mdp, demos, kind, horizon=horizon,
-                                                       boundary=boundary, discount=discount,
-                                                       gradient=gradient, goals=groups is not None,
-                                                       receding=receding):
-        reward_model = _LINEAR_BIAS_INERT
-    # boundary="goal" needs a goal: the MDP's terminal states, or the trajectories' own goals.
-    check_goal_boundary(mdp, boundary, goal=None if groups is None else demos.goals)
-    ll_opts = (("receding", receding), ("goal_batch_size", goal_batch_size),
-               ("checkpoint_every", checkpoint_every), ("mesh", mesh))
-    return mdp, demos, kind, reward_model, params, groups, ll_opts
-
-
 def loss_and_grad(
     mdp,
     demos,
     params,
     *,
     horizon: Optional[int],
-    method: str = "causal",
-    boundary: str = "fixed",
+    method: Literal["causal", "ziebart2008"] = "causal",
+    boundary: Literal["fixed", "goal", "shortest_path"] = "fixed",
     discount=1.0,
     reward_model: RewardModel | Callable | None = None,
     l2=0.0,
-    gradient: str = "likelihood",
+    gradient: Literal["likelihood", "feature_matching"] = "likelihood",
     tol: float = 1e-6,
     max_iterations: int = 10_000,
     receding: bool = False,
-    goal_batch_size="auto",
-    checkpoint_every="auto",
+    goal_batch_size: int | Literal["auto"] | None = "auto",
+    checkpoint_every: int | Literal["auto"] | None = "auto",
     mesh=None,
 ):
     """The objective and gradient one step of :func:`fit` uses, at ``params``: ``(loss, grads)``.
@@ -751,7 +473,7 @@ def loss_and_grad(
     forward pass, not the dual's gradient. Arguments as in :func:`fit`. Jitted; call it inside
     your own loop (imitation's ``MCEIRL._train_step``).
     """
-    mdp, demos, kind, reward_model, params, groups, ll_opts = _setup(
+    mdp, demos, kind, reward_model, params, groups, ll_opts = setup(
         mdp, demos, horizon=horizon, method=method, boundary=boundary, discount=discount,
         reward_model=reward_model, params=params, gradient=gradient, key=None, receding=receding,
         goal_batch_size=goal_batch_size, checkpoint_every=checkpoint_every, mesh=mesh)
@@ -760,16 +482,6 @@ def loss_and_grad(
                           groups, apply_fn=reward_model.apply, horizon=horizon, method=method,
                           boundary=boundary, gradient=gradient, kind=kind, tol=float(tol),
                           max_iterations=int(max_iterations), ll_opts=ll_opts)
-
-
-def _chunking(steps: int, progress: bool) -> int:
-    """Size of each compiled chunk: all steps, or a divisor of ``steps`` near steps / 20."""
-    if not progress:
-        return steps
-    for size in range(max(1, steps // 20), steps + 1):
-        if steps % size == 0:
-            return size
-    return steps
 
 
 def checked_steps(steps, where: str = "fit") -> int:
@@ -797,11 +509,11 @@ def _tracers_in(fn) -> bool:
     """Whether a callable (a reward model's ``apply``) closes over a tracer: fit is then being
     traced for a derivative or a ``jit`` of the caller even when its arrays are concrete."""
     found = []
-    _structure(fn, found)
+    structure(fn, found)
     return bool(found)
 
 
-_while_cache: "collections.OrderedDict[_OptimizerKey, bool]" = collections.OrderedDict()
+_while_cache: "collections.OrderedDict[OptimizerKey, bool]" = collections.OrderedDict()
 
 
 def _has_while(jaxpr) -> bool:
@@ -828,83 +540,9 @@ def _runs_while_loop(opt, key) -> bool:
     out = _has_while(jax.make_jaxpr(update)(jnp.zeros(2, V.float_dtype())).jaxpr)
     if key is not None and not key.tracers:
         _while_cache[key] = out
-        while len(_while_cache) > _KEYS_KEPT:
+        while len(_while_cache) > KEYS_KEPT:
             _while_cache.popitem(last=False)
     return out
-
-
-def _progress_bar(total: int, desc: str):
-    """A tqdm bar whose first chunk (where XLA compiles) is labelled instead of timed."""
-    from tqdm.auto import tqdm
-
-    # smoothing=0: the rate is the mean over the timed steps (an exponential average would keep
-    # the compiling chunk's)
-    bar = tqdm(total=total, desc=desc, unit="step", smoothing=0)
-    bar.set_postfix_str("compiling…")
-    return bar
-
-
-def _chunk_done(bar, i: int, chunk: int, *, loss=None) -> None:
-    """Advance the bar by one chunk; after the first (compiling) one, its rate and ETA restart
-    from the steps that follow, so they measure running, not compiling."""
-    bar.update(chunk)
-    if i == 0 and not bar.disable:  # a disabled bar (TQDM_DISABLE=1) keeps no clock
-        bar.initial = bar.n  # tqdm's rate is (n - initial) / elapsed
-        bar.start_t = bar.last_print_t = bar._time()
-        bar.last_print_n = bar.n
-    if loss is not None:
-        bar.set_postfix(loss=loss)
-    else:
-        bar.set_postfix_str("")
-
-
-def _checked_features(mdp):
-    """The MDP with finite floating features (integer / boolean ones cast to the float dtype)."""
-    f = mdp.features
-    if f is None or not V.is_concrete(f):
-        return mdp
-    V.check_features(f, "mdp.features")
-    if not jnp.issubdtype(f.dtype, jnp.floating):
-        mdp = mdp.replace(features=jnp.asarray(f, V.float_dtype()))
-    return mdp
-
-
-def _checked_params(params, reward_model: RewardModel, mdp):
-    """Initial parameters as inexact arrays, finite, and of a shape the reward model accepts."""
-
-    def as_param(x):
-        x = x if isinstance(x, jax.core.Tracer) else jnp.asarray(x)
-        return x if jnp.issubdtype(x.dtype, jnp.inexact) else x.astype(V.float_dtype())
-
-    linear = reward_model.apply is _linear_apply
-    if linear and isinstance(params, (list, tuple)) and V.is_concrete(params):
-        params = V.as_float(params, "params")  # a list of K numbers is the [K] vector
-    params = jax.tree_util.tree_map(as_param, params)
-    if not V.is_concrete(params):
-        return params
-    for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
-        V.check_finite(leaf, f"params{jax.tree_util.keystr(path)}", ("index",) * leaf.ndim)
-    f = mdp.features
-    if f is None:
-        return params
-    S, A = mdp.num_states, mdp.num_actions
-    if linear:
-        shape = tuple(np.shape(params)) if not isinstance(params, (list, tuple, dict)) else None
-        if shape != (f.shape[-1],):
-            got = shape if shape is not None else jax.tree_util.tree_map(np.shape, params)
-            raise ValueError(f"params of linear_reward() must have shape [K] = ({f.shape[-1]},) "
-                             f"for features of shape {tuple(f.shape)}, got {got}")
-        return params
-    try:
-        out = jax.eval_shape(reward_model.apply, params, f)
-    except Exception as err:  # a shape or dtype error inside the user's model
-        shapes = jax.tree_util.tree_map(np.shape, params)
-        raise ValueError(f"params (shapes {shapes}) do not fit the reward model on features of "
-                         f"shape {tuple(f.shape)}: {type(err).__name__}: {err}") from None
-    if tuple(out.shape) not in ((S,), (S, A)):
-        raise ValueError(f"the reward model maps params and features {tuple(f.shape)} to shape "
-                         f"{tuple(out.shape)}; it must give [S] = ({S},) or [S, A] = ({S}, {A})")
-    return params
 
 
 def _raise_if_not_finite(history: History, offset: int, restart: Optional[int] = None) -> None:
@@ -939,19 +577,19 @@ def fit(
     demos: Demonstrations,
     *,
     horizon: Optional[int],
-    method: str = "causal",
-    boundary: str = "fixed",
+    method: Literal["causal", "ziebart2008"] = "causal",
+    boundary: Literal["fixed", "goal", "shortest_path"] = "fixed",
     discount=1.0,
     reward_model: RewardModel | Callable | None = None,
     params=None,
-    optimizer: optax.GradientTransformation | str | None = None,
+    optimizer: optax.GradientTransformation | Literal["adam", "lbfgs"] | None = None,
     learning_rate=0.05,
     steps: int = 200,
     l2=0.0,
-    gradient: str = "likelihood",
+    gradient: Literal["likelihood", "feature_matching"] = "likelihood",
     receding: bool = False,
-    goal_batch_size="auto",
-    checkpoint_every="auto",
+    goal_batch_size: int | Literal["auto"] | None = "auto",
+    checkpoint_every: int | Literal["auto"] | None = "auto",
     mesh=None,
     key=None,
     opt_state=None,
@@ -1070,7 +708,7 @@ def fit(
         if not (np.isfinite(restart_scale) and restart_scale >= 0):
             raise ValueError(f"restart_scale must be a finite number >= 0, got {restart_scale!r}")
     key = jax.random.PRNGKey(0) if key is None else key
-    mdp, demos, kind, reward_model, params, groups, ll_opts = _setup(
+    mdp, demos, kind, reward_model, params, groups, ll_opts = setup(
         mdp, demos, horizon=horizon, method=method, boundary=boundary, discount=discount,
         reward_model=reward_model, params=params, gradient=gradient, key=key, receding=receding,
         goal_batch_size=goal_batch_size, checkpoint_every=checkpoint_every, mesh=mesh)
@@ -1078,7 +716,7 @@ def fit(
     if V.is_concrete(l2) and float(l2) < 0:
         raise ValueError(f"l2 must be >= 0, got {l2}")
     dtype = V.float_dtype()
-    static = dict(apply_fn=reward_model.apply, optimizer=_optimizer_key(optimizer), horizon=horizon,
+    static = dict(apply_fn=reward_model.apply, optimizer=optimizer_key(optimizer), horizon=horizon,
                   method=method, boundary=boundary, gradient=gradient, kind=kind, tol=float(tol),
                   max_iterations=int(max_iterations), ll_opts=ll_opts)
     no_opt = {k: v for k, v in static.items() if k != "optimizer"}
@@ -1140,8 +778,8 @@ def _optimise(params, opt_state, mdp, demos, lr, l2, discount, groups, static, n
     ``[K]`` starts), and the restarts' final objectives and choice of the best."""
     starts = params
     run = _run if restarts is None else _run_restarts
-    chunk = _chunking(steps, progress)
-    bar = _progress_bar(steps, "fit") if progress else None
+    chunk = chunking(steps, progress)
+    bar = progress_bar(steps, "fit") if progress else None
     histories = []
     try:
         for i in range(steps // chunk):
@@ -1152,7 +790,7 @@ def _optimise(params, opt_state, mdp, demos, lr, l2, discount, groups, static, n
             if bar is not None:
                 loss = (f"{float(jnp.min(hist.loss[..., -1])):.4f}" if V.is_concrete(hist.loss)
                         else None)
-                _chunk_done(bar, i, chunk, loss=loss)
+                chunk_done(bar, i, chunk, loss=loss)
     finally:
         if bar is not None:
             bar.close()

@@ -91,7 +91,7 @@ def test_progress_bar_says_compiling_until_the_first_chunk_has_run(problem, caps
 
 def test_chunk_done_times_only_the_chunks_after_the_first():
     pytest.importorskip("tqdm")
-    from maxent_jax.train import _chunk_done, _progress_bar
+    from maxent_jax._fit_loop import chunk_done as _chunk_done, progress_bar as _progress_bar
 
     bar = _progress_bar(10, "fit")
     clock = [100.0]

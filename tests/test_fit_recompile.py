@@ -17,7 +17,7 @@ import optax
 import pytest
 
 import maxent_jax as mj
-from maxent_jax import train
+from maxent_jax import _fit_loop, train
 
 T = 4
 EVENTS = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/backend_compile_duration")
@@ -74,7 +74,7 @@ def test_a_different_optimizer_compiles_and_is_the_one_used(problem):
 
 
 def _key(opt):
-    return train._OptimizerKey(opt)
+    return _fit_loop.OptimizerKey(opt)
 
 
 def test_optimizer_keys_compare_structure():
@@ -114,15 +114,15 @@ def test_compiled_loops_are_kept_for_a_bounded_number_of_optimizers(monkeypatch)
         def clear_cache(self):
             cleared.append(self.name)
 
-    monkeypatch.setattr(train, "_KEYS_KEPT", 3)
-    monkeypatch.setattr(train, "_keys_seen", collections.OrderedDict())
+    monkeypatch.setattr(_fit_loop, "KEYS_KEPT", 3)
+    monkeypatch.setattr(_fit_loop, "keys_seen", collections.OrderedDict())
     for name in ("_run", "_run_restarts"):
         monkeypatch.setattr(train, name, Stub(name))
     monkeypatch.setattr(train._batched_fit, "run", Stub("batched"))
     for lr in (0.1, 0.2, 0.3):
-        train._optimizer_key(optax.sgd(lr))
-    train._optimizer_key(optax.sgd(0.1))  # seen: kept, nothing cleared
-    assert not cleared and len(train._keys_seen) == 3
-    train._optimizer_key(optax.sgd(0.4))
+        _fit_loop.optimizer_key(optax.sgd(lr))
+    _fit_loop.optimizer_key(optax.sgd(0.1))  # seen: kept, nothing cleared
+    assert not cleared and len(_fit_loop.keys_seen) == 3
+    _fit_loop.optimizer_key(optax.sgd(0.4))
     assert sorted(cleared) == ["_run", "_run_restarts", "batched"]
-    assert len(train._keys_seen) <= 3
+    assert len(_fit_loop.keys_seen) <= 3

@@ -4,9 +4,8 @@ name in it exists, and that no module reaches into another public module's under
 A module is public when no part of its dotted name starts with ``_``. Its ``__all__`` is what a
 user may rely on; tests/test_docs.py checks that each of those names has an entry in the built
 API reference. The source is read with ``ast``, so an import inside a function counts too.
-
-Two lists record what is not yet clean. Each may only shrink: a test fails when a new entry
-would be needed and also when an entry is no longer needed (then delete it from the list).
+Engine code shared between modules lives in private modules (``maxent_jax._soft_values``), where
+its names need no underscore.
 """
 
 from __future__ import annotations
@@ -22,65 +21,6 @@ ROOT = pathlib.Path(__file__).resolve().parents[1] / "maxent_jax"
 # scripts run as ``python3 -m maxent_jax.experiments.<name>`` (documented by their --help and the
 # guides), not imported: no __all__ needed
 SCRIPTS = ("maxent_jax.experiments",)
-
-# public modules without __all__ (their public names are re-exported by maxent_jax or
-# maxent_jax.routing, where the reference documents them)
-MISSING_ALL = {
-    "maxent_jax.routing.baselines",
-    "maxent_jax.routing.city",
-    "maxent_jax.routing.destination",
-    "maxent_jax.routing.drivers",
-    "maxent_jax.routing.features",
-    "maxent_jax.routing.metrics",
-    "maxent_jax.routing.network",
-}
-
-# (importing module, public module, underscore name) for the imports that reach into another
-# public module's private names: engine code that belongs in a private module
-KNOWN_PRIVATE_IMPORTS = {
-    ('maxent_jax._batched_fit', 'maxent_jax.batched', '_log_probs_batch'),
-    ('maxent_jax._batched_fit', 'maxent_jax.batched', '_soft_batch'),
-    ('maxent_jax._batched_fit', 'maxent_jax.visitation', '_forward_batched'),
-    ('maxent_jax._batching', 'maxent_jax.mdp', '_DensePlanes'),
-    ('maxent_jax._batching', 'maxent_jax.mdp', '_SparsePlanes'),
-    ('maxent_jax._batching', 'maxent_jax.mdp', '_UNROLL'),
-    ('maxent_jax._inference', 'maxent_jax.rewards', '_linear_apply'),
-    ('maxent_jax._inference', 'maxent_jax.rewards', '_linear_bias_apply'),
-    ('maxent_jax._inference', 'maxent_jax.rewards', '_linear_bias_inert_apply'),
-    ('maxent_jax._inference', 'maxent_jax.train', '_setup'),
-    ('maxent_jax.batched', 'maxent_jax.likelihood', '_finite_log_probs_batched'),
-    ('maxent_jax.batched', 'maxent_jax.likelihood', '_finite_log_probs_plain'),
-    ('maxent_jax.batched', 'maxent_jax.likelihood', '_finite_log_probs_stacked'),
-    ('maxent_jax.batched', 'maxent_jax.likelihood', '_prepare'),
-    ('maxent_jax.batched', 'maxent_jax.planning', '_soft_finite_batched'),
-    ('maxent_jax.batched', 'maxent_jax.planning', '_soft_finite_plain'),
-    ('maxent_jax.batched', 'maxent_jax.planning', '_soft_finite_stacked'),
-    ('maxent_jax.batched', 'maxent_jax.planning', '_soft_infinite'),
-    ('maxent_jax.batched', 'maxent_jax.visitation', '_check_policy'),
-    ('maxent_jax.batched', 'maxent_jax.visitation', '_forward_batched'),
-    ('maxent_jax.batched', 'maxent_jax.visitation', '_forward_plain'),
-    ('maxent_jax.batched', 'maxent_jax.visitation', '_forward_stacked'),
-    ('maxent_jax.batched', 'maxent_jax.visitation', '_initial'),
-    ('maxent_jax.envs.binaryworld', 'maxent_jax.envs.objectworld', '_check_int'),
-    ('maxent_jax.likelihood', 'maxent_jax.planning', '_soft_infinite'),
-    ('maxent_jax.planning', 'maxent_jax.mdp', '_SparsePlanes'),
-    ('maxent_jax.routing.baselines', 'maxent_jax.routing.maxent', '_minimize'),
-    ('maxent_jax.sampling', 'maxent_jax.visitation', '_check_policy'),
-    ('maxent_jax.sampling', 'maxent_jax.visitation', '_initial'),
-    ('maxent_jax.sweep', 'maxent_jax.likelihood', '_prepare'),
-    ('maxent_jax.sweep', 'maxent_jax.train', '_checked_features'),
-    ('maxent_jax.sweep', 'maxent_jax.train', '_checked_params'),
-    ('maxent_jax.sweep', 'maxent_jax.train', '_chunk_done'),
-    ('maxent_jax.sweep', 'maxent_jax.train', '_chunking'),
-    ('maxent_jax.sweep', 'maxent_jax.train', '_optimizer_key'),
-    ('maxent_jax.sweep', 'maxent_jax.train', '_progress_bar'),
-    ('maxent_jax.train', 'maxent_jax.likelihood', '_prepare'),
-    ('maxent_jax.train', 'maxent_jax.rewards', '_LINEAR_BIAS'),
-    ('maxent_jax.train', 'maxent_jax.rewards', '_LINEAR_BIAS_INERT'),
-    ('maxent_jax.train', 'maxent_jax.rewards', '_linear_apply'),
-    ('maxent_jax.visitation', 'maxent_jax.planning', '_fixed_point_iterate'),
-    ('maxent_jax.visitation', 'maxent_jax.planning', '_float_flag'),
-}
 
 
 def module_paths() -> dict[str, pathlib.Path]:
@@ -119,15 +59,13 @@ def test_public_modules_are_found():
 def test_every_public_module_has_all():
     paths = module_paths()
     missing = {m for m in public_modules() if static_all(paths[m]) is None}
-    assert not missing - MISSING_ALL, f"public modules without __all__: {sorted(missing - MISSING_ALL)}"
-    assert not MISSING_ALL - missing, f"these now have __all__: delete them from MISSING_ALL: {sorted(MISSING_ALL - missing)}"
+    assert not missing, f"public modules without __all__: {sorted(missing)}"
 
 
 @pytest.mark.parametrize("module", public_modules())
 def test_all_names_exist_and_are_unique(module):
     names = static_all(module_paths()[module])
-    if names is None:
-        pytest.skip("no __all__ (MISSING_ALL)")
+    assert names is not None, f"{module} has no __all__"
     mod = importlib.import_module(module)
     assert len(names) == len(set(names)), f"{module}.__all__ repeats a name"
     absent = [n for n in names if not hasattr(mod, n)]
@@ -192,11 +130,8 @@ def test_the_private_import_finder_finds_both_forms(tmp_path):
 
 def test_no_module_imports_another_public_modules_private_names():
     found = private_imports(module_paths())
-    new = found - KNOWN_PRIVATE_IMPORTS
-    gone = KNOWN_PRIVATE_IMPORTS - found
-    assert not new, ("imports of another public module's underscore names (move the name to a "
-                     f"private module, or make it public): {sorted(new)}")
-    assert not gone, f"fixed: delete these from KNOWN_PRIVATE_IMPORTS: {sorted(gone)}"
+    assert not found, ("imports of another public module's underscore names (move the name to a "
+                       f"private module, or make it public): {sorted(found)}")
 
 
 def test_import_paths_in_use_keep_working():

@@ -25,7 +25,7 @@ from jax.flatten_util import ravel_pytree
 
 import maxent_jax as mj
 from maxent_jax import _inference
-from maxent_jax.likelihood import _prepare
+from maxent_jax._likelihood_core import prepare as _prepare
 from conftest import random_dense
 
 T = 4
@@ -141,7 +141,7 @@ def test_pytree_params_with_bias_match_finite_differences(x64):
 # ---------------------------------------------------------------------- coverage
 S_COV, A_COV, N_COV, M_COV = 4, 3, 100, 400
 THETA_COV = np.array([1.0, -0.8])
-_COV_STATIC = dict(apply_fn=mj.rewards._linear_apply, horizon=T, method="causal",
+_COV_STATIC = dict(apply_fn=mj._linear.linear_apply, horizon=T, method="causal",
                    boundary="fixed", tol=1e-6, max_iterations=10_000,
                    ll_opts=(("checkpoint_every", None),))
 

@@ -12,14 +12,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from maxent_jax.envs.objectworld import GridWorldMDP, _check_int, grid_successors
+from maxent_jax.envs._checks import check_int
+from maxent_jax.envs.objectworld import GridWorldMDP, grid_successors
 
 __all__ = ["binaryworld", "binaryworld_from_grid"]
 
 
 def binaryworld(size: int = 32, *, determinism: float = 0.7, p_blue: float = 0.5, seed: int = 0) -> GridWorldMDP:
     """Build a random binaryworld (``seed`` draws the colours)."""
-    size = _check_int("binaryworld: size", size, 2)
+    size = check_int("binaryworld: size", size, 2)
     if not isinstance(p_blue, (int, float)) or not 0.0 <= float(p_blue) <= 1.0:
         raise ValueError(f"binaryworld: p_blue must be a probability in [0, 1], got {p_blue!r}")
     rng = np.random.default_rng(seed)

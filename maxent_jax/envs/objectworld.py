@@ -27,6 +27,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from maxent_jax.envs._checks import check_int, check_prob
+
 __all__ = [
     "MOVES",
     "GridWorldMDP",
@@ -40,23 +42,11 @@ __all__ = [
 MOVES = ((1, 0), (0, 1), (-1, 0), (0, -1), (0, 0))
 
 
-def _check_int(name, value, lo):
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
-        raise ValueError(f"{name} must be an int >= {lo}, got {value!r}")
-    return int(value)
-
-
-def _check_prob(name, value):
-    if not isinstance(value, (int, float, np.floating)) or not 0.0 <= float(value) <= 1.0:
-        raise ValueError(f"{name} must be a probability in [0, 1], got {value!r}")
-    return float(value)
-
-
 def grid_successors(size: int, determinism: float):
     """Sparse dynamics of the 5-action grid: successors int ``[S, 5, 5]``, probabilities
     ``[S, 5, 5]`` (state index ``s = y * size + x``)."""
-    size = _check_int("size", size, 1)
-    determinism = _check_prob("determinism", determinism)
+    size = check_int("size", size, 1)
+    determinism = check_prob("determinism", determinism)
     S = size * size
     xs, ys = np.arange(S) % size, np.arange(S) // size
     dest = np.empty((S, 5), np.int32)
@@ -142,9 +132,9 @@ def objectworld(size: int = 32, *, num_objects: int = 50, num_colours: int = 2, 
       :class:`GridWorldMDP`; ``info`` holds ``objects`` (int ``[M, 4]``: x, y, outer, inner),
       ``outer_distance`` and ``inner_distance`` (``[S, C]``), ``num_colours``.
     """
-    size = _check_int("objectworld: size", size, 2)
-    num_objects = _check_int("objectworld: num_objects", num_objects, 1)
-    num_colours = _check_int("objectworld: num_colours", num_colours, 2)
+    size = check_int("objectworld: size", size, 2)
+    num_objects = check_int("objectworld: num_objects", num_objects, 1)
+    num_colours = check_int("objectworld: num_colours", num_colours, 2)
     if num_objects > size * size:
         raise ValueError(f"objectworld: num_objects ({num_objects}) exceeds the {size * size} cells")
     if feature_type not in ("discrete", "continuous"):
@@ -162,8 +152,8 @@ def objectworld(size: int = 32, *, num_objects: int = 50, num_colours: int = 2, 
 def objectworld_from_objects(size: int, objects, *, num_colours: int = 2, determinism: float = 0.7,
                              feature_type: str = "discrete", _dynamics=None) -> GridWorldMDP:
     """Objectworld with given objects: int ``[M, 4]`` rows ``(x, y, outer colour, inner colour)``."""
-    size = _check_int("objectworld: size", size, 2)
-    num_colours = _check_int("objectworld: num_colours", num_colours, 2)
+    size = check_int("objectworld: size", size, 2)
+    num_colours = check_int("objectworld: num_colours", num_colours, 2)
     objects = np.asarray(objects)
     if objects.ndim != 2 or objects.shape[1] != 4 or objects.shape[0] < 1:
         raise ValueError(f"objectworld: objects must be [M, 4] (x, y, outer, inner) with M >= 1, got {objects.shape}")

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -34,9 +35,12 @@ from maxent_jax._validation import IMPOSSIBLE, NEG, float_dtype
 
 from .drivers import Trips
 from .features import RouteFeatures, route_mdp
-from .maxent import (_minimize, costs_to_reward, greedy_path, initial_costs, make_batch,
-                     planned_routes)
+from ._optimize import minimize
+from .maxent import costs_to_reward, greedy_path, initial_costs, make_batch, planned_routes
 from .network import RoadNetwork
+
+__all__ = ["action_best_routes", "action_route_log_probs", "fit_action", "fit_mmp", "linear_costs",
+           "time_costs"]
 
 
 def time_costs(feats: RouteFeatures) -> np.ndarray:
@@ -161,7 +165,7 @@ def _goal_index(demos):
 
 
 def fit_action(net: RoadNetwork, feats: RouteFeatures, trips: Trips, *, steps: int = 100,
-               optimizer: str = "lbfgs", learning_rate: float = 0.2, l2: float = 1e-3,
+               optimizer: Literal["lbfgs", "adam"] = "lbfgs", learning_rate: float = 0.2, l2: float = 1e-3,
                horizon: int | None = None, theta0=None) -> LinearCostModel:
     """Maximum-likelihood costs of the action-based model (L-BFGS or Adam, like fit_maxent)."""
     if steps < 1:
@@ -177,8 +181,8 @@ def fit_action(net: RoadNetwork, feats: RouteFeatures, trips: Trips, *, steps: i
     def value_and_grad(th):
         return vg(th, mdp, demos, unique, index)
 
-    theta, vals, _ = _minimize(value_and_grad, theta, optimizer=optimizer, steps=steps,
-                               learning_rate=learning_rate, l2=l2)
+    theta, vals, _ = minimize(value_and_grad, theta, optimizer=optimizer, steps=steps,
+                              learning_rate=learning_rate, l2=l2)
     return LinearCostModel(theta, vals)  # mean train log-probability per evaluation
 
 

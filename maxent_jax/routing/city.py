@@ -21,6 +21,8 @@ import numpy as np
 
 from .network import LEFT, ROAD_CLASSES, UTURN, RoadNetwork, classify_turns
 
+__all__ = ["city_for_size", "make_city"]
+
 _HIGHWAY, _ARTERIAL, _LOCAL = (ROAD_CLASSES.index("motorway"), ROAD_CLASSES.index("primary"),
                                ROAD_CLASSES.index("local"))
 

@@ -26,6 +26,8 @@ from .features import RouteFeatures, route_mdp
 from .maxent import choose_horizon, costs_to_reward
 from .network import RoadNetwork
 
+__all__ = ["candidate_log_partitions", "destination_accuracy", "destination_posterior"]
+
 
 @functools.partial(jax.jit, static_argnames=("horizon",))
 def _log_partitions(theta, mdp, candidates, *, horizon):

@@ -20,13 +20,17 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from typing import Sequence
+from typing import Literal, Sequence
 
 import numpy as np
 from scipy.sparse import csgraph
 
 from .features import RouteFeatures, route_mdp
 from .network import RoadNetwork
+
+__all__ = ["TRUE_COSTS_SECONDS", "Drivers", "MatchedTrips", "Trips", "load_trips", "make_trips",
+           "popular_destinations", "save_trips", "simulate_drivers", "simulate_trips",
+           "trips_from_matched", "validate_trips"]
 
 #: The simulated population's hidden costs, in seconds per feature unit (time: per minute).
 TRUE_COSTS_SECONDS = {
@@ -253,7 +257,8 @@ def _sample_boltzmann_routes(feats: RouteFeatures, rewards, origins, goals, hori
 
 def simulate_trips(net: RoadNetwork, feats: RouteFeatures, drivers: Drivers, *,
                    num_trips: int, min_steps: int = 4, max_steps: int | None = None,
-                   destinations=None, destination_prior=None, model: str = "boltzmann",
+                   destinations=None, destination_prior=None,
+                   model: Literal["boltzmann", "perturbed"] = "boltzmann",
                    horizon_factor: float = 2.0, seed: int = 0, max_tries: int = 50) -> Trips:
     """Sample origin-destination trips and each driver's (noisy) cheapest route.
 

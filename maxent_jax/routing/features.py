@@ -25,6 +25,9 @@ import numpy as np
 
 from .network import LEFT, RIGHT, UTURN, RoadNetwork
 
+__all__ = ["RouteFeatures", "costs_in_seconds", "route_features", "route_mdp",
+           "seconds_standard_errors"]
+
 SPEED_BINS_KMH = (30.0, 50.0, 70.0)
 SPEED_NAMES = ("speed:<=30", "speed:31-50", "speed:51-70", "speed:>70")
 LANE_NAMES = ("lanes:1", "lanes:2", "lanes:3+")

@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -27,6 +28,7 @@ import numpy as np
 from maxent_jax import Demonstrations, log_likelihood, trajectory_log_probs, value_iteration
 from maxent_jax._validation import float_dtype
 
+from ._optimize import minimize
 from .drivers import Trips, route_actions, validate_trips
 from .features import RouteFeatures, route_mdp
 from .network import RoadNetwork
@@ -80,8 +82,8 @@ def costs_to_reward(theta, features):
 
 # ---------------------------------------------------------------------- the objective
 def objective_fn(net: RoadNetwork, feats: RouteFeatures, trips: Trips, *,
-                 horizon: int | None = None, boundary: str = "goal", receding: bool = False,
-                 **core_options):
+                 horizon: int | None = None, boundary: Literal["goal", "shortest_path"] = "goal",
+                 receding: bool = False, **core_options):
     """``(value_and_grad(theta), T)``: the mean train log-probability and its gradient.
 
     :func:`maxent_jax.log_likelihood` of the trips (``method="ziebart2008"``, the destinations
@@ -128,7 +130,7 @@ class MaxEntRoutes:
     horizon: int
     log_prob: np.ndarray  # [evaluations] mean train log-probability
     grad_norm: np.ndarray
-    boundary: str = "goal"
+    boundary: Literal["goal", "shortest_path"] = "goal"
     receding: bool = False
 
 
@@ -139,51 +141,9 @@ def initial_costs(feats: RouteFeatures, *, per_minute: float = 10.0) -> np.ndarr
     return theta
 
 
-def _minimize(value_and_grad, theta0, *, optimizer: str, steps: int, learning_rate: float,
-              l2: float, progress=None):
-    """Minimise ``-objective + l2/2 |theta|^2``; value_and_grad(theta) -> (objective, grad).
-
-    ``optimizer="lbfgs"``: scipy's L-BFGS-B (at most ``steps`` iterations), "adam": optax Adam.
-    Returns (theta, objective per evaluation, gradient norm per evaluation).
-    """
-    vals, norms = [], []
-    dtype = float_dtype()
-
-    def loss(th):
-        val, g = value_and_grad(jnp.asarray(th, dtype))
-        val, g = float(val), np.asarray(g, np.float64)
-        th = np.asarray(th, np.float64)
-        grad = -g + l2 * th
-        vals.append(val)
-        norms.append(float(np.linalg.norm(grad)))
-        if progress is not None:
-            progress(len(vals) - 1, val)
-        return -val + 0.5 * l2 * float(th @ th), grad
-
-    if optimizer == "lbfgs":
-        from scipy.optimize import minimize
-
-        out = minimize(loss, np.asarray(theta0, np.float64), jac=True, method="L-BFGS-B",
-                       options={"maxiter": steps, "gtol": 1e-6})
-        theta = out.x
-    elif optimizer == "adam":
-        import optax
-
-        opt = optax.adam(learning_rate)
-        theta = jnp.asarray(theta0, dtype)
-        state = opt.init(theta)
-        for _ in range(steps):
-            _, grad = loss(np.asarray(theta))
-            updates, state = opt.update(jnp.asarray(grad, dtype), state, theta)
-            theta = optax.apply_updates(theta, updates)
-    else:
-        raise ValueError(f"optimizer must be 'lbfgs' or 'adam', got {optimizer!r}")
-    return np.asarray(theta, dtype), np.array(vals), np.array(norms)
-
-
 def fit_maxent(net: RoadNetwork, feats: RouteFeatures, trips: Trips, *, steps: int = 100,
-               optimizer: str = "lbfgs", learning_rate: float = 0.2, l2: float = 1e-3,
-               horizon: int | None = None, boundary: str = "goal", receding: bool = False,
+               optimizer: Literal["lbfgs", "adam"] = "lbfgs", learning_rate: float = 0.2, l2: float = 1e-3,
+               horizon: int | None = None, boundary: Literal["goal", "shortest_path"] = "goal", receding: bool = False,
                theta0=None, progress=None, **core_options) -> MaxEntRoutes:
     """Maximise the mean log-probability of ``trips`` (L2 ``l2``) over the costs.
 
@@ -212,18 +172,18 @@ def fit_maxent(net: RoadNetwork, feats: RouteFeatures, trips: Trips, *, steps: i
 
 
 def fit_objective(value_and_grad, T: int, feats: RouteFeatures, *, steps: int = 100,
-                  optimizer: str = "lbfgs", learning_rate: float = 0.2, l2: float = 1e-3,
-                  boundary: str = "goal", receding: bool = False, theta0=None,
+                  optimizer: Literal["lbfgs", "adam"] = "lbfgs", learning_rate: float = 0.2, l2: float = 1e-3,
+                  boundary: Literal["goal", "shortest_path"] = "goal", receding: bool = False, theta0=None,
                   progress=None) -> MaxEntRoutes:
     """:func:`fit_maxent` on an objective from :func:`objective_fn` (reuses its compilation)."""
     theta = initial_costs(feats) if theta0 is None else np.asarray(theta0, float_dtype())
-    theta, vals, norms = _minimize(value_and_grad, theta, optimizer=optimizer, steps=steps,
-                                   learning_rate=learning_rate, l2=l2, progress=progress)
+    theta, vals, norms = minimize(value_and_grad, theta, optimizer=optimizer, steps=steps,
+                                  learning_rate=learning_rate, l2=l2, progress=progress)
     return MaxEntRoutes(theta, T, vals, norms, boundary, receding)
 
 
 def maxent_log_probs(theta, feats: RouteFeatures, net: RoadNetwork, trips: Trips, *,
-                     horizon: int | None = None, boundary: str = "goal",
+                     horizon: int | None = None, boundary: Literal["goal", "shortest_path"] = "goal",
                      receding: bool = False, **core_options) -> np.ndarray:
     """`[N]` log P(route | destination) of ``trips`` under costs ``theta``.
 
@@ -241,7 +201,7 @@ def maxent_log_probs(theta, feats: RouteFeatures, net: RoadNetwork, trips: Trips
 
 
 def maxent_covariance(theta, feats: RouteFeatures, net: RoadNetwork, trips: Trips, *,
-                      horizon: int | None = None, l2: float = 1e-3, boundary: str = "goal",
+                      horizon: int | None = None, l2: float = 1e-3, boundary: Literal["goal", "shortest_path"] = "goal",
                       receding: bool = False, **core_options) -> np.ndarray:
     """`[K, K]` covariance of the fitted costs ``theta``: the inverse observed information.
 

@@ -14,6 +14,8 @@ import numpy as np
 
 from .network import RoadNetwork
 
+__all__ = ["route_match", "route_matches", "summarize"]
+
 
 def route_match(demonstrated: np.ndarray, predicted: np.ndarray, length: np.ndarray) -> float:
     """Share of the demonstrated distance (after the origin) also on the predicted route."""

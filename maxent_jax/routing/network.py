@@ -27,6 +27,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse import csgraph
 
+__all__ = ["RoadNetwork", "from_records", "load_helsinki", "load_sumo"]
+
 STRAIGHT, LEFT, RIGHT, UTURN = 0, 1, 2, 3
 TURN_NAMES = ("straight", "left", "right", "U-turn")
 
