@@ -18,10 +18,12 @@ outputs a program reads (below).
 The native loops run in chunks of states on XLA's CPU threads (the reverse step in two, the second
 into a scratch cotangent that the lowering adds as a third output).
 
-``backup_jvp`` and ``backup_vjp`` are each other's transpose. The JVP (second order: ``hessian``,
-``jacfwd`` of ``grad``) and batching (``vmap``) rules of all three differentiate or vmap their jnp
-definitions (:func:`plain_soft_value`, ``jax.jvp`` / ``jax.vjp`` of it); those definitions are also
-their lowering wherever the kernels do not run (other backends, a dtype other than float32 /
+``backup_jvp`` and ``backup_vjp`` are each other's transpose. Their batching (``vmap``) rules run
+the kernels on the batch (below). For the second order (``hessian``, ``jacfwd`` of ``grad``), the
+JVPs of ``backup_value`` and ``backup_vjp`` keep the native kernels for their primal and compute
+their tangents from ``backup_jvp`` and the push kernel; the other JVPs differentiate the jnp
+definitions (:func:`plain_soft_value`, ``jax.jvp`` / ``jax.vjp`` of it). Those definitions are also
+the primitives' lowering wherever the kernels do not run (other backends, a dtype other than float32 /
 float64, more than 8 actions or 16 successors, ``MAXENT_JAX_NATIVE=0``, no compiler) and the
 reference that tests/test_backup.py checks the kernels against. The tangents in the discount, the
 probabilities and the boundary values are jnp's (rarely asked for; a ``SymbolicZero`` costs
@@ -55,7 +57,7 @@ from maxent_jax._primitive_batch import batch_mask, batch_operands, native_lower
 from maxent_jax._primitive_batch import element as _element
 from maxent_jax._primitive_batch import flags as _flags
 from maxent_jax import _validation as V
-from maxent_jax._push import take_rows
+from maxent_jax._push import _push_p, push_rows, take_rows
 from maxent_jax.mdp import SparseMDP, backs_up_per_action, max_exps_and_total
 
 Array = jax.Array
@@ -431,10 +433,129 @@ def _jvp_of(plain):
     return rule
 
 
-ad.primitive_jvps[_value_p] = _jvp_of(_with_batch(_plain_value))
+# Second order. Forward over reverse (``hessian``, ``jacfwd(grad)``) differentiates the reverse
+# pass: the primal backups there are ``backup_value`` primitives (``soft_value``'s own JVP rule
+# was applied when the first derivative was taken) and the reverse steps ``backup_vjp``. Both get
+# JVP rules that keep the native kernels for their primal and compute the tangent from the
+# kernels' primitives and a few elementwise ops; the other primitives, and tangents in the
+# discount or the probabilities (rare), differentiate their jnp definitions.
+
+
+def _value_jvp(primals, tangents, *, causal, batch=()):
+    """``backup_value``'s JVP: the native backup, and ``backup_jvp`` on the tangents in V_{t+1}
+    and the reward, plus the boundary's tangent at terminal states."""
+    v_next, reward, discount, v_terminal, succ, prob, pmask, terminal = primals
+    dv_next, dreward, ddiscount, dv_terminal, _, dprob, _, _ = tangents
+    if type(ddiscount) is not ad.Zero or type(dprob) is not ad.Zero:
+        return _value_jvp_of_plain(primals, tangents, causal=causal, batch=batch)
+    out = _value_p.bind(*primals, causal=causal, batch=batch)
+    b = _flags(batch, len(primals))
+    jvp_batch = (b[0], b[1], b[0], b[1], b[2], b[4], b[5], b[6], b[7]) if any(b) else ()
+    tangent = _jvp_p.bind(ad.instantiate_zeros(dv_next), ad.instantiate_zeros(dreward), v_next, reward, discount,
+                          succ, prob, pmask, terminal, causal=causal, batch=jvp_batch)
+    if type(dv_terminal) is not ad.Zero:
+        at_terminal = lambda term, dvt: jnp.where(_like(term, dvt), dvt, 0.0)  # noqa: E731
+        if b[3] or b[7]:
+            at_terminal = jax.vmap(at_terminal, in_axes=(0 if b[7] else None, 0 if b[3] else None))
+        tangent = tangent + at_terminal(terminal, dv_terminal)
+    return out, tangent.astype(out.dtype)
+
+
+def _vjp_tangent(ct, v_next, reward, discount, succ, prob, pmask, terminal, dct, dv_next, dreward, *, causal,
+                 batch_last=False):
+    """The tangent of one reverse step's outputs (ct_v_next, ct_reward) in its cotangent, V_{t+1}
+    and the reward.
+
+    With π_a the backup's policy, dQ_a = dr_a + d · Σ_b w_b dV_{t+1}(s'_b) where the action is
+    live (the policy's, Q_a above IMPOSSIBLE; else 0) and dV = Σ_a π_a dQ_a, the reverse step
+    g_a = ct · π_a has the tangent dg_a = π_a (dct + ct (dQ_a - dV)) at non-terminal states;
+    ct_reward's tangent is dg (summed over the columns) and ct_v_next's is dg pushed back along
+    the successors, d · w_b · dg_a into s'_b, by the push kernel, where the jnp form of the same
+    derivative (``jax.jvp`` of ``jax.vjp`` of the backup) scatters once per successor slot and
+    action. Values ``[R]`` or ``[R, G]`` (columns); ``batch_last``: the trailing axis of values
+    ``[R, N]`` and of a reward ``[A, S, N]`` is a batch (not summed), and ct_v_next's tangent
+    comes back ``[N, R]``."""
+    B, A, _ = succ.shape
+    nb = B if causal else 1
+    # [A, S] arrays against values [A, S, G] (G columns, or a trailing batch)
+    col = (lambda x: x[..., None]) if v_next.ndim == 2 else (lambda x: x)  # noqa: E731
+    vs, dvs = take_rows(v_next, succ[:nb]), take_rows(dv_next, succ[:nb])  # [nb, A, S, (G)]
+    c, dc = vs[0], dvs[0]
+    if causal:
+        c, dc = col(prob[0]) * c, col(prob[0]) * dc
+        for b in range(1, nb):
+            c, dc = c + col(prob[b]) * vs[b], dc + col(prob[b]) * dvs[b]
+    d = col(discount)
+    q = (reward if reward.ndim == 3 else col(reward)) + d * c  # [A, S, (G)]
+    clamped, pm = q <= V.IMPOSSIBLE, col(pmask)
+    live = pm & ~clamped
+    x = jnp.where(pm, jnp.where(clamped, V.NEG, q), -jnp.inf)
+    # the reductions over the actions as A - 1 elementwise ops (see max_exps_and_total)
+    m = x[0]
+    for a in range(1, A):
+        m = jnp.maximum(m, x[a])
+    e = jnp.exp(x - jax.lax.stop_gradient(m))
+    total = e[0]
+    for a in range(1, A):
+        total = total + e[a]
+    pi = e / total
+    dq = jnp.where(live, (dreward if dreward.ndim == 3 else col(dreward)) + d * dc, 0.0)
+    pdq = pi * dq
+    dv = pdq[0]
+    for a in range(1, A):
+        dv = dv + pdq[a]
+    nonterminal = ~_like(terminal, ct)
+    g, dg0 = jnp.where(nonterminal, ct, 0.0), jnp.where(nonterminal, dct, 0.0)
+    dgs = jnp.where(live, pi * (dg0 + g * (dq - dv)), 0.0)  # [A, S, (G)]
+    d_ct_reward = dgs.sum(-1) if dgs.ndim == 3 and not batch_last else dgs
+    weights = prob[:nb] if causal else jnp.ones_like(prob[:1])
+    if dgs.ndim == 2:
+        d_ct_v = push_rows(dgs * d, weights, succ[:nb], v_next.shape[0])
+    else:  # a trailing axis (columns, or the batch): the push kernel's batch of [A, S] pushes over it
+        d_ct_v = _push_p.bind(jnp.moveaxis(dgs * d, -1, 0), weights, succ[:nb], num_rows=v_next.shape[0],
+                              batch=(True, False, False))  # [G or N, R]
+        if not batch_last:
+            d_ct_v = d_ct_v.T
+    return d_ct_v.astype(v_next.dtype), d_ct_reward.astype(reward.dtype)
+
+
+def _vjp_jvp(primals, tangents, *, causal, batch=()):
+    """``backup_vjp``'s JVP: the native reverse step for the primal and :func:`_vjp_tangent` for
+    the tangent, batched as the call is."""
+    ct, v_next, reward, discount, succ, prob, pmask, terminal = primals
+    dct, dv_next, dreward, ddiscount, _, dprob, _, _ = tangents
+    if type(ddiscount) is not ad.Zero or type(dprob) is not ad.Zero:
+        return _vjp_jvp_of_plain(primals, tangents, causal=causal, batch=batch)
+    out = _vjp_p.bind(*primals, causal=causal, batch=batch)
+    args = (*primals, *(ad.instantiate_zeros(t) for t in (dct, dv_next, dreward)))
+    b = _flags(batch, len(primals))
+    if any(b) and not any(b[3:]) and v_next.ndim - b[1] == 1:
+        # values and rewards batched on one MDP: the batch as the trailing axis, where each
+        # successor's gather reads a contiguous row of N values and the push kernel runs the N
+        # pushes in one call; the batch's operands move there once per step
+        last = lambda x, flagged: jnp.moveaxis(x, 0, -1) if flagged else x  # noqa: E731
+        n = next(x.shape[0] for x, flagged in zip(args[:3], b[:3]) if flagged)
+        ct, v_next, reward = (last(x, flagged) for x, flagged in zip(args[:3], b[:3]))
+        dct, dv_next, dreward = (last(x, flagged) for x, flagged in zip(args[8:], b[:3]))
+        ct, v_next, dct, dv_next = (jnp.broadcast_to(x if x.ndim == 2 else x[:, None], x.shape[:1] + (n,))
+                                    for x in (ct, v_next, dct, dv_next))
+        d_ct_v, d_ct_r = _vjp_tangent(ct, v_next, reward, *args[3:8], dct, dv_next, dreward, causal=causal,
+                                      batch_last=True)
+        if d_ct_r.ndim == 2:
+            d_ct_r = jnp.broadcast_to(d_ct_r[..., None], d_ct_r.shape + (n,))
+        return out, [d_ct_v, jnp.moveaxis(d_ct_r, -1, 0)]
+    f = functools.partial(_vjp_tangent, causal=causal)
+    if any(b):
+        f = jax.vmap(f, in_axes=tuple(0 if x else None for x in (*b, *b[:3])))
+    return out, list(f(*args))
+
+
+_value_jvp_of_plain = _jvp_of(_with_batch(_plain_value))
+_vjp_jvp_of_plain = _jvp_of(_with_batch(_plain_vjp))
+ad.primitive_jvps[_value_p] = _value_jvp
 ad.primitive_jvps[_policy_p] = _jvp_of(_with_batch(plain_soft_policy))
 ad.primitive_jvps[_jvp_p] = _jvp_of(_with_batch(_plain_jvp))
-ad.primitive_jvps[_vjp_p] = _jvp_of(_with_batch(_plain_vjp))
+ad.primitive_jvps[_vjp_p] = _vjp_jvp
 
 
 def _batch_rule(prim):

@@ -455,6 +455,65 @@ def test_jvp_and_vjp_primitives_are_each_others_transpose(x64):
     np.testing.assert_allclose(float(ct @ jv), float(ct_v @ dv + jnp.sum(ct_r * dr)), rtol=1e-12)
 
 
+# The second order's rules (the JVPs of backup_value and backup_vjp, which keep the kernels)
+# against the jnp definitions' JVPs, on every case's layout (values [S] and [S, G], both
+# methods, masked actions, dead ends, terminal states), unbatched and on a batch of values and
+# rewards sharing the MDP (the batch-last path) or of everything the rule differentiates.
+@pytest.mark.parametrize("case", range(len(CASES)))
+def test_second_order_rules_equal_the_jnp_definitions_jvps(case, x64):
+    S, A, B, causal, per_state, G, tcol = CASES[case]
+    p = _problem(case, S, A, B, causal=causal, per_state=per_state, dtype="float64", G=G, terminal_per_column=tcol)
+    rng = np.random.default_rng(100 + case)
+    rest = (p["succ"], p["prob"], p["pmask"], p["terminal"])
+    N = 3
+    stack = lambda x, k: jnp.stack([x * (1 + 0.5 * i) + k * i for i in range(N)])  # noqa: E731
+    ct = jnp.asarray(rng.normal(size=p["v_next"].shape))
+    vjp_cases = {  # (primals ct, V', r), their batch flags (then discount, succ, prob, pmask, terminal)
+        "one": ((ct, p["v_next"], p["reward"]), ()),
+        "values and rewards": ((stack(ct, 0.0), stack(p["v_next"], 1.0), stack(p["reward"], 0.3)),
+                               (True, True, True) + (False,) * 5),
+        "rewards": ((ct, p["v_next"], stack(p["reward"], 0.3)), (False, False, True) + (False,) * 5),
+    }
+    for name, (xs, batch) in vjp_cases.items():
+        ts = tuple(jnp.asarray(rng.normal(size=x.shape)) for x in xs)
+        kernel = lambda *a: _backup._vjp_p.bind(*a, p["discount"], *rest, causal=causal, batch=batch)  # noqa: B023,E731
+        plain = lambda *a: _backup._with_batch(_backup._plain_vjp)(  # noqa: B023,E731
+            *a, p["discount"], *rest, causal=causal, batch=batch)
+        got = jax.jit(lambda x, t: jax.jvp(kernel, x, t))(xs, ts)  # noqa: B023
+        want = jax.jit(lambda x, t: jax.jvp(plain, x, t))(xs, ts)  # noqa: B023
+        _assert_trees_close(got, want, 1e-12)
+    value_cases = {  # (V', r, boundary) and their batch flags
+        "one": ((p["v_next"], p["reward"], p["v_terminal"]), ()),
+        "values and rewards": ((stack(p["v_next"], 1.0), stack(p["reward"], 0.3), stack(p["v_terminal"], 0.0)),
+                               (True, True, False, True) + (False,) * 4),
+    }
+    for name, (xs, batch) in value_cases.items():
+        ts = tuple(jnp.asarray(rng.normal(size=x.shape)) for x in xs)
+        kernel = lambda v, r, vt: _backup._value_p.bind(  # noqa: B023,E731
+            v, r, p["discount"], vt, *rest, causal=causal, batch=batch)
+        plain = lambda v, r, vt: _backup._with_batch(_backup._plain_value)(  # noqa: B023,E731
+            v, r, p["discount"], vt, *rest, causal=causal, batch=batch)
+        got = jax.jit(lambda x, t: jax.jvp(kernel, x, t))(xs, ts)  # noqa: B023
+        want = jax.jit(lambda x, t: jax.jvp(plain, x, t))(xs, ts)  # noqa: B023
+        _assert_trees_close(got, want, 1e-12)
+
+
+@needs_compiler
+def test_the_hessian_runs_the_kernels(x64):
+    """Forward over reverse of a backup's scalar: the backups, the reverse steps and the pushes of
+    their tangents are the kernels' custom calls, and the Hessian equals the jnp reference's."""
+    p = _problem(6, 29, 4, 2, causal=True, per_state=True, dtype="float64")
+    lib = _scalar(lambda v, r, *a: _backup.soft_value(v, r, *a, True), p)
+    ref = _scalar(lambda v, r, *a: _jnp_value(v, r, *a, True), p)
+    x = (p["reward"], p["discount"], p["v_terminal"], p["prob"])
+    hessian = lambda f: jax.hessian(lambda r: f(r, *x[1:]))  # noqa: E731
+    text = jax.jit(hessian(lib)).lower(x[0]).as_text()
+    if _kernels.targets() is not None:
+        for kind in ("value", "vjp", "push"):
+            assert _kernels.TARGETS[kind, "f64"] in text, kind
+    _assert_trees_close(jax.jit(hessian(lib))(x[0]), jax.jit(hessian(ref))(x[0]))
+
+
 @needs_compiler
 @pytest.mark.parametrize("method", ["ziebart2008", "causal"])
 def test_likelihood_gradient_native_equals_xla(method, x64, monkeypatch):
