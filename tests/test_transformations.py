@@ -11,6 +11,9 @@ compared with an independent one:
   and ``jacrev(grad)`` (reverse over reverse): central differences of the (already checked)
   ``grad`` (rtol 1e-5: two differencing errors);
 * ``vmap`` of ``hessian`` and ``grad`` of a ``vmap``ped mean: the loop of single calls, 1e-10.
+
+``linearize``, ``jax.checkpoint`` and ``jacrev(grad)`` run on the configurations of
+``EVERY_TRANSFORMATION``; ``grad``, ``jvp`` and ``hessian`` on all of them.
 """
 
 from __future__ import annotations
@@ -138,11 +141,21 @@ def close(a, b, rtol, atol=1e-9):
 PER_ACTION_CONFIGS = ["goals", "rhip", "ziebart2008"]
 
 
+# linearize, grad of a checkpointed f and reverse over reverse (jacrev of grad) reuse the
+# machinery of jvp, grad and hessian (partial evaluation, transposition) on code that differs
+# between layouts, not between boundaries or methods: they run on both layouts of a dense and a
+# sparse MDP and on every per-action configuration (the kernels' path); the other
+# configurations check grad, jvp and hessian.
+EVERY_TRANSFORMATION = {"dense", "sparse"} | {f"{c}-per_action" for c in PER_ACTION_CONFIGS}
+
+
 @pytest.fixture(params=sorted(CONFIGS) + [f"{c}-per_action" for c in PER_ACTION_CONFIGS])
 def problem(request, x64):
-    """(f, f of the same configuration on its unpadded MDP, or None)."""
+    """(f, f of the same configuration on its unpadded MDP or None, whether every transformation
+    runs on it)."""
     name, _, layout = request.param.partition("-")
-    return _problem(name, per_action=bool(layout)), (_problem(name) if layout else None)
+    return (_problem(name, per_action=bool(layout)), (_problem(name) if layout else None),
+            request.param in EVERY_TRANSFORMATION)
 
 
 def test_first_and_second_order(problem):
@@ -150,7 +163,7 @@ def test_first_and_second_order(problem):
     hessian (jacfwd of grad) and jacrev(grad) against central differences of the checked grad.
     Compiling dominates here, so every transformation, and f and grad at the differencing points
     (lax.map: one copy of each in the program), is in one jitted program: one compile."""
-    f, unpadded = problem
+    f, unpadded, every = problem
     x = jnp.asarray(THETA)
     t = jnp.array([0.3, -0.5, 0.2])
     h = 1e-5
@@ -159,11 +172,12 @@ def test_first_and_second_order(problem):
     @jax.jit
     def everything(x, t):
         y, dy = jax.jvp(f, (x,), (t,))
-        _, lin = jax.linearize(f, x)
-        return dict(f_at=jax.lax.map(f, points), grad_at=jax.lax.map(jax.grad(f), points),
-                    f=f(x), g=jax.grad(f)(x), y=y, dy=dy, lin=lin(t),
-                    ckpt=jax.grad(jax.checkpoint(f))(x), H=jax.hessian(f)(x),
-                    J=jax.jacrev(jax.grad(f))(x))
+        out = dict(f_at=jax.lax.map(f, points), grad_at=jax.lax.map(jax.grad(f), points),
+                   f=f(x), g=jax.grad(f)(x), y=y, dy=dy, H=jax.hessian(f)(x))
+        if every:
+            out.update(lin=jax.linearize(f, x)[1](t), ckpt=jax.grad(jax.checkpoint(f))(x),
+                       J=jax.jacrev(jax.grad(f))(x))
+        return out
 
     r = everything(x, t)
     fd = (r["f_at"][:3] - r["f_at"][3:]) / (2 * h)               # [K]
@@ -171,10 +185,11 @@ def test_first_and_second_order(problem):
     close(r["g"], fd, 1e-6)
     close(r["y"], r["f"], 1e-12)
     close(r["dy"], fd @ np.asarray(t), 1e-6)
-    close(r["lin"], r["dy"], 1e-10)
-    close(r["ckpt"], r["g"], 1e-10)
     close(r["H"], fd_grad, 1e-5, atol=1e-8)
-    close(r["J"], r["H"], 1e-10)
+    if every:
+        close(r["lin"], r["dy"], 1e-10)
+        close(r["ckpt"], r["g"], 1e-10)
+        close(r["J"], r["H"], 1e-10)
     if unpadded is not None:  # the padding's unreachable states change nothing: f64 rounding
         close(r["f"], jax.jit(unpadded)(x), 1e-12)
 
