@@ -8,6 +8,7 @@ switch ``MAXENT_JAX_NATIVE`` acts when a program is lowered: each variant is a f
 
 from __future__ import annotations
 
+import functools
 import re
 import shutil
 
@@ -456,10 +457,14 @@ def test_jvp_and_vjp_primitives_are_each_others_transpose(x64):
 
 
 # The second order's rules (the JVPs of backup_value and backup_vjp, which keep the kernels)
-# against the jnp definitions' JVPs, on every case's layout (values [S] and [S, G], both
-# methods, masked actions, dead ends, terminal states), unbatched and on a batch of values and
-# rewards sharing the MDP (the batch-last path) or of everything the rule differentiates.
-@pytest.mark.parametrize("case", range(len(CASES)))
+# against the jnp definitions' JVPs: both methods, a per-state discount, B above the planes'
+# unrolling, values [S, G], masked actions, dead ends, terminal states; unbatched, on a batch of
+# values and rewards sharing the MDP (the batch-last path) and on a batch of rewards alone. Every
+# comparison of a case in one program (compiling dominates).
+SECOND_ORDER_CASES = [0, 1, 5, 6, 8]
+
+
+@pytest.mark.parametrize("case", SECOND_ORDER_CASES)
 def test_second_order_rules_equal_the_jnp_definitions_jvps(case, x64):
     S, A, B, causal, per_state, G, tcol = CASES[case]
     p = _problem(case, S, A, B, causal=causal, per_state=per_state, dtype="float64", G=G, terminal_per_column=tcol)
@@ -468,34 +473,35 @@ def test_second_order_rules_equal_the_jnp_definitions_jvps(case, x64):
     N = 3
     stack = lambda x, k: jnp.stack([x * (1 + 0.5 * i) + k * i for i in range(N)])  # noqa: E731
     ct = jnp.asarray(rng.normal(size=p["v_next"].shape))
-    vjp_cases = {  # (primals ct, V', r), their batch flags (then discount, succ, prob, pmask, terminal)
-        "one": ((ct, p["v_next"], p["reward"]), ()),
-        "values and rewards": ((stack(ct, 0.0), stack(p["v_next"], 1.0), stack(p["reward"], 0.3)),
-                               (True, True, True) + (False,) * 5),
-        "rewards": ((ct, p["v_next"], stack(p["reward"], 0.3)), (False, False, True) + (False,) * 5),
-    }
-    for name, (xs, batch) in vjp_cases.items():
-        ts = tuple(jnp.asarray(rng.normal(size=x.shape)) for x in xs)
-        kernel = lambda *a: _backup._vjp_p.bind(*a, p["discount"], *rest, causal=causal, batch=batch)  # noqa: B023,E731
-        plain = lambda *a: _backup._with_batch(_backup._plain_vjp)(  # noqa: B023,E731
-            *a, p["discount"], *rest, causal=causal, batch=batch)
-        got = jax.jit(lambda x, t: jax.jvp(kernel, x, t))(xs, ts)  # noqa: B023
-        want = jax.jit(lambda x, t: jax.jvp(plain, x, t))(xs, ts)  # noqa: B023
-        _assert_trees_close(got, want, 1e-12)
-    value_cases = {  # (V', r, boundary) and their batch flags
-        "one": ((p["v_next"], p["reward"], p["v_terminal"]), ()),
-        "values and rewards": ((stack(p["v_next"], 1.0), stack(p["reward"], 0.3), stack(p["v_terminal"], 0.0)),
-                               (True, True, False, True) + (False,) * 4),
-    }
-    for name, (xs, batch) in value_cases.items():
-        ts = tuple(jnp.asarray(rng.normal(size=x.shape)) for x in xs)
-        kernel = lambda v, r, vt: _backup._value_p.bind(  # noqa: B023,E731
-            v, r, p["discount"], vt, *rest, causal=causal, batch=batch)
-        plain = lambda v, r, vt: _backup._with_batch(_backup._plain_value)(  # noqa: B023,E731
-            v, r, p["discount"], vt, *rest, causal=causal, batch=batch)
-        got = jax.jit(lambda x, t: jax.jvp(kernel, x, t))(xs, ts)  # noqa: B023
-        want = jax.jit(lambda x, t: jax.jvp(plain, x, t))(xs, ts)  # noqa: B023
-        _assert_trees_close(got, want, 1e-12)
+    rows = (False,) * 5
+    vjp_cases = [  # (primals ct, V', r), their batch flags (then discount, succ, prob, pmask, terminal)
+        ((ct, p["v_next"], p["reward"]), ()),
+        ((stack(ct, 0.0), stack(p["v_next"], 1.0), stack(p["reward"], 0.3)), (True, True, True) + rows),
+        ((ct, p["v_next"], stack(p["reward"], 0.3)), (False, False, True) + rows),
+    ]
+    value_cases = [  # (V', r, boundary) and their batch flags
+        ((p["v_next"], p["reward"], p["v_terminal"]), ()),
+        ((stack(p["v_next"], 1.0), stack(p["reward"], 0.3), stack(p["v_terminal"], 0.0)),
+         (True, True, False, True) + rows[1:]),
+    ]
+    tangents = [tuple(jnp.asarray(rng.normal(size=x.shape)) for x in xs) for xs, _ in vjp_cases + value_cases]
+
+    def both(tangents):
+        got, want = [], []
+        for (xs, batch), ts in zip(vjp_cases, tangents):
+            kernel = functools.partial(_backup._vjp_p.bind, causal=causal, batch=batch)
+            plain = functools.partial(_backup._with_batch(_backup._plain_vjp), causal=causal, batch=batch)
+            got.append(jax.jvp(lambda *a: kernel(*a, p["discount"], *rest), xs, ts))  # noqa: B023
+            want.append(jax.jvp(lambda *a: plain(*a, p["discount"], *rest), xs, ts))  # noqa: B023
+        for (xs, batch), ts in zip(value_cases, tangents[len(vjp_cases):]):
+            kernel = functools.partial(_backup._value_p.bind, causal=causal, batch=batch)
+            plain = functools.partial(_backup._with_batch(_backup._plain_value), causal=causal, batch=batch)
+            got.append(jax.jvp(lambda v, r, vt: kernel(v, r, p["discount"], vt, *rest), xs, ts))  # noqa: B023
+            want.append(jax.jvp(lambda v, r, vt: plain(v, r, p["discount"], vt, *rest), xs, ts))  # noqa: B023
+        return got, want
+
+    got, want = jax.jit(both)(tangents)
+    _assert_trees_close(got, want, 1e-12)
 
 
 @needs_compiler

@@ -149,21 +149,19 @@ def test_docstring_examples():
 
 
 def test_quickstart_runs():
-    """The front pages' quickstart runs: README.md's and docs/index.md's, the same code (one test,
-    so that the second reuses the first's compiled programs)."""
+    """The front pages' quickstart runs: README.md's and docs/index.md's are the same code, run once."""
     codes = []
     for page in ("README.md", "docs/index.md"):
         text = (ROOT / page).read_text()
         start = text.index("```python\n", text.index("## Quickstart")) + len("```python\n")
-        codes.append((page, text[start:text.index("```", start)]))
-    assert codes[0][1] == codes[1][1], "README.md and docs/index.md have different quickstarts"
-    for page, code in codes:
-        namespace: dict = {}
-        with warnings.catch_warnings():  # a newcomer's first example runs without a warning
-            warnings.simplefilter("error", UserWarning)
-            exec(compile(code, f"{page} (quickstart)", "exec"), namespace)
-        assert namespace["result"].reward.shape == (namespace["mdp"].num_states,)
-        assert bool(namespace["result"].history.finite.all())
+        codes.append(text[start:text.index("```", start)])
+    assert codes[0] == codes[1], "README.md and docs/index.md have different quickstarts"
+    namespace: dict = {}
+    with warnings.catch_warnings():  # a newcomer's first example runs without a warning
+        warnings.simplefilter("error", UserWarning)
+        exec(compile(codes[0], "README.md (quickstart)", "exec"), namespace)
+    assert namespace["result"].reward.shape == (namespace["mdp"].num_states,)
+    assert bool(namespace["result"].history.finite.all())
 
 
 def _github_slug(heading: str) -> str:
