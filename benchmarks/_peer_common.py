@@ -324,8 +324,9 @@ class JaxCase(NamedTuple):
     demos: Any
 
 
-def jax_case(kind: str, size: int, *, horizon: int, dtype, batch: int = 0, seed: int = 0,
-             num_actions: int = 4) -> JaxCase:
+def jax_case(
+    kind: str, size: int, *, horizon: int, dtype, batch: int = 0, seed: int = 0, num_actions: int = 4
+) -> JaxCase:
     """Build a case: `batch` MDPs (seeds seed..seed+batch-1) stacked for jax.vmap, or one MDP;
     32 demonstrations per MDP; reward and MDP in `dtype`."""
     import jax
@@ -400,7 +401,7 @@ def ns_per_exp(dtype, reps: int = 20) -> float:
     import jax
     import jax.numpy as jnp
 
-    x = jnp.asarray(np.random.default_rng(0).normal(size=2 ** 22), dtype)
+    x = jnp.asarray(np.random.default_rng(0).normal(size=2**22), dtype)
     exps = jax.jit(lambda x: sum(jnp.exp(x * (1.0 + 0.01 * i)) for i in range(8)))
     med, _, _ = time_calls(exps, (x,), reps=reps, warmup=2)
     return med / (8 * x.size) * 1e9

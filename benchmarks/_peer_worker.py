@@ -156,9 +156,7 @@ def run_irl_maxent(job, dense_list, out):
         for i, p in enumerate(p_list):
             stop = StopAfter(horizon)
             with np.errstate(all="ignore"):
-                p_action = maxent.local_causal_action_probabilities(
-                    p, terminal, reward[i], 1.0, eps=stop
-                )
+                p_action = maxent.local_causal_action_probabilities(p, terminal, reward[i], 1.0, eps=stop)
                 stop_f = StopAfter(horizon)
                 d = maxent.expected_svf_from_policy(p, initial[i], terminal, p_action, eps=stop_f)
             assert stop.count == horizon + 1 and stop_f.count == horizon + 1, (
@@ -187,10 +185,7 @@ def main(argv):
     if "transitions" in job:
         dense_list = [np.asarray(p, dtype=np.float64) for p in job["transitions"]]
     else:
-        dense_list = [
-            _dense(job["successors"][i], job["probabilities"][i])
-            for i in range(job["successors"].shape[0])
-        ]
+        dense_list = [_dense(job["successors"][i], job["probabilities"][i]) for i in range(job["successors"].shape[0])]
     job.pop("transitions", None)
     out = {}
     if peer == "imitation":

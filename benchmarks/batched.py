@@ -37,31 +37,51 @@ import time
 # timed with the same script: PYTHONPATH=<checkout> python3 benchmarks/batched.py.
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-import _peer_common as pc  # noqa: E402
-import maxent_jax as mj  # noqa: E402
+import _peer_common as pc
+import maxent_jax as mj
 
 A, B, T = 4, 4, 50
 PROFILES = {
     # (case, S, M)
     "quick": [("sweep", 256, 16), ("sweep", 4096, 64), ("mdps", 256, 64)],
     "targets": [("sweep", 4096, 64), ("mdps", 256, 256)],
-    "default": [("sweep", 256, 64), ("sweep", 1024, 64), ("sweep", 4096, 16), ("sweep", 4096, 64),
-                ("sweep", 4096, 256), ("sweep", 16384, 64), ("mdps", 256, 16), ("mdps", 256, 64),
-                ("mdps", 256, 256), ("mdps", 1024, 64), ("mdps", 4096, 16)],
+    "default": [
+        ("sweep", 256, 64),
+        ("sweep", 1024, 64),
+        ("sweep", 4096, 16),
+        ("sweep", 4096, 64),
+        ("sweep", 4096, 256),
+        ("sweep", 16384, 64),
+        ("mdps", 256, 16),
+        ("mdps", 256, 64),
+        ("mdps", 256, 256),
+        ("mdps", 1024, 64),
+        ("mdps", 4096, 16),
+    ],
     "full": [(c, s, m) for c in ("sweep", "mdps") for s in (256, 1024, 4096, 16384) for m in (16, 64, 256)],
     # benchmarks/gpu.py runs these (sparse S up to 10^6, batches up to 4096; float32 policies of
     # M * T * S * A * 4 bytes: 6.4 GiB at S = 10^6, M = 8).
-    "gpu": [("sweep", 1024, 4096), ("sweep", 16384, 256), ("sweep", 100_000, 64), ("sweep", 1_000_000, 8),
-            ("mdps", 256, 1024), ("mdps", 256, 4096)],
+    "gpu": [
+        ("sweep", 1024, 4096),
+        ("sweep", 16384, 256),
+        ("sweep", 100_000, 64),
+        ("sweep", 1_000_000, 8),
+        ("mdps", 256, 1024),
+        ("mdps", 256, 4096),
+    ],
     "gpu-smoke": [("sweep", 256, 32), ("mdps", 64, 16)],
 }
 # issue 16: (case, S, M) -> (what, target speed-up of the batched path over the loop, wall time)
-TARGETS = {("sweep", 4096, 64, "pass"): 1.5, ("sweep", 4096, 64, "grad"): 1.5, ("mdps", 256, 256, "pass"): 1.0,
-           ("hessian", 4096, 16, "hessian"): 1.0}
+TARGETS = {
+    ("sweep", 4096, 64, "pass"): 1.5,
+    ("sweep", 4096, 64, "grad"): 1.5,
+    ("mdps", 256, 256, "pass"): 1.0,
+    ("hessian", 4096, 16, "hessian"): 1.0,
+}
 
 
 def exp_ns(dtype) -> float:
@@ -132,13 +152,16 @@ def batched_pass_fn(stacked):
         del demos
         sv = mj.batched.soft_value_iteration(mdp, rewards, horizon=T, stacked=stacked)
         return mj.batched.state_visitation(mdp, sv.policy, stacked=stacked)
+
     return f
 
 
 def batched_grad_fn(stacked):
     def f(mdp, rewards, demos):
         return jax.grad(lambda x: jnp.sum(mj.batched.log_likelihood(mdp, x, demos, horizon=T, stacked=stacked)))(
-            rewards)
+            rewards
+        )
+
     return f
 
 
@@ -167,9 +190,12 @@ def hessian_case(S, M, dtype, reps):
     t_loop, c_loop = median_times(loop, (), reps)
     t_vmap, c_vm = median_times(vm, (ws,), reps)
     err = float(jnp.max(jnp.abs(vm(ws) - jnp.stack(loop()))))
-    print(f"| hessian | {S} | {M} | loop {_ms(t_loop)} (CPU {_ms(c_loop)}) | vmap {_ms(t_vmap)} (CPU {_ms(c_vm)}) "
-          f"| {t_loop / t_vmap:.2f}x wall, {c_loop / max(c_vm, 1e-9):.2f}x CPU | compile {c_vmap:.2f} s "
-          f"| agreement {err:.1e} |", flush=True)
+    print(
+        f"| hessian | {S} | {M} | loop {_ms(t_loop)} (CPU {_ms(c_loop)}) | vmap {_ms(t_vmap)} (CPU {_ms(c_vm)}) "
+        f"| {t_loop / t_vmap:.2f}x wall, {c_loop / max(c_vm, 1e-9):.2f}x CPU | compile {c_vmap:.2f} s "
+        f"| agreement {err:.1e} |",
+        flush=True,
+    )
     return dict(case="hessian", S=S, M=M, what="hessian", speedup=t_loop / t_vmap, err=err)
 
 
@@ -198,11 +224,28 @@ def run_case(case, S, M, dtype, exp_s, reps):
         ref = jnp.stack(loop())
         err = max(float(jnp.max(jnp.abs(compiled(*args) - ref))), float(jnp.max(jnp.abs(b_compiled(*args) - ref))))
         exps = T * S * A * M
-        rows.append(dict(case=case, S=S, M=M, what=what, loop=t_loop, vmap=t_vmap, speedup=t_loop / t_vmap,
-                         cpu_loop=c_loop, cpu_vmap=c_vmap, cpu_speedup=c_loop / max(c_vmap, 1e-9),
-                         batched=t_b, cpu_batched=c_b, b_speedup=t_loop / t_b, b_cpu_speedup=c_loop / max(c_b, 1e-9),
-                         compile=(c_single, c_vmap_compile, c_b_compile), err=err,
-                         exp_frac=exps * exp_s / min(t_vmap, t_b), mem=mem_b))
+        rows.append(
+            dict(
+                case=case,
+                S=S,
+                M=M,
+                what=what,
+                loop=t_loop,
+                vmap=t_vmap,
+                speedup=t_loop / t_vmap,
+                cpu_loop=c_loop,
+                cpu_vmap=c_vmap,
+                cpu_speedup=c_loop / max(c_vmap, 1e-9),
+                batched=t_b,
+                cpu_batched=c_b,
+                b_speedup=t_loop / t_b,
+                b_cpu_speedup=c_loop / max(c_b, 1e-9),
+                compile=(c_single, c_vmap_compile, c_b_compile),
+                err=err,
+                exp_frac=exps * exp_s / min(t_vmap, t_b),
+                mem=mem_b,
+            )
+        )
         print(_fmt(rows[-1]), flush=True)
     return rows
 
@@ -211,26 +254,32 @@ def _ms(t):
     return f"{t * 1e3:9.2f} ms" if t < 10 else f"{t:9.2f} s "
 
 
-HEADER = ("| case  | S       | M    | what | loop (wall) | jax.vmap (wall) | mj.batched (wall) | vmap / batched vs loop "
-          "(wall) | vmap / batched vs loop (CPU) | compile single/vmap/batched | agreement | exp frac | mem (vmap) |\n"
-          "|-------|---------|------|------|-------------|-----------------|-------------------|------------------------"
-          "-------|------------------------------|-----------------------------|-----------|----------|------------|")
+HEADER = (
+    "| case  | S       | M    | what | loop (wall) | jax.vmap (wall) | mj.batched (wall) | vmap / batched vs loop "
+    "(wall) | vmap / batched vs loop (CPU) | compile single/vmap/batched | agreement | exp frac | mem (vmap) |\n"
+    "|-------|---------|------|------|-------------|-----------------|-------------------|------------------------"
+    "-------|------------------------------|-----------------------------|-----------|----------|------------|"
+)
 
 
 def _fmt(r):
     c = r["compile"]
-    return (f"| {r['case']:5} | {r['S']:7} | {r['M']:4} | {r['what']} | {_ms(r['loop'])} | {_ms(r['vmap'])}      "
-            f"| {_ms(r['batched'])}        | {r['speedup']:6.2f}x / {r['b_speedup']:6.2f}x               "
-            f"| {r['cpu_speedup']:6.2f}x / {r['b_cpu_speedup']:6.2f}x              "
-            f"| {c[0]:5.2f} / {c[1]:5.2f} / {c[2]:5.2f} s        | "
-            f"{r['err']:9.1e} | {100 * r['exp_frac']:7.0f}% | {r['mem'] / 2**20:6.0f} MiB |")
+    return (
+        f"| {r['case']:5} | {r['S']:7} | {r['M']:4} | {r['what']} | {_ms(r['loop'])} | {_ms(r['vmap'])}      "
+        f"| {_ms(r['batched'])}        | {r['speedup']:6.2f}x / {r['b_speedup']:6.2f}x               "
+        f"| {r['cpu_speedup']:6.2f}x / {r['b_cpu_speedup']:6.2f}x              "
+        f"| {c[0]:5.2f} / {c[1]:5.2f} / {c[2]:5.2f} s        | "
+        f"{r['err']:9.1e} | {100 * r['exp_frac']:7.0f}% | {r['mem'] / 2**20:6.0f} MiB |"
+    )
 
 
 def crossover(dtype, reps):
     """Stacked MDPs: jax.vmap of the pass (sparse dynamics: the block-diagonal kernels) vs a
     lax.map of the whole pass (what a user can write instead) vs the loop, median wall and CPU ms."""
-    print("\n# stacked MDPs, pass: jax.vmap (block-diagonal) vs lax.map of the whole pass vs the loop; "
-          "median wall ms (CPU ms of this process, all threads)")
+    print(
+        "\n# stacked MDPs, pass: jax.vmap (block-diagonal) vs lax.map of the whole pass vs the loop; "
+        "median wall ms (CPU ms of this process, all threads)"
+    )
     print("| S | M | vmap | lax.map of the pass | loop | vmap vs loop (wall) |\n|---|---|---|---|---|---|")
     for S in (64, 256, 1024, 4096):
         for M in (16, 64, 256):
@@ -240,9 +289,14 @@ def crossover(dtype, reps):
             vm = jax.jit(jax.vmap(pass_fn, in_axes=axes))
             mapped = jax.jit(lambda m, r, d: jax.lax.map(lambda x: pass_fn(*x), (m, r, d)))
             single = jax.jit(pass_fn)
-            t = [median_times(f, a, reps) for f, a in
-                 ((vm, (mdp, rewards, demos)), (mapped, (mdp, rewards, demos)),
-                  (lambda: [single(*it) for it in items], ()))]
+            t = [
+                median_times(f, a, reps)
+                for f, a in (
+                    (vm, (mdp, rewards, demos)),
+                    (mapped, (mdp, rewards, demos)),
+                    (lambda: [single(*it) for it in items], ()),
+                )
+            ]
             cells = " | ".join(f"{w * 1e3:.1f} ({c * 1e3:.1f})" for w, c in t)
             print(f"| {S} | {M} | {cells} | {t[2][0] / t[0][0]:.2f}x |", flush=True)
 
@@ -261,8 +315,10 @@ def main(argv=None):
     dtype = jnp.float32
     t_start = time.perf_counter()
     e_ns = exp_ns(dtype)
-    print(f"# benchmarks/batched.py, profile={profile}, jax {jax.__version__} on {jax.devices()[0].platform}, "
-          f"{pc.load_note()}; exp throughput {e_ns:.2f} ns per float32 exp")
+    print(
+        f"# benchmarks/batched.py, profile={profile}, jax {jax.__version__} on {jax.devices()[0].platform}, "
+        f"{pc.load_note()}; exp throughput {e_ns:.2f} ns per float32 exp"
+    )
     print(f"# sparse MDPs, A = {A}, B = {B}, T = {T}, float32; loop = one jitted single call per batch element\n")
     print(HEADER)
     rows = []
@@ -271,13 +327,17 @@ def main(argv=None):
             continue
         rows += run_case(case, S, M, dtype, e_ns * 1e-9, args.reps)
     if profile in ("targets", "default", "full"):
-        print("\n# jax.vmap(jax.hessian(log_likelihood)) over M linear-reward weight vectors (K = "
-              f"{HESSIAN_K}) vs a loop of jitted single Hessians; median wall (CPU)")
+        print(
+            "\n# jax.vmap(jax.hessian(log_likelihood)) over M linear-reward weight vectors (K = "
+            f"{HESSIAN_K}) vs a loop of jitted single Hessians; median wall (CPU)"
+        )
         rows.append(hessian_case(4096, 16, dtype, args.reps))
     if args.crossover:
         crossover(dtype, args.reps)
-    print(f"\n# total {time.perf_counter() - t_start:.0f} s; {pc.load_note()}; peak RSS "
-          f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**10:.0f} MiB")
+    print(
+        f"\n# total {time.perf_counter() - t_start:.0f} s; {pc.load_note()}; peak RSS "
+        f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**10:.0f} MiB"
+    )
     for (case, S, M, what), target in TARGETS.items():
         got = [r for r in rows if (r["case"], r["S"], r["M"], r["what"]) == (case, S, M, what)]
         if got:
@@ -285,9 +345,11 @@ def main(argv=None):
             speed = r.get("b_speedup", r["speedup"])
             ok = speed >= target and r["err"] <= 1e-4
             via = "mj.batched" if "b_speedup" in r else "jax.vmap"
-            print(f"# target {case} S = {S}, M = {M}, {what}: {via} {speed:.2f}x the loop in wall time "
-                  f"(jax.vmap {r['speedup']:.2f}x; target >= {target}x), agreement {r['err']:.1e}: "
-                  f"{'MET' if ok else 'NOT MET'}")
+            print(
+                f"# target {case} S = {S}, M = {M}, {what}: {via} {speed:.2f}x the loop in wall time "
+                f"(jax.vmap {r['speedup']:.2f}x; target >= {target}x), agreement {r['err']:.1e}: "
+                f"{'MET' if ok else 'NOT MET'}"
+            )
 
 
 if __name__ == "__main__":

@@ -46,35 +46,42 @@ def main(argv=None):
         for ce in (every, None):
             times = []
             for _ in range(args.repeats):
-                f = jax.jit(transform(lambda r, ce=ce: mj.log_likelihood(mdp, r, demos, horizon=T,
-                                                                       checkpoint_every=ce)))
+                f = jax.jit(
+                    transform(lambda r, ce=ce: mj.log_likelihood(mdp, r, demos, horizon=T, checkpoint_every=ce))
+                )
                 lowered = f.lower(r)
                 t = time.perf_counter()
                 lowered.compile()
                 times.append(time.perf_counter() - t)
             row.append(statistics.median(times))
-        print(f"{name:8s} segments of {every}: {row[0]:.2f} s   stored: {row[1]:.2f} s   "
-              f"ratio {row[0] / row[1]:.2f}x")
+        print(f"{name:8s} segments of {every}: {row[0]:.2f} s   stored: {row[1]:.2f} s   ratio {row[0] / row[1]:.2f}x")
     edge_of_the_budget()
 
 
 def edge_of_the_budget():
     rng = np.random.default_rng(0)
     S, A, K, T = 20000, 4, 2, 6
-    mdp = mj.SparseMDP(rng.integers(S, size=(S, A, K)), rng.dirichlet(np.ones(K), size=(S, A)),
-                       np.full(S, 1 / S), features=rng.normal(size=(S, 3)).astype(np.float32))
+    mdp = mj.SparseMDP(
+        rng.integers(S, size=(S, A, K)),
+        rng.dirichlet(np.ones(K), size=(S, A)),
+        np.full(S, 1 / S),
+        features=rng.normal(size=(S, 3)).astype(np.float32),
+    )
     r = jnp.asarray(mdp.features @ np.array([1.0, -0.5, 0.2], np.float32))
-    demos = mj.sample_demonstrations(jax.random.PRNGKey(0), mdp,
-                                     mj.soft_value_iteration(mdp, r, horizon=T).policy, num_trajectories=64)
+    demos = mj.sample_demonstrations(
+        jax.random.PRNGKey(0), mdp, mj.soft_value_iteration(mdp, r, horizon=T).policy, num_trajectories=64
+    )
     picked = mj.likelihood.segment_length(T, "auto", mdp)
     row = []
     for ce in (None, 3):
         g = jax.jit(jax.grad(lambda r, ce=ce: mj.log_likelihood(mdp, r, demos, horizon=T, checkpoint_every=ce)))
         row.append(median_times(g, (r,), 7))  # (wall, CPU) medians after a warm-up call
-    print(f"gradient step, sparse S = {S}, A = {A}, K = {K}, T = {T} (T·S·A·K = {T * S * A * K}; "
-          f"auto picks {'stored' if picked is None else picked}), wall / CPU: stored "
-          f"{1e3 * row[0][0]:.1f} / {1e3 * row[0][1]:.1f} ms, segments of 3 "
-          f"{1e3 * row[1][0]:.1f} / {1e3 * row[1][1]:.1f} ms")
+    print(
+        f"gradient step, sparse S = {S}, A = {A}, K = {K}, T = {T} (T·S·A·K = {T * S * A * K}; "
+        f"auto picks {'stored' if picked is None else picked}), wall / CPU: stored "
+        f"{1e3 * row[0][0]:.1f} / {1e3 * row[0][1]:.1f} ms, segments of 3 "
+        f"{1e3 * row[1][0]:.1f} / {1e3 * row[1][1]:.1f} ms"
+    )
 
 
 if __name__ == "__main__":

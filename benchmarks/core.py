@@ -21,9 +21,9 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.dirname(HERE))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-import _peer_common as pc  # noqa: E402
+import _peer_common as pc
 
 
 def main(argv=None):
@@ -49,8 +49,11 @@ def main(argv=None):
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     T = args.horizon
     pass_fn, grad_fn = pc.jax_functions(T)
-    print(f"# maxent_jax core benchmark: device {jax.devices()[0].device_kind} ({jax.devices()[0]}), "
-          f"{args.dtype}, T = {T}, A = {args.actions}, {pc.load_note()}", flush=True)
+    print(
+        f"# maxent_jax core benchmark: device {jax.devices()[0].device_kind} ({jax.devices()[0]}), "
+        f"{args.dtype}, T = {T}, A = {args.actions}, {pc.load_note()}",
+        flush=True,
+    )
     rows = []
     for label, m in (
         ("dense", pc.dense_random(args.dense_states, args.actions, seed=0)),
@@ -77,16 +80,40 @@ def main(argv=None):
         grad_s, grad_min, g = pc.time_calls(grad_c, (mdp, reward, demos), reps=args.reps)
         if not np.all(np.isfinite(np.asarray(g))):
             raise SystemExit(f"{label}: gradient is not finite")
-        rows.append(dict(mdp=label, S=f"{m.num_states:,}", A=m.num_actions, T=T,
-                         pc=f"{pass_compile:.2f} s", p=pc.fmt_time(pass_s), pmin=pc.fmt_time(pass_min),
-                         gc=f"{grad_compile:.2f} s", g=pc.fmt_time(grad_s), gmin=pc.fmt_time(grad_min),
-                         check=check))
+        rows.append(
+            dict(
+                mdp=label,
+                S=f"{m.num_states:,}",
+                A=m.num_actions,
+                T=T,
+                pc=f"{pass_compile:.2f} s",
+                p=pc.fmt_time(pass_s),
+                pmin=pc.fmt_time(pass_min),
+                gc=f"{grad_compile:.2f} s",
+                g=pc.fmt_time(grad_s),
+                gmin=pc.fmt_time(grad_min),
+                check=check,
+            )
+        )
         print("  ", rows[-1], flush=True)
         del mdp, pass_c, grad_c
     print()
-    pc.print_table(rows, [("mdp", "MDP"), ("S", "S"), ("A", "A"), ("T", "T"), ("pc", "pass compile"),
-                          ("p", "pass median"), ("pmin", "pass min"), ("gc", "grad compile"),
-                          ("g", "grad median"), ("gmin", "grad min"), ("check", "check")])
+    pc.print_table(
+        rows,
+        [
+            ("mdp", "MDP"),
+            ("S", "S"),
+            ("A", "A"),
+            ("T", "T"),
+            ("pc", "pass compile"),
+            ("p", "pass median"),
+            ("pmin", "pass min"),
+            ("gc", "grad compile"),
+            ("g", "grad median"),
+            ("gmin", "grad min"),
+            ("check", "check"),
+        ],
+    )
     print(f"peak RSS {pc.fmt_bytes(pc.maxrss_bytes())}; {pc.load_note()}")
     return 0
 

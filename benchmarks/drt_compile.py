@@ -34,10 +34,14 @@ def main():
         steps.append(time.perf_counter() - t)
     step = float(np.median(steps))
     G = np.unique([int(r[-1]) for r in trips.routes]).size if hasattr(trips, "routes") else None
-    print(f"DRT map: {net.num_segments} segments, {len(trips.num_steps)} trips"
-          + (f" to {G} destinations" if G else "") + f", T = {T}")
-    print(f"first call (compile + one step) {first:.2f} s, then {step:.3f} s per step: "
-          f"compilation ~{first - step:.2f} s")
+    print(
+        f"DRT map: {net.num_segments} segments, {len(trips.num_steps)} trips"
+        + (f" to {G} destinations" if G else "")
+        + f", T = {T}"
+    )
+    print(
+        f"first call (compile + one step) {first:.2f} s, then {step:.3f} s per step: compilation ~{first - step:.2f} s"
+    )
 
 
 if __name__ == "__main__":

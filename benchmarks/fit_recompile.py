@@ -23,14 +23,14 @@ import sys
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import optax  # noqa: E402
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
 
-import maxent_jax as mj  # noqa: E402
-from _peer_common import timed_call as _timed  # noqa: E402
-from maxent_jax.cli import positive_int  # noqa: E402
+import maxent_jax as mj
+from _peer_common import timed_call as _timed
+from maxent_jax.cli import positive_int
 
 COMPILES = [0]
 
@@ -46,12 +46,14 @@ def _rss_mb() -> float:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     p.add_argument("--size", type=positive_int, default=6, help="grid side length")
     p.add_argument("--steps", type=positive_int, default=50, help="optimisation steps per fit")
-    p.add_argument("--calls", type=positive_int, default=50,
-                   help="calls with a new equal optimizer each, for the memory column")
+    p.add_argument(
+        "--calls", type=positive_int, default=50, help="calls with a new equal optimizer each, for the memory column"
+    )
     args = p.parse_args(argv)
 
     from maxent_jax.demo import default_features
@@ -67,13 +69,16 @@ def main(argv=None):
     def fit(opt):
         return mj.fit(mdp, demos, horizon=T, steps=args.steps, optimizer=opt).params
 
-    print(f"fit: {args.size}x{args.size} grid world, T = {T}, {args.steps} steps, "
-          f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, jax {jax.__version__}")
-    print("| optimizer | first call, wall / CPU (s) | same object again | equal new object "
-          f"| RSS before / after {args.calls} more new objects (MB) | compilations in them |")
+    print(
+        f"fit: {args.size}x{args.size} grid world, T = {T}, {args.steps} steps, "
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, jax {jax.__version__}"
+    )
+    print(
+        "| optimizer | first call, wall / CPU (s) | same object again | equal new object "
+        f"| RSS before / after {args.calls} more new objects (MB) | compilations in them |"
+    )
     print("| --- | --- | --- | --- | --- | --- |")
-    for name, make in (("optax.lbfgs()", lambda: optax.lbfgs()),
-                       ("optax.adam(1e-2)", lambda: optax.adam(1e-2))):
+    for name, make in (("optax.lbfgs()", lambda: optax.lbfgs()), ("optax.adam(1e-2)", lambda: optax.adam(1e-2))):
         opt = make()
         first, w1, c1 = _timed(lambda opt=opt: fit(opt))
         _, w2, c2 = _timed(lambda opt=opt: fit(opt))
@@ -83,8 +88,10 @@ def main(argv=None):
         for _ in range(args.calls):
             jax.block_until_ready(fit(make()))
         after = _rss_mb()
-        print(f"| `{name}` | {w1:.2f} / {c1:.2f} | {w2:.3f} / {c2:.3f} | {w3:.3f} / {c3:.3f} "
-              f"| {before:.0f} / {after:.0f} | {COMPILES[0] - n0} |")
+        print(
+            f"| `{name}` | {w1:.2f} / {c1:.2f} | {w2:.3f} / {c2:.3f} | {w3:.3f} / {c3:.3f} "
+            f"| {before:.0f} / {after:.0f} | {COMPILES[0] - n0} |"
+        )
 
 
 if __name__ == "__main__":

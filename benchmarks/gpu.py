@@ -25,9 +25,9 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.dirname(HERE))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-import _peer_common as pc  # noqa: E402
+import _peer_common as pc
 
 
 def cases(smoke: bool):
@@ -83,9 +83,20 @@ def run_case(c, *, dtype_name, reps):
     if not np.all(np.isfinite(np.asarray(g))):
         raise SystemExit(f"{c}: gradient is not finite")
     S = m0.num_states
-    return dict(case=c["kind"], S=f"{S:,}", A=m0.num_actions, T=T, N=n or 1, dtype=dtype_name,
-                pc=f"{pass_compile:.2f} s", p=pc.fmt_time(pass_s), gc=f"{grad_compile:.2f} s",
-                g=pc.fmt_time(grad_s), per=pc.fmt_time(pass_s / max(n, 1)), check=check)
+    return dict(
+        case=c["kind"],
+        S=f"{S:,}",
+        A=m0.num_actions,
+        T=T,
+        N=n or 1,
+        dtype=dtype_name,
+        pc=f"{pass_compile:.2f} s",
+        p=pc.fmt_time(pass_s),
+        gc=f"{grad_compile:.2f} s",
+        g=pc.fmt_time(grad_s),
+        per=pc.fmt_time(pass_s / max(n, 1)),
+        check=check,
+    )
 
 
 def main(argv=None):
@@ -102,25 +113,44 @@ def main(argv=None):
     if args.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
     dev = jax.devices()[0]
-    print(f"# maxent_jax GPU suite: device {dev.device_kind} ({dev.platform}, {jax.device_count()} device(s)), "
-          f"jax {jax.__version__}, {args.dtype}{', smoke sizes' if args.smoke else ''}", flush=True)
+    print(
+        f"# maxent_jax GPU suite: device {dev.device_kind} ({dev.platform}, {jax.device_count()} device(s)), "
+        f"jax {jax.__version__}, {args.dtype}{', smoke sizes' if args.smoke else ''}",
+        flush=True,
+    )
     t0 = time.perf_counter()
     rows = []
     for c in cases(args.smoke):
         rows.append(run_case(c, dtype_name=args.dtype, reps=args.reps))
         print("  ", rows[-1], flush=True)
     print()
-    pc.print_table(rows, [("case", "case"), ("S", "S"), ("A", "A"), ("T", "T"), ("N", "N (vmap)"),
-                          ("dtype", "dtype"), ("pc", "pass compile"), ("p", "pass"), ("per", "pass per MDP"),
-                          ("gc", "grad compile"), ("g", "grad"), ("check", "check")])
+    pc.print_table(
+        rows,
+        [
+            ("case", "case"),
+            ("S", "S"),
+            ("A", "A"),
+            ("T", "T"),
+            ("N", "N (vmap)"),
+            ("dtype", "dtype"),
+            ("pc", "pass compile"),
+            ("p", "pass"),
+            ("per", "pass per MDP"),
+            ("gc", "grad compile"),
+            ("g", "grad"),
+            ("check", "check"),
+        ],
+    )
     if not args.no_batched:
         import jax.numpy as jnp
 
         import batched
 
         dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
-        print(f"\n# benchmarks/batched.py, profile {'gpu-smoke' if args.smoke else 'gpu'}: vmap vs a loop of single "
-              f"calls (A = {batched.A}, B = {batched.B}, T = {batched.T})")
+        print(
+            f"\n# benchmarks/batched.py, profile {'gpu-smoke' if args.smoke else 'gpu'}: vmap vs a loop of single "
+            f"calls (A = {batched.A}, B = {batched.B}, T = {batched.T})"
+        )
         print(batched.HEADER)
         e_ns = batched.exp_ns(dtype)
         for case, S, M in batched.PROFILES["gpu-smoke" if args.smoke else "gpu"]:

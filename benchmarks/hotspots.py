@@ -25,7 +25,7 @@ import tempfile
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-import _peer_common as pc  # noqa: E402
+import _peer_common as pc
 
 
 def trace_summary(compiled, args, *, calls=5, top=25):
@@ -68,8 +68,10 @@ def main(argv=None):
     for name, fn, fargs in (("pass", pass_fn, (mdp, reward)), ("grad", grad_fn, (mdp, reward, demos))):
         compiled, compile_s = pc.compile_fn(fn, fargs)
         med, low, _ = pc.time_calls(compiled, fargs, reps=args.reps, warmup=2)
-        print(f"{args.kind} {args.size} batch={args.batch} T={args.horizon} {name}: "
-              f"median {med * 1e3:.2f} ms, min {low * 1e3:.2f} ms, compile {compile_s:.2f} s")
+        print(
+            f"{args.kind} {args.size} batch={args.batch} T={args.horizon} {name}: "
+            f"median {med * 1e3:.2f} ms, min {low * 1e3:.2f} ms, compile {compile_s:.2f} s"
+        )
         if name != ("grad" if args.grad else "pass"):
             continue
         if args.hlo:

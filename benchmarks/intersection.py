@@ -46,12 +46,23 @@ def fit_timing(horizon, steps):
         times = []
         for _ in range(2):
             t0 = time.perf_counter()
-            res = mj.fit(mdp, demos, horizon=horizon, method=method, params=jax.numpy.asarray([0.2, 0.2]),
-                         learning_rate=0.1, steps=steps)
+            res = mj.fit(
+                mdp,
+                demos,
+                horizon=horizon,
+                method=method,
+                params=jax.numpy.asarray([0.2, 0.2]),
+                learning_rate=0.1,
+                steps=steps,
+            )
             jax.block_until_ready(res.params)
             times.append(time.perf_counter() - t0)
-        out[method] = {"first_s": times[0], "second_s": times[1], "steps": steps,
-                       "per_step_ms": 1000 * times[1] / steps}
+        out[method] = {
+            "first_s": times[0],
+            "second_s": times[1],
+            "steps": steps,
+            "per_step_ms": 1000 * times[1] / steps,
+        }
     return out
 
 
@@ -80,8 +91,14 @@ def plots(results, outdir):
     for i, (_, pol) in enumerate(rows):
         grid[i] = [pol[env2.state(c, ix.RED), ix.BRAKE] for c in cells]
     fig, ax = plt.subplots(figsize=(8, 0.35 * len(rows) + 1.2))
-    ax.imshow(grid, aspect="auto", cmap="Reds", vmin=0, vmax=1.3,
-              extent=(cells[0] - 0.5, cells[-1] + 0.5, len(rows) - 0.5, -0.5))
+    ax.imshow(
+        grid,
+        aspect="auto",
+        cmap="Reds",
+        vmin=0,
+        vmax=1.3,
+        extent=(cells[0] - 0.5, cells[-1] + 0.5, len(rows) - 0.5, -0.5),
+    )
     ax.set_yticks(range(len(rows)), [r[0] for r in rows], fontsize=7)
     ax.set_xlabel("position along the route (m) while a red light is observed; dark = brake")
     ax.set_title("Scenario 1: where each agent brakes at red (light at 60 m, seen from 30 m)", fontsize=9)
@@ -93,21 +110,31 @@ def plots(results, outdir):
     r = results["thesis"]
     env = ix.intersection(ix.SCENARIO_1)
     fig, ax = plt.subplots(figsize=(6, 3.4))
-    agents = [("expert", ix.expert_policy(env), "k"),
-              ("ziebart2008 lookahead", exp.lookahead_policy(env, r["learned"]["ziebart2008"]["weights"]), "C0"),
-              ("causal planner", exp.planner_policy(env, r["learned"]["causal"]["weights"], horizon=r["horizon"]), "C1")]
+    agents = [
+        ("expert", ix.expert_policy(env), "k"),
+        ("ziebart2008 lookahead", exp.lookahead_policy(env, r["learned"]["ziebart2008"]["weights"]), "C0"),
+        ("causal planner", exp.planner_policy(env, r["learned"]["causal"]["weights"], horizon=r["horizon"]), "C1"),
+    ]
     for name, pol, colour in agents:
         ro = ix.rollout(env, pol, num_runs=200, max_steps=400, seed=3)
         shown = 0
         for k in np.flatnonzero(ro.saw_red):
             L = ro.lengths[k]
-            ax.plot(np.arange(L + 1) * env.config.dt_s, env.cell[ro.states[k, :L + 1]] * env.config.step_m,
-                    color=colour, alpha=0.6, lw=1, label=name if shown == 0 else None)
+            ax.plot(
+                np.arange(L + 1) * env.config.dt_s,
+                env.cell[ro.states[k, : L + 1]] * env.config.step_m,
+                color=colour,
+                alpha=0.6,
+                lw=1,
+                label=name if shown == 0 else None,
+            )
             shown += 1
             if shown == 4:
                 break
     ax.axhline(env.config.light_m, color="r", ls="--", lw=1, label="stop line")
-    ax.axhline(env.config.light_m - env.config.view_distance_m, color="grey", ls=":", lw=1, label="light comes into view")
+    ax.axhline(
+        env.config.light_m - env.config.view_distance_m, color="grey", ls=":", lw=1, label="light comes into view"
+    )
     ax.set_xlabel("time (s)")
     ax.set_ylabel("position (m)")
     ax.set_title("Runs that met a red light (scenario 1); the two learned agents coincide", fontsize=9)
@@ -121,8 +148,11 @@ def plots(results, outdir):
     table = scen[2] if 2 in scen else scen["2"]  # int keys in memory, str keys from JSON
     names = list(table)
     fig, axes = plt.subplots(1, 3, figsize=(9, 3.2))
-    for ax, key, label in zip(axes, ("red_light_violation_rate", "mean_arrival_time_s", "mean_stops"),
-                              ("red-light violation rate", "mean arrival time (s)", "stops per run")):
+    for ax, key, label in zip(
+        axes,
+        ("red_light_violation_rate", "mean_arrival_time_s", "mean_stops"),
+        ("red-light violation rate", "mean arrival time (s)", "stops per run"),
+    ):
         vals = [table[n][key] for n in names]
         ax.barh(range(len(names)), vals, color=["k"] + ["C0"] * (len(names) - 1))
         for i, v in enumerate(vals):
@@ -167,8 +197,10 @@ def main(argv=None):
         results["timing"] = timing
         print("\nfit timing (scenario 1, 199 demos, horizon %d, %d Adam steps):" % (args.horizon, args.steps))
         for m, t in timing.items():
-            print(f"  {m:12s} first call {t['first_s']:.2f} s (compile + run), second {t['second_s']:.2f} s "
-                  f"({t['per_step_ms']:.1f} ms/step)")
+            print(
+                f"  {m:12s} first call {t['first_s']:.2f} s (compile + run), second {t['second_s']:.2f} s "
+                f"({t['per_step_ms']:.1f} ms/step)"
+            )
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump(results, f, indent=1, default=float)

@@ -57,11 +57,28 @@ def one_world(world, size, seed, demo_counts, models, *, length, discount, steps
         demos = mj.Demonstrations(all_demos.states[:n], all_demos.actions[:n], all_demos.lengths[:n])
         for name, model in models.items():
             t0 = time.perf_counter()
-            res = mj.fit(mdp, demos, horizon=None, discount=discount, reward_model=model,
-                         learning_rate=lr, steps=steps, l2=l2, key=jax.random.PRNGKey(seed + 7))
+            res = mj.fit(
+                mdp,
+                demos,
+                horizon=None,
+                discount=discount,
+                reward_model=model,
+                learning_rate=lr,
+                steps=steps,
+                l2=l2,
+                key=jax.random.PRNGKey(seed + 7),
+            )
             evd = float(mj.expected_value_difference(mdp, true_r, res.reward, horizon=None, discount=discount))
-            rows.append({"world": world, "seed": seed, "demos": n, "model": name, "evd": evd,
-                         "seconds": time.perf_counter() - t0})
+            rows.append(
+                {
+                    "world": world,
+                    "seed": seed,
+                    "demos": n,
+                    "model": name,
+                    "evd": evd,
+                    "seconds": time.perf_counter() - t0,
+                }
+            )
     zero = float(mj.expected_value_difference(mdp, true_r, jnp.zeros_like(true_r), horizon=None, discount=discount))
     return rows, zero
 
@@ -80,8 +97,14 @@ def plot(rows, zero_evds, world, path, size):
         ns = sorted({r["demos"] for r in sel})
         mean = [np.mean([r["evd"] for r in sel if r["demos"] == n]) for n in ns]
         std = [np.std([r["evd"] for r in sel if r["demos"] == n]) for n in ns]
-        ax.errorbar(ns, mean, yerr=std, marker=marker, capsize=3,
-                    label="MaxEnt (linear)" if model == "linear" else "Deep MaxEnt (MLP)")
+        ax.errorbar(
+            ns,
+            mean,
+            yerr=std,
+            marker=marker,
+            capsize=3,
+            label="MaxEnt (linear)" if model == "linear" else "Deep MaxEnt (MLP)",
+        )
     ax.axhline(np.mean(zero_evds), color="grey", ls="--", lw=1, label="zero reward")
     ax.set_xscale("log", base=2)
     ax.set_xlabel("number of demonstrations")
@@ -120,15 +143,28 @@ def main(argv=None):
     for world in args.worlds_kind.split(","):
         rows, zeros = [], []
         for seed in range(args.worlds):
-            r, z = one_world(world, args.size, seed, demo_counts, models, length=args.length,
-                             discount=args.discount, steps=args.steps, lr=args.lr, l2=args.l2,
-                             num_objects=args.objects)
+            r, z = one_world(
+                world,
+                args.size,
+                seed,
+                demo_counts,
+                models,
+                length=args.length,
+                discount=args.discount,
+                steps=args.steps,
+                lr=args.lr,
+                l2=args.l2,
+                num_objects=args.objects,
+            )
             rows += r
             zeros.append(z)
-            print(f"{world} seed {seed}: " + ", ".join(f"{x['model']}@{x['demos']}={x['evd']:.3f}" for x in r),
-                  flush=True)
-        print(f"\n{world} {args.size}x{args.size}, {args.worlds} worlds; EVD mean ± std "
-              f"(zero reward: {np.mean(zeros):.3f})")
+            print(
+                f"{world} seed {seed}: " + ", ".join(f"{x['model']}@{x['demos']}={x['evd']:.3f}" for x in r), flush=True
+            )
+        print(
+            f"\n{world} {args.size}x{args.size}, {args.worlds} worlds; EVD mean ± std "
+            f"(zero reward: {np.mean(zeros):.3f})"
+        )
         print(f"{'N':>5s} " + " ".join(f"{m:>16s}" for m in models))
         for n in demo_counts:
             cells = []

@@ -67,9 +67,17 @@ def run_map(name, args):
     f = route_features(net)
     drivers = DR.simulate_drivers(f, num_drivers=args.drivers, seed=args.seed)
     cands, prior = DR.popular_destinations(net, args.destinations, seed=args.seed + 1)
-    trips = DR.simulate_trips(net, f, drivers, num_trips=args.trips, min_steps=4,
-                              destinations=cands, destination_prior=prior, model="boltzmann",
-                              seed=args.seed + 2)
+    trips = DR.simulate_trips(
+        net,
+        f,
+        drivers,
+        num_trips=args.trips,
+        min_steps=4,
+        destinations=cands,
+        destination_prior=prior,
+        model="boltzmann",
+        seed=args.seed + 2,
+    )
     batch, L = M.make_batch(trips, net, f, slack=0.0)
     demos = mj.Demonstrations(batch.states, batch.actions, batch.lengths, goals=batch.goals)
     mdp = M.route_mdp(f)
@@ -89,9 +97,18 @@ def run_map(name, args):
     sweeps = max(bellman_ford_sweeps(f.successors, f.mask, reward, int(g)) for g in goals)
 
     def value_and_grad(T, boundary):
-        fn = jax.jit(jax.value_and_grad(lambda th, m: mj.log_likelihood(
-            m, -jnp.einsum("sak,k->sa", m.features, th), demos, horizon=T, method="ziebart2008",
-            boundary=boundary)))
+        fn = jax.jit(
+            jax.value_and_grad(
+                lambda th, m: mj.log_likelihood(
+                    m,
+                    -jnp.einsum("sak,k->sa", m.features, th),
+                    demos,
+                    horizon=T,
+                    method="ziebart2008",
+                    boundary=boundary,
+                )
+            )
+        )
         out = jax.block_until_ready(fn(theta, mdp))
         t = time.perf_counter()
         out = jax.block_until_ready(fn(theta, mdp))
@@ -108,15 +125,28 @@ def run_map(name, args):
             ll, g, sec = value_and_grad(T, boundary)
             e_ll, e_g = abs(ll - ll_ref), float(np.abs(g - g_ref).max())
             if not args.quiet:
-                print(f"  {name} {boundary:13s} T = {T:4d}: |dLL| {e_ll:.2e}, max|dgrad| {e_g:.2e},"
-                      f" {sec * 1e3:.0f} ms", flush=True)
+                print(
+                    f"  {name} {boundary:13s} T = {T:4d}: |dLL| {e_ll:.2e}, max|dgrad| {e_g:.2e}, {sec * 1e3:.0f} ms",
+                    flush=True,
+                )
             if e_ll <= args.tol and e_g <= args.tol:
                 need = (T, sec)
                 break
         rows.append((boundary, need))
-    return dict(rho1=rho1, scale=scale, name=net.name, S=net.num_segments, trips=len(trips), G=goals.size, L=L,
-                T_ref=T_ref, agree=(abs(ll_pp - ll_ref), float(np.abs(g_pp - g_ref).max())),
-                sweeps=sweeps, rows=rows, grid_max=grid[-1])
+    return dict(
+        rho1=rho1,
+        scale=scale,
+        name=net.name,
+        S=net.num_segments,
+        trips=len(trips),
+        G=goals.size,
+        L=L,
+        T_ref=T_ref,
+        agree=(abs(ll_pp - ll_ref), float(np.abs(g_pp - g_ref).max())),
+        sweeps=sweeps,
+        rows=rows,
+        grid_max=grid[-1],
+    )
 
 
 def main(argv=None):
@@ -128,30 +158,60 @@ def main(argv=None):
     p.add_argument("--rho", type=float, default=0.9, help="spectral radius to scale the costs to")
     p.add_argument("--tol", type=float, default=1e-4)
     p.add_argument("--ref-factor", type=int, default=8, help="reference horizon = this x L")
-    p.add_argument("--grid", type=float, nargs="+",
-                   default=(0.0, 0.02, 0.04, 0.06, 0.08, 0.1, 0.125, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5,
-                            0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0),
-                   help="horizons tried: L x (1 + x)")
+    p.add_argument(
+        "--grid",
+        type=float,
+        nargs="+",
+        default=(
+            0.0,
+            0.02,
+            0.04,
+            0.06,
+            0.08,
+            0.1,
+            0.125,
+            0.15,
+            0.2,
+            0.25,
+            0.3,
+            0.4,
+            0.5,
+            0.75,
+            1.0,
+            1.5,
+            2.0,
+            3.0,
+            4.0,
+            6.0,
+        ),
+        help="horizons tried: L x (1 + x)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
     results = [run_map(m, args) for m in args.maps]
-    print("\n| map | segments | trips / destinations | rho at c = 1 | cost scale c | "
-          "longest trip L | MaxEnt: steps T | "
-          "MaxEnt++: steps T (+ Bellman-Ford sweeps) | speed-up in backward steps | "
-          "grad step at that T: MaxEnt / MaxEnt++ |")
+    print(
+        "\n| map | segments | trips / destinations | rho at c = 1 | cost scale c | "
+        "longest trip L | MaxEnt: steps T | "
+        "MaxEnt++: steps T (+ Bellman-Ford sweeps) | speed-up in backward steps | "
+        "grad step at that T: MaxEnt / MaxEnt++ |"
+    )
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for r in results:
         (_, n_goal), (_, n_pp) = r["rows"]
         fmt = lambda n: f"{n[0]}" if n else f"> {r['grid_max']}"  # noqa: E731
         speed = f"{n_goal[0] / n_pp[0]:.1f}x" if n_goal and n_pp else "n/a"
-        secs = (f"{n_goal[1] * 1e3:.0f} ms / {n_pp[1] * 1e3:.0f} ms" if n_goal and n_pp else "n/a")
-        print(f"| {r['name']} | {r['S']} | {r['trips']} / {r['G']} | {r['rho1']:.2f} | "
-              f"{r['scale']:.2f} | {r['L']} | {fmt(n_goal)} | "
-              f"{fmt(n_pp)} (+ {r['sweeps']}) | {speed} | {secs} |")
+        secs = f"{n_goal[1] * 1e3:.0f} ms / {n_pp[1] * 1e3:.0f} ms" if n_goal and n_pp else "n/a"
+        print(
+            f"| {r['name']} | {r['S']} | {r['trips']} / {r['G']} | {r['rho1']:.2f} | "
+            f"{r['scale']:.2f} | {r['L']} | {fmt(n_goal)} | "
+            f"{fmt(n_pp)} (+ {r['sweeps']}) | {speed} | {secs} |"
+        )
     for r in results:
-        print(f"{r['name']}: at T = {r['T_ref']} the boundaries differ by {r['agree'][0]:.1e} in "
-              f"LL and {r['agree'][1]:.1e} in the gradient (tolerance {args.tol:g})")
+        print(
+            f"{r['name']}: at T = {r['T_ref']} the boundaries differ by {r['agree'][0]:.1e} in "
+            f"LL and {r['agree'][1]:.1e} in the gradient (tolerance {args.tol:g})"
+        )
     print(f"jax {jax.__version__}, backend {jax.default_backend()}")
 
 

@@ -33,7 +33,7 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
-import _peer_common as pc  # noqa: E402
+import _peer_common as pc
 
 VARIANTS = {"xla": {"MAXENT_JAX_NATIVE": "0"}, "native1": {"MAXENT_JAX_THREADS": "1"}, "native": {}}
 
@@ -73,12 +73,16 @@ def main(argv=None):
             jax.block_until_ready(compiled[name](case.mdp, case.reward))
             times[name].append(time.perf_counter() - t0)
     base = np.median(times["xla"])
-    print(f"S = {args.size}, A = 4, B = 4, T = {args.horizon}, float32; {args.calls} calls each, alternating; "
-          f"{pc.load_note()}")
+    print(
+        f"S = {args.size}, A = 4, B = 4, T = {args.horizon}, float32; {args.calls} calls each, alternating; "
+        f"{pc.load_note()}"
+    )
     for name, ts in times.items():
         diff = np.abs(np.asarray(compiled[name](case.mdp, case.reward)) - ref).max()
-        print(f"{name:8s} median {np.median(ts) * 1e3:7.3f} ms  min {np.min(ts) * 1e3:7.3f} ms  "
-              f"{np.median(ts) / base:5.2f}x xla's  visitation differs by {diff:.1e}")
+        print(
+            f"{name:8s} median {np.median(ts) * 1e3:7.3f} ms  min {np.min(ts) * 1e3:7.3f} ms  "
+            f"{np.median(ts) / base:5.2f}x xla's  visitation differs by {diff:.1e}"
+        )
 
 
 def _alternate(compiled, call, calls):
@@ -124,12 +128,16 @@ def outputs_ab(args):
         a, b = (np.asarray(compiled[name, dce](case.mdp, case.reward)) for dce in (True, False))
         assert np.array_equal(a, b), f"{name}: the dead-code rule changed the result"
     med = _alternate(compiled, lambda f: f(case.mdp, case.reward), args.calls)
-    print(f"soft_value_iteration alone, S = {args.size}, A = 4, B = 4, T = {args.horizon}, float32, kernels on; "
-          f"{args.calls} calls each, alternating; {pc.load_note()}")
+    print(
+        f"soft_value_iteration alone, S = {args.size}, A = 4, B = 4, T = {args.horizon}, float32, kernels on; "
+        f"{args.calls} calls each, alternating; {pc.load_note()}"
+    )
     for name in reads:
         on, off = med[name, True], med[name, False]
-        print(f"reads {name:7s} only what is read {on * 1e3:7.3f} ms   V, π and log π {off * 1e3:7.3f} ms   "
-              f"{on / off:5.2f}x")
+        print(
+            f"reads {name:7s} only what is read {on * 1e3:7.3f} ms   V, π and log π {off * 1e3:7.3f} ms   "
+            f"{on / off:5.2f}x"
+        )
 
 
 if __name__ == "__main__":

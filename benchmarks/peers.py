@@ -40,7 +40,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 sys.path.insert(0, HERE)
 
-import _peer_common as pc  # noqa: E402
+import _peer_common as pc
 
 PEERS = ("imitation", "irl-maxent")
 PEER_DENSE_LIMIT = 600 * 2**20  # largest dense float64 [S, A, S] array handed to the peers
@@ -62,8 +62,15 @@ def run_jax_case(spec) -> dict:
     horizon = spec["horizon"]
     batched = bool(spec.get("batch"))
     t0 = time.perf_counter()
-    case = pc.jax_case(spec["kind"], spec["size"], horizon=horizon, dtype=dtype, batch=spec.get("batch", 0),
-                       seed=spec.get("seed", 0), num_actions=spec.get("num_actions", 4))
+    case = pc.jax_case(
+        spec["kind"],
+        spec["size"],
+        horizon=horizon,
+        dtype=dtype,
+        batch=spec.get("batch", 0),
+        seed=spec.get("seed", 0),
+        num_actions=spec.get("num_actions", 4),
+    )
     ms, pass_fn, grad_fn = case.mdps_np, case.pass_fn, case.grad_fn
     mdp, reward, demo = case.mdp, case.reward, case.demos
     del case
@@ -96,8 +103,9 @@ def run_jax_case(spec) -> dict:
 
     reps, warmup = spec["reps"], spec.get("warmup", 1)
     # calls of milliseconds: as many as fill a second (the peers' calls take seconds each)
-    res["pass_s"], res["pass_min_s"], _ = pc.time_calls(pass_c, (mdp, reward), reps=reps, warmup=warmup,
-                                                        min_seconds=1.0)
+    res["pass_s"], res["pass_min_s"], _ = pc.time_calls(
+        pass_c, (mdp, reward), reps=reps, warmup=warmup, min_seconds=1.0
+    )
     # The pass's exp bound, the exp's cost measured here, against the pass's CPU time
     res["ns_per_exp"] = pc.ns_per_exp(dtype)
     res["pass_cpu_s"] = pc.cpu_per_call(pass_c, (mdp, reward))
@@ -105,8 +113,9 @@ def run_jax_case(spec) -> dict:
     del pass_c
     if spec.get("grad", True):
         grad_c, res["grad_compile_s"] = pc.compile_fn(grad_fn, (mdp, reward, demo))
-        res["grad_s"], res["grad_min_s"], g = pc.time_calls(grad_c, (mdp, reward, demo), reps=reps,
-                                                            warmup=warmup, min_seconds=1.0)
+        res["grad_s"], res["grad_min_s"], g = pc.time_calls(
+            grad_c, (mdp, reward, demo), reps=reps, warmup=warmup, min_seconds=1.0
+        )
         res["grad_finite"] = bool(np.all(np.isfinite(np.asarray(g))))
     res["maxrss_bytes"] = pc.maxrss_bytes()
     return res
@@ -133,8 +142,13 @@ def peers_python(venv) -> str | None:
 
 
 def run_peer(py, peer, spec, workdir, *, grad=True) -> dict:
-    ms = pc.make_batch(spec["kind"], spec["size"], batch=spec.get("batch", 0), seed=spec.get("seed", 0),
-                       num_actions=spec.get("num_actions", 4))
+    ms = pc.make_batch(
+        spec["kind"],
+        spec["size"],
+        batch=spec.get("batch", 0),
+        seed=spec.get("seed", 0),
+        num_actions=spec.get("num_actions", 4),
+    )
     job = {
         "peer": peer,
         "horizon": spec["horizon"],
@@ -156,7 +170,9 @@ def run_peer(py, peer, spec, workdir, *, grad=True) -> dict:
             counts.append(np.bincount(states.ravel(), minlength=m.num_states) / states.shape[0])
         job["demo_counts"] = np.stack(counts)
     inp = os.path.join(workdir, f"{peer}_in.npz")
-    outp = os.path.join(workdir, f"{peer}_out_{spec['kind']}_{spec['size']}_{spec['horizon']}_{spec.get('batch', 0)}.npz")
+    outp = os.path.join(
+        workdir, f"{peer}_out_{spec['kind']}_{spec['size']}_{spec['horizon']}_{spec.get('batch', 0)}.npz"
+    )
     np.savez(inp, **job)
     del job, ms
     t0 = time.perf_counter()
@@ -217,14 +233,35 @@ def suite(profile):
                 )
     nb = 64 if quick else 256
     cases.append(
-        dict(kind="sparse", size=256, num_states=256, horizon=50, dtypes=dtypes_at(50), reps=5, batch=nb,
-             peers=True, peer_reps=2, peer_warmup=1, peer_grad=False)
+        dict(
+            kind="sparse",
+            size=256,
+            num_states=256,
+            horizon=50,
+            dtypes=dtypes_at(50),
+            reps=5,
+            batch=nb,
+            peers=True,
+            peer_reps=2,
+            peer_warmup=1,
+            peer_grad=False,
+        )
     )
     if not quick:
         # memory target: S = 300,000, 900,000 actions (A = 3), B = 4, T = 300, float32
         cases.append(
-            dict(kind="sparse", size=300_000, num_states=300_000, num_actions=3, horizon=300,
-                 dtypes=["float32"], reps=1, warmup=1, peers=False, memory=True)
+            dict(
+                kind="sparse",
+                size=300_000,
+                num_states=300_000,
+                num_actions=3,
+                horizon=300,
+                dtypes=["float32"],
+                reps=1,
+                warmup=1,
+                peers=False,
+                memory=True,
+            )
         )
     return cases
 
@@ -237,9 +274,12 @@ def main(argv=None):
     ap.add_argument("--no-peers", action="store_true", help="maxent_jax only")
     ap.add_argument("--venv", default=os.path.join(ROOT, ".venv-peers"), help="peers' venv")
     ap.add_argument("--json", default=os.path.join(HERE, "out", "peers.json"))
-    ap.add_argument("--plot", default=None,
-                    help="PNG to draw (default: benchmarks/plots/peers_time_vs_S.png, and only for a run "
-                         "without --only, so that a partial run does not replace README.md's plot)")
+    ap.add_argument(
+        "--plot",
+        default=None,
+        help="PNG to draw (default: benchmarks/plots/peers_time_vs_S.png, and only for a run "
+        "without --only, so that a partial run does not replace README.md's plot)",
+    )
     ap.add_argument("--only", default=None, help="comma-separated kinds to run (sparse,grid,dense,batch,memory)")
     ap.add_argument("--replot", default=None, metavar="JSON", help="only redraw --plot from a saved --json")
     ap.add_argument("--_case", default=None, help=argparse.SUPPRESS)
@@ -252,8 +292,10 @@ def main(argv=None):
     if args.only:
         unknown = set(args.only.split(",")) - {"sparse", "grid", "dense", "batch", "memory"}
         if unknown:
-            raise ValueError(f"--only: unknown case kinds {sorted(unknown)} "
-                             "(expected a comma-separated subset of sparse,grid,dense,batch,memory)")
+            raise ValueError(
+                f"--only: unknown case kinds {sorted(unknown)} "
+                "(expected a comma-separated subset of sparse,grid,dense,batch,memory)"
+            )
     if args.plot is None and (args.replot or not args.only):
         args.plot = os.path.join(HERE, "plots", "peers_time_vs_S.png")
     if args.replot:
@@ -263,21 +305,28 @@ def main(argv=None):
     profile = "quick" if args.quick else "full" if args.full else "default"
     py = None if args.no_peers else peers_python(args.venv)
     if not args.no_peers and py is None:
-        print(f"peers venv not found at {args.venv}: run `bash benchmarks/setup_peers.sh` "
-              "(or pass --no-peers)", file=sys.stderr)
+        print(
+            f"peers venv not found at {args.venv}: run `bash benchmarks/setup_peers.sh` (or pass --no-peers)",
+            file=sys.stderr,
+        )
         return 2
     bw = bw_start = pc.memcpy_bandwidth()
-    print(f"# maxent_jax vs peers, profile={profile}, {pc.load_note()}, "
-          f"memcpy bandwidth {bw / 1e9:.1f} GB/s (read+write)", flush=True)
+    print(
+        f"# maxent_jax vs peers, profile={profile}, {pc.load_note()}, "
+        f"memcpy bandwidth {bw / 1e9:.1f} GB/s (read+write)",
+        flush=True,
+    )
     cases = suite(profile)
     if args.only:
         keep = set(args.only.split(","))
-        cases = [c for c in cases if (("batch" if c.get("batch") else "memory" if c.get("memory") else c["kind"]) in keep)]
+        cases = [
+            c for c in cases if (("batch" if c.get("batch") else "memory" if c.get("memory") else c["kind"]) in keep)
+        ]
     rows, records = [], []
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="maxent_peers_") as work:
         for c in cases:
-            label = ("batch" if c.get("batch") else "memory" if c.get("memory") else c["kind"])
+            label = "batch" if c.get("batch") else "memory" if c.get("memory") else c["kind"]
             m0 = pc.make_mdp(c["kind"], c["size"], num_actions=c.get("num_actions", 4))
             peer_res = {}
             if py and c["peers"]:
@@ -287,8 +336,13 @@ def main(argv=None):
             jax_res = {}
             for dt in c["dtypes"]:
                 spec = {k: c[k] for k in ("kind", "size", "horizon", "reps") if k in c}
-                spec.update(dtype=dt, ref=ref, batch=c.get("batch", 0), num_actions=c.get("num_actions", 4),
-                            warmup=c.get("warmup", 1))
+                spec.update(
+                    dtype=dt,
+                    ref=ref,
+                    batch=c.get("batch", 0),
+                    num_actions=c.get("num_actions", 4),
+                    warmup=c.get("warmup", 1),
+                )
                 jax_res[dt] = spawn_jax_case(spec)
             # the machine is shared: keep the best copy bandwidth seen so far as its limit
             bw = max(bw, pc.memcpy_bandwidth())
@@ -300,11 +354,14 @@ def main(argv=None):
                 if "error" in r:
                     row["note"] = "error: " + r["error"].splitlines()[-1][:80]
                 else:
-                    row.update(pass_=pc.fmt_time(r["pass_s"]), cpu=pc.fmt_time(r.get("pass_cpu_s")),
-                               grad=pc.fmt_time(r.get("grad_s")),
-                               rss=pc.fmt_bytes(r["maxrss_bytes"]),
-                               bw=f"{nbytes / r['pass_s'] / bw:.0%}", speedup="1x" if r["pass_s"] == fastest else
-                               f"{fastest / r['pass_s']:.2f}x")
+                    row.update(
+                        pass_=pc.fmt_time(r["pass_s"]),
+                        cpu=pc.fmt_time(r.get("pass_cpu_s")),
+                        grad=pc.fmt_time(r.get("grad_s")),
+                        rss=pc.fmt_bytes(r["maxrss_bytes"]),
+                        bw=f"{nbytes / r['pass_s'] / bw:.0%}",
+                        speedup="1x" if r["pass_s"] == fastest else f"{fastest / r['pass_s']:.2f}x",
+                    )
                 rows.append(row)
             for dt, r in jax_res.items():
                 row = dict(base, impl="maxent_jax", dtype=dt)
@@ -313,27 +370,48 @@ def main(argv=None):
                 else:
                     isz = 8 if dt == "float64" else 4
                     nb = pc.pass_bytes(m0, c["horizon"], isz) * (c.get("batch") or 1)
-                    row.update(compile=f"{r['pass_compile_s']:.2f}/{r.get('grad_compile_s', float('nan')):.2f} s",
-                               pass_=pc.fmt_time(r["pass_s"]), cpu=pc.fmt_time(r["pass_cpu_s"]),
-                               grad=pc.fmt_time(r.get("grad_s")),
-                               rss=pc.fmt_bytes(r["maxrss_bytes"]), bw=f"{nb / r['pass_s'] / bw:.0%}",
-                               exp=f"{r['exp_bound_s'] / r['pass_cpu_s']:.2f}",
-                               check=f"{r['ref']} {r['max_abs_err']:.1e}")
+                    row.update(
+                        compile=f"{r['pass_compile_s']:.2f}/{r.get('grad_compile_s', float('nan')):.2f} s",
+                        pass_=pc.fmt_time(r["pass_s"]),
+                        cpu=pc.fmt_time(r["pass_cpu_s"]),
+                        grad=pc.fmt_time(r.get("grad_s")),
+                        rss=pc.fmt_bytes(r["maxrss_bytes"]),
+                        bw=f"{nb / r['pass_s'] / bw:.0%}",
+                        exp=f"{r['exp_bound_s'] / r['pass_cpu_s']:.2f}",
+                        check=f"{r['ref']} {r['max_abs_err']:.1e}",
+                    )
                     if fastest:
                         x = fastest / r["pass_s"]
                         row["speedup"] = f"{x:.0f}x" if x >= 10 else f"{x:.1f}x"
                 rows.append(row)
             records.append(dict(case=c, peers=peer_res, jax=jax_res))
-            last = rows[-(len(peer_res) + len(jax_res)):]
+            last = rows[-(len(peer_res) + len(jax_res)) :]
             for rr in last:
                 print("  ", {k: v for k, v in rr.items()}, flush=True)
-    print(f"\n# total wall time {time.perf_counter() - t_start:.0f} s; memcpy bandwidth {bw_start / 1e9:.1f} GB/s "
-          f"at start, best {bw / 1e9:.1f} GB/s over the run (BW frac of a case uses the best measured up to "
-          f"it); {pc.load_note()}")
-    cols = [("case", "case"), ("S", "S"), ("A", "A"), ("T", "T"), ("N", "N"), ("impl", "impl"), ("dtype", "dtype"),
-            ("compile", "compile pass/grad"), ("pass_", "pass"), ("cpu", "pass CPU"), ("grad", "grad"),
-            ("speedup", "pass speed-up vs fastest peer"), ("bw", "BW frac"), ("exp", "exp bound / pass CPU"),
-            ("rss", "peak RSS"), ("check", "check (max abs err)"), ("note", "note")]
+    print(
+        f"\n# total wall time {time.perf_counter() - t_start:.0f} s; memcpy bandwidth {bw_start / 1e9:.1f} GB/s "
+        f"at start, best {bw / 1e9:.1f} GB/s over the run (BW frac of a case uses the best measured up to "
+        f"it); {pc.load_note()}"
+    )
+    cols = [
+        ("case", "case"),
+        ("S", "S"),
+        ("A", "A"),
+        ("T", "T"),
+        ("N", "N"),
+        ("impl", "impl"),
+        ("dtype", "dtype"),
+        ("compile", "compile pass/grad"),
+        ("pass_", "pass"),
+        ("cpu", "pass CPU"),
+        ("grad", "grad"),
+        ("speedup", "pass speed-up vs fastest peer"),
+        ("bw", "BW frac"),
+        ("exp", "exp bound / pass CPU"),
+        ("rss", "peak RSS"),
+        ("check", "check (max abs err)"),
+        ("note", "note"),
+    ]
     pc.print_table(rows, cols)
     os.makedirs(os.path.dirname(args.json), exist_ok=True)
     pc.dump_json(dict(bandwidth=bw, profile=profile, rows=rows, records=records), args.json)
@@ -353,10 +431,13 @@ def plot(records, path):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import matplotlib.ticker  # noqa: F401
+    import matplotlib.ticker
 
-    kinds = [("sparse", "(a) random sparse, 4 successors"), ("grid", "(b) gridworld (slip 0.1)"),
-             ("dense", "(c) fully dense")]
+    kinds = [
+        ("sparse", "(a) random sparse, 4 successors"),
+        ("grid", "(b) gridworld (slip 0.1)"),
+        ("dense", "(c) fully dense"),
+    ]
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
     for ax, (kind, title) in zip(axes, kinds):
         series = {}

@@ -20,19 +20,20 @@ import sys
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import numpy as np
 
-import maxent_jax as mj  # noqa: E402
-from _peer_common import timed_call as _timed  # noqa: E402
-from maxent_jax.cli import positive_int  # noqa: E402
-from maxent_jax.envs import intersection as ix  # noqa: E402
-from maxent_jax.experiments.intersection import demonstrations  # noqa: E402
+import maxent_jax as mj
+from _peer_common import timed_call as _timed
+from maxent_jax.cli import positive_int
+from maxent_jax.envs import intersection as ix
+from maxent_jax.experiments.intersection import demonstrations
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     p.add_argument("--restarts", type=positive_int, default=4, help="K starts")
     p.add_argument("--steps", type=positive_int, default=100, help="Adam steps per start")
     p.add_argument("--demos", type=positive_int, default=30, help="demonstrations")
@@ -52,21 +53,24 @@ def main(argv=None):
     def loop():
         return [mj.fit(mdp, demos, params=starts[k], **opts).params for k in range(args.restarts)]
 
-    print(f"{platform.processor() or platform.machine()}, jax {jax.__version__}, "
-          f"{jax.devices()[0].device_kind}; S = {mdp.num_states}, T = {args.horizon}, "
-          f"{args.demos} demonstrations, K = {args.restarts}, {args.steps} steps")
+    print(
+        f"{platform.processor() or platform.machine()}, jax {jax.__version__}, "
+        f"{jax.devices()[0].device_kind}; S = {mdp.num_states}, T = {args.horizon}, "
+        f"{args.demos} demonstrations, K = {args.restarts}, {args.steps} steps"
+    )
     jax.clear_caches()
     rows = {}
     for name, f in (("restarts (one vmap)", vmapped), (f"loop of {args.restarts} fit calls", loop)):
         out1, w1, c1 = _timed(f)
         out2, w2, c2 = _timed(f)
         rows[name] = out2
-        print(f"{name:24s} first call {w1:7.2f} s wall / {c1:7.2f} s CPU;  "
-              f"steady {w2:7.2f} s wall / {c2:7.2f} s CPU")
+        print(f"{name:24s} first call {w1:7.2f} s wall / {c1:7.2f} s CPU;  steady {w2:7.2f} s wall / {c2:7.2f} s CPU")
     res, loop_params = rows["restarts (one vmap)"], rows[f"loop of {args.restarts} fit calls"]
     diff = float(np.max(np.abs(np.asarray(res.restarts.params) - np.stack(loop_params))))
-    print(f"max |params(vmap) - params(loop)| = {diff:.2g}; best start {int(res.restarts.best)}, "
-          f"log-likelihoods {np.round(np.asarray(res.restarts.log_likelihood), 2).tolist()}")
+    print(
+        f"max |params(vmap) - params(loop)| = {diff:.2g}; best start {int(res.restarts.best)}, "
+        f"log-likelihoods {np.round(np.asarray(res.restarts.log_likelihood), 2).tolist()}"
+    )
 
 
 if __name__ == "__main__":

@@ -24,25 +24,41 @@ import sys
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from maxent_jax.experiments import routes  # noqa: E402
+from maxent_jax.experiments import routes
 
 MAPS = {"DRT": ["--map", "drt"], "Helsinki": ["--map", "helsinki"]}
 
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--horizons", nargs="+", default=["1", "2", "5", "10", "20", "inf"],
-                   help="RHIP planning horizons ('inf' = MaxEnt++)")
-    p.add_argument("--maps", nargs="+", default=["DRT", "Helsinki", "city"],
-                   choices=["DRT", "Helsinki", "city"], help="maps to run")
-    p.add_argument("--city-segments", type=int, default=1500,
-                   help="size of the synthetic city (city_for_size)")
+    p.add_argument(
+        "--horizons",
+        nargs="+",
+        default=["1", "2", "5", "10", "20", "inf"],
+        help="RHIP planning horizons ('inf' = MaxEnt++)",
+    )
+    p.add_argument(
+        "--maps",
+        nargs="+",
+        default=["DRT", "Helsinki", "city"],
+        choices=["DRT", "Helsinki", "city"],
+        help="maps to run",
+    )
+    p.add_argument("--city-segments", type=int, default=1500, help="size of the synthetic city (city_for_size)")
     p.add_argument("--steps", type=int, default=20, help="L-BFGS iterations per fit")
     p.add_argument("--trips", type=int, default=300, help="simulated trips on DRT and the city")
-    p.add_argument("--helsinki-trips", type=int, default=120,
-                   help="simulated trips on Helsinki (its trips are ~3x longer than DRT's)")
-    p.add_argument("--helsinki-destinations", type=int, default=10,
-                   help="distinct destinations on Helsinki (the cost grows with them)")
+    p.add_argument(
+        "--helsinki-trips",
+        type=int,
+        default=120,
+        help="simulated trips on Helsinki (its trips are ~3x longer than DRT's)",
+    )
+    p.add_argument(
+        "--helsinki-destinations",
+        type=int,
+        default=10,
+        help="distinct destinations on Helsinki (the cost grows with them)",
+    )
     p.add_argument("--img", default=None, help="write the accuracy / cost plot here (PNG)")
     p.add_argument("--json", default=None, help="write every row to this JSON file")
     args = p.parse_args(argv)
@@ -50,13 +66,13 @@ def main(argv=None) -> dict:
     for name in args.maps:
         extra = MAPS.get(name, ["--map", "city", "--city-segments", str(args.city_segments)])
         if name == "Helsinki":
-            extra = extra + ["--trips", str(args.helsinki_trips),
-                             "--destinations", str(args.helsinki_destinations)]
+            extra = extra + ["--trips", str(args.helsinki_trips), "--destinations", str(args.helsinki_destinations)]
         else:
             extra = extra + ["--trips", str(args.trips)]
         print(f"== {name}", flush=True)
-        res = routes.main(extra + ["--rhip-horizons", *args.horizons, "--rhip-only",
-                                   "--rhip-unbounded", "--steps", str(args.steps)])
+        res = routes.main(
+            extra + ["--rhip-horizons", *args.horizons, "--rhip-only", "--rhip-unbounded", "--steps", str(args.steps)]
+        )
         label = f"{name} ({res['segments']} segments)"
         results[label] = res["rhip"]
         tables.append((label, res))

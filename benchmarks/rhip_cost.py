@@ -34,12 +34,12 @@ def main(argv=None):
     net = city.city_for_size(args.segments, seed=0)
     f = features.route_features(net)
     dr = drivers.simulate_drivers(f, num_drivers=4, seed=0)
-    trips = drivers.simulate_trips(net, f, dr, num_trips=args.trips, min_steps=20, max_steps=40,
-                                   model="perturbed", seed=0, max_tries=200)
+    trips = drivers.simulate_trips(
+        net, f, dr, num_trips=args.trips, min_steps=20, max_steps=40, model="perturbed", seed=0, max_tries=200
+    )
     mdp = maxent.route_mdp(f)
     theta = jnp.asarray(maxent.initial_costs(f))
-    print(f"{net.num_segments} segments, {net.num_transitions} transitions, {len(trips)} trips",
-          flush=True)
+    print(f"{net.num_segments} segments, {net.num_transitions} transitions, {len(trips)} trips", flush=True)
     print("| H | call | first call, wall [s] | CPU per call, median [s] | every call [s] |")
     print("| ---: | --- | ---: | ---: | --- |")
     for H in args.horizons:
@@ -48,11 +48,11 @@ def main(argv=None):
 
         def objective(th, mdp, H=H, demos=demos):
             reward = -jnp.einsum("sak,k->sa", mdp.features, th)
-            return mj.log_likelihood(mdp, reward, demos, horizon=H, method="ziebart2008",
-                                     boundary="shortest_path", receding=True)
+            return mj.log_likelihood(
+                mdp, reward, demos, horizon=H, method="ziebart2008", boundary="shortest_path", receding=True
+            )
 
-        for name, fn in (("gradient", jax.jit(jax.value_and_grad(objective))),
-                         ("forward", jax.jit(objective))):
+        for name, fn in (("gradient", jax.jit(jax.value_and_grad(objective))), ("forward", jax.jit(objective))):
             t = time.perf_counter()
             jax.block_until_ready(fn(theta, mdp))
             first = time.perf_counter() - t
@@ -61,8 +61,10 @@ def main(argv=None):
                 c = time.process_time()
                 jax.block_until_ready(fn(theta, mdp))
                 cpu.append(time.process_time() - c)
-            print(f"| {H} | {name} | {first:.2f} | {np.median(cpu):.2f} | "
-                  f"{', '.join(f'{x:.2f}' for x in cpu)} |", flush=True)
+            print(
+                f"| {H} | {name} | {first:.2f} | {np.median(cpu):.2f} | {', '.join(f'{x:.2f}' for x in cpu)} |",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -20,16 +20,23 @@ import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
-ROWS = {"cpu": r"gradient step, process CPU time \(median of \d+\) \[s\]",
-        "wall": r"gradient step, wall \(median of \d+\) \[s\]",
-        "first": r"first gradient step \(compile \+ run\), wall \[s\]",
-        "rss": r"peak RSS of the process \[GiB\]"}
+ROWS = {
+    "cpu": r"gradient step, process CPU time \(median of \d+\) \[s\]",
+    "wall": r"gradient step, wall \(median of \d+\) \[s\]",
+    "first": r"first gradient step \(compile \+ run\), wall \[s\]",
+    "rss": r"peak RSS of the process \[GiB\]",
+}
 
 
 def run(checkout, extra):
     env = dict(os.environ, PYTHONPATH=checkout + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    out = subprocess.run([sys.executable, os.path.join(HERE, "routing_scale.py"), *extra],
-                         env=env, capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        [sys.executable, os.path.join(HERE, "routing_scale.py"), *extra],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     got = {}
     for key, label in ROWS.items():
         m = re.search(r"\| " + label + r" \| ([0-9.]+) \|", out)
@@ -45,7 +52,7 @@ def main(argv=None):
     p.add_argument("--pairs", type=int, default=2, help="pairs of runs")
     argv = sys.argv[1:] if argv is None else list(argv)
     cut = argv.index("--") if "--" in argv else len(argv)  # after "--": routing_scale.py's own
-    args, extra = p.parse_args(argv[:cut]), argv[cut + 1:]
+    args, extra = p.parse_args(argv[:cut]), argv[cut + 1 :]
     versions = {"old": os.path.abspath(args.old), "new": ROOT}
     print(f"old: {versions['old']}\nnew: {versions['new']}\nrouting_scale.py {' '.join(extra)}\n")
     print("| pair | version | gradient step CPU [s] | wall [s] | first step, wall [s] | peak RSS [GiB] |")
@@ -56,8 +63,10 @@ def main(argv=None):
         res = {}
         for name in order:
             res[name] = r = run(versions[name], extra)
-            print(f"| {k + 1} | {name} | {r['cpu']:.2f} | {r['wall']:.2f} | {r['first']:.2f} | {r['rss']:.2f} |",
-                  flush=True)
+            print(
+                f"| {k + 1} | {name} | {r['cpu']:.2f} | {r['wall']:.2f} | {r['first']:.2f} | {r['rss']:.2f} |",
+                flush=True,
+            )
         ratios.append(res["new"]["cpu"] / res["old"]["cpu"])
     print("\nnew / old, gradient step CPU, per pair: " + ", ".join(f"{x:.2f}" for x in ratios))
 

@@ -44,7 +44,7 @@ from maxent_jax.routing import city, drivers, features, maxent
 
 
 def peak_gib():
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
 def primitive_floor(mdp, horizon: int, reps: int = 3):
@@ -83,10 +83,8 @@ def primitive_floor(mdp, horizon: int, reps: int = 3):
         return 0.3 * out
 
     ms = {}
-    for name, body in (("gathers", gathers), ("log-sum-exp", log_sum_exp), ("exps", exps),
-                       ("scatter-adds", scatters)):
-        fn = jax.jit(lambda v, body=body: jax.lax.scan(lambda c, _: (body(c), None), v, None,
-                                                       length=horizon)[0])
+    for name, body in (("gathers", gathers), ("log-sum-exp", log_sum_exp), ("exps", exps), ("scatter-adds", scatters)):
+        fn = jax.jit(lambda v, body=body: jax.lax.scan(lambda c, _: (body(c), None), v, None, length=horizon)[0])
         ms[name] = median_times(fn, (v0,), reps)[1] / horizon * 1e3
     ms["floor"] = 2 * ms["gathers"] + ms["log-sum-exp"] + ms["exps"] + ms["scatter-adds"]
     return ms
@@ -106,18 +104,33 @@ def main(argv=None):
     p.add_argument("--destinations", type=int, default=8, help="trips (one per destination)")
     p.add_argument("--min-steps", type=int, default=60, help="shortest trip, moves")
     p.add_argument("--max-steps", type=int, default=120, help="longest trip, moves")
-    p.add_argument("--goal-batch-size", type=lambda x: x if x == "auto" else int(x), default="auto",
-                   help='log_likelihood(goal_batch_size=): destinations per vmapped chunk, or "auto"')
-    p.add_argument("--checkpoint-every", type=_every, default="auto",
-                   help='log_likelihood(checkpoint_every=): "auto" (sqrt T), an int, or none')
+    p.add_argument(
+        "--goal-batch-size",
+        type=lambda x: x if x == "auto" else int(x),
+        default="auto",
+        help='log_likelihood(goal_batch_size=): destinations per vmapped chunk, or "auto"',
+    )
+    p.add_argument(
+        "--checkpoint-every",
+        type=_every,
+        default="auto",
+        help='log_likelihood(checkpoint_every=): "auto" (sqrt T), an int, or none',
+    )
     p.add_argument("--repeats", type=int, default=2, help="timed calls after the first")
     p.add_argument("--seed", type=int, default=0, help="random seed")
-    p.add_argument("--closed", action="store_true",
-                   help="close the jitted step over the MDP (its arrays become XLA constants)")
-    p.add_argument("--no-baseline", action="store_true",
-                   help="skip the step with the native kernels off (MAXENT_JAX_NATIVE=0)")
-    p.add_argument("--profile", type=int, default=0, metavar="N",
-                   help="trace one more gradient step and list its N costliest XLA fusions")
+    p.add_argument(
+        "--closed", action="store_true", help="close the jitted step over the MDP (its arrays become XLA constants)"
+    )
+    p.add_argument(
+        "--no-baseline", action="store_true", help="skip the step with the native kernels off (MAXENT_JAX_NATIVE=0)"
+    )
+    p.add_argument(
+        "--profile",
+        type=int,
+        default=0,
+        metavar="N",
+        help="trace one more gradient step and list its N costliest XLA fusions",
+    )
     args = p.parse_args(argv)
     rows = []
     t = time.perf_counter()
@@ -126,30 +139,50 @@ def main(argv=None):
     t = time.perf_counter()
     f = features.route_features(net)
     rows.append(("features [S, A, K] [s]", time.perf_counter() - t))
-    print(f"{net.name}: {net.num_segments} segments, {net.num_transitions} transitions, "
-          f"A = {f.successors.shape[1]}, K = {f.num_features}", flush=True)
+    print(
+        f"{net.name}: {net.num_segments} segments, {net.num_transitions} transitions, "
+        f"A = {f.successors.shape[1]}, K = {f.num_features}",
+        flush=True,
+    )
     t = time.perf_counter()
     dr = drivers.simulate_drivers(f, num_drivers=4, seed=args.seed)
-    trips = drivers.simulate_trips(net, f, dr, num_trips=args.destinations,
-                                   min_steps=args.min_steps, max_steps=args.max_steps,
-                                   model="perturbed", seed=args.seed, max_tries=200)
+    trips = drivers.simulate_trips(
+        net,
+        f,
+        dr,
+        num_trips=args.destinations,
+        min_steps=args.min_steps,
+        max_steps=args.max_steps,
+        model="perturbed",
+        seed=args.seed,
+        max_tries=200,
+    )
     rows.append((f"simulate {args.destinations} trips (Dijkstra) [s]", time.perf_counter() - t))
     batch, T = maxent.make_batch(trips, net, f)
     demos = mj.Demonstrations(batch.states, batch.actions, batch.lengths, goals=batch.goals)
     G = int(np.unique(np.asarray(batch.goals)).size)
-    print(f"trips: {len(trips)}, distinct destinations {G}, moves "
-          f"{int(trips.num_steps.min())}..{int(trips.num_steps.max())}, horizon T = {T}, "
-          f"goal_batch_size {args.goal_batch_size}, checkpoint_every {args.checkpoint_every}",
-          flush=True)
+    print(
+        f"trips: {len(trips)}, distinct destinations {G}, moves "
+        f"{int(trips.num_steps.min())}..{int(trips.num_steps.max())}, horizon T = {T}, "
+        f"goal_batch_size {args.goal_batch_size}, checkpoint_every {args.checkpoint_every}",
+        flush=True,
+    )
     mdp = maxent.route_mdp(f)
     theta = jnp.asarray(maxent.initial_costs(f))
     rows.append(("peak RSS before the first step [GiB]", peak_gib()))
 
     def objective(th, mdp):
         reward = -jnp.einsum("sak,k->sa", mdp.features, th)
-        return mj.log_likelihood(mdp, reward, demos, horizon=T, method="ziebart2008",
-                                 boundary="goal", goal_batch_size=args.goal_batch_size,
-                                 checkpoint_every=args.checkpoint_every)
+        return mj.log_likelihood(
+            mdp,
+            reward,
+            demos,
+            horizon=T,
+            method="ziebart2008",
+            boundary="goal",
+            goal_batch_size=args.goal_batch_size,
+            checkpoint_every=args.checkpoint_every,
+        )
 
     # The MDP as an argument (what fit and routing.objective_fn do), or closed over (--closed:
     # its arrays are then XLA constants, which the engine keeps out of constant folding).
@@ -197,8 +230,7 @@ def main(argv=None):
     for name in ("gathers", "log-sum-exp", "exps", "scatter-adds"):
         rows.append((f"per destination and step: {name}, CPU [ms]", floor[name]))
     floor_s = G * T * floor["floor"] * 1e-3
-    rows.append(("primitive floor: G x T x (2 gathers + log-sum-exp + exps + scatter-adds), CPU [s]",
-                 floor_s))
+    rows.append(("primitive floor: G x T x (2 gathers + log-sum-exp + exps + scatter-adds), CPU [s]", floor_s))
     rows.append(("gradient step CPU time / primitive floor", grad_cpu / floor_s))
     native = "custom_call" in step.lower(*call_args).as_text()
     rows.append(("native CPU kernels in the step (1 yes, 0 no)", float(native)))
@@ -208,8 +240,11 @@ def main(argv=None):
         saved = os.environ.get("MAXENT_JAX_NATIVE")
         os.environ["MAXENT_JAX_NATIVE"] = "0"
         try:
-            fn = (lambda th: jax.value_and_grad(objective)(th, mdp)) if args.closed else (
-                lambda th, m: jax.value_and_grad(objective)(th, m))
+            fn = (
+                (lambda th: jax.value_and_grad(objective)(th, mdp))
+                if args.closed
+                else (lambda th, m: jax.value_and_grad(objective)(th, m))
+            )
             t = time.perf_counter()
             xla_step = jax.jit(fn).lower(*call_args).compile()
             rows.append(("kernels off: compile, wall [s]", time.perf_counter() - t))
@@ -222,34 +257,42 @@ def main(argv=None):
         xla_out = jax.block_until_ready(xla_step(*call_args))
         cpu = {"on": [], "off": []}
         for i in range(max(args.repeats, 2)):
-            for name, f in ((("on", step), ("off", xla_step)) if i % 2 == 0 else (("off", xla_step), ("on", step))):
+            for name, f in (("on", step), ("off", xla_step)) if i % 2 == 0 else (("off", xla_step), ("on", step)):
                 c = time.process_time()
                 jax.block_until_ready(f(*call_args))
                 cpu[name].append(time.process_time() - c)
         on, off = float(np.median(cpu["on"])), float(np.median(cpu["off"]))
-        rows.append((f"kernels off (XLA): gradient step, process CPU (median of {len(cpu['off'])}, "
-                     "alternating) [s]", off))
+        rows.append(
+            (f"kernels off (XLA): gradient step, process CPU (median of {len(cpu['off'])}, alternating) [s]", off)
+        )
         rows.append(("kernels on: the same alternation, process CPU [s]", on))
         rows.append(("kernels on / off, CPU", on / off))
-        rows.append(("kernels on - off: largest |difference| in the gradient",
-                     float(np.max(np.abs(np.asarray(out[1]) - np.asarray(xla_out[1]))))))
+        rows.append(
+            (
+                "kernels on - off: largest |difference| in the gradient",
+                float(np.max(np.abs(np.asarray(out[1]) - np.asarray(xla_out[1])))),
+            )
+        )
     print(f"mean log-prob {float(out[0]):.6f}, |grad| {np.linalg.norm(out[1]):.6f}", flush=True)
-    print(f"\n| stage ({net.num_segments} segments, {net.num_transitions} transitions, "
-          f"{G} destinations, T = {T}) | value |")
+    print(
+        f"\n| stage ({net.num_segments} segments, {net.num_transitions} transitions, "
+        f"{G} destinations, T = {T}) | value |"
+    )
     print("| --- | ---: |")
     for name, v in rows:
         print(f"| {name} | {v:.2f} |" if v == 0 or abs(v) >= 0.01 else f"| {name} | {v:.2e} |")
-    print(f"\njax {jax.__version__}, backend {jax.default_backend()}, "
-          f"devices {jax.device_count()}")
+    print(f"\njax {jax.__version__}, backend {jax.default_backend()}, devices {jax.device_count()}")
     if args.profile:
-        print(f"\none gradient step under jax.profiler, its {args.profile} costliest events "
-              "(profiling slows the step down: compare them with each other)")
+        print(
+            f"\none gradient step under jax.profiler, its {args.profile} costliest events "
+            "(profiling slows the step down: compare them with each other)"
+        )
         print("| event | ms per step | calls per step | ms per call |")
         print("| --- | ---: | ---: | ---: |")
         events = trace_summary(step, call_args, calls=1, top=args.profile + 20)
         # the executor's own spans enclose the fusions: leave them out
         events = [e for e in events if not e[0].startswith(("ThunkExecutor", "end:"))]
-        for name, us, n in events[:args.profile]:
+        for name, us, n in events[: args.profile]:
             print(f"| {name[:60]} | {us / 1e3:.1f} | {n} | {us / 1e3 / max(n, 1):.3f} |")
 
 

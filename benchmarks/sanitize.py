@@ -33,8 +33,10 @@ def _library_path(cxx: list, name: str) -> str:
     p = subprocess.run([*cxx, f"-print-file-name={name}"], capture_output=True, text=True, check=False)
     path = p.stdout.strip()
     if p.returncode != 0 or not os.path.isabs(path) or not os.path.exists(path):
-        sys.exit(f"sanitize.py: {shlex.join(cxx)} has no {name} (-print-file-name={name} gave {path!r}); "
-                 "install the compiler's runtime libraries (Debian: libgcc-12-dev)")
+        sys.exit(
+            f"sanitize.py: {shlex.join(cxx)} has no {name} (-print-file-name={name} gave {path!r}); "
+            "install the compiler's runtime libraries (Debian: libgcc-12-dev)"
+        )
     return path
 
 
@@ -74,8 +76,16 @@ def main(argv: list) -> int:
         PYTHONPATH=os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p),
     )
     print(f"sanitize.py: building with {shlex.join(cxx)} {SANITIZE_FLAGS} into {work / 'cache'}", flush=True)
-    build = subprocess.run([sys.executable, "-c", "import sys; from maxent_jax import _kernels; "
-                            "sys.exit(0 if _kernels.targets() is not None else 1)"], env=env, cwd=ROOT, check=False)
+    build = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import sys; from maxent_jax import _kernels; sys.exit(0 if _kernels.targets() is not None else 1)",
+        ],
+        env=env,
+        cwd=ROOT,
+        check=False,
+    )
     libraries = sorted((work / "cache").glob("soft_backup-*.so"))
     if build.returncode != 0 or not libraries:
         print(f"sanitize.py: the sanitized build failed (see the warning above; reports in {logs})")
@@ -86,8 +96,11 @@ def main(argv: list) -> int:
     if "libasan" not in linked:
         print(f"sanitize.py: {libraries[0]} is not linked to libasan: the flags did not reach the build")
         return 1
-    tests = ["tests/test_backup.py", "tests/test_push.py", *sorted(
-        os.path.relpath(p, ROOT) for p in glob.glob(str(ROOT / "tests" / "test_kernel_*.py")))]
+    tests = [
+        "tests/test_backup.py",
+        "tests/test_push.py",
+        *sorted(os.path.relpath(p, ROOT) for p in glob.glob(str(ROOT / "tests" / "test_kernel_*.py"))),
+    ]
     command = [sys.executable, "-m", "pytest", "-p", "no:xdist", "-o", "addopts=-ra", "-q", *tests, *argv]
     print(f"sanitize.py: {shlex.join(command)}", flush=True)
     run = subprocess.run(command, env=env, cwd=ROOT, check=False)
@@ -98,9 +111,14 @@ def main(argv: list) -> int:
     if not reports:
         print(f"sanitizer reports: none (clean); log path {logs}")
     for f, text in reports:
-        kinds = sorted({line.split("ERROR: ", 1)[-1].split(" on ")[0].strip() for line in text.splitlines()
-                        if "ERROR: AddressSanitizer" in line} | {line.strip() for line in text.splitlines()
-                                                                if "runtime error:" in line})
+        kinds = sorted(
+            {
+                line.split("ERROR: ", 1)[-1].split(" on ")[0].strip()
+                for line in text.splitlines()
+                if "ERROR: AddressSanitizer" in line
+            }
+            | {line.strip() for line in text.splitlines() if "runtime error:" in line}
+        )
         print(f"--- {f} ({len(text.splitlines())} lines)")
         for k in kinds[:10]:
             print(f"    {k}")

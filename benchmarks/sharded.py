@@ -41,8 +41,9 @@ _parser.add_argument("--horizon", type=int, default=50)
 ARGS = _parser.parse_args()
 
 # The device count must be in XLA_FLAGS before jax creates its CPU backend.
-os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                           + f" --xla_force_host_platform_device_count={ARGS.devices}").strip()
+os.environ["XLA_FLAGS"] = (
+    os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={ARGS.devices}"
+).strip()
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
@@ -91,9 +92,11 @@ def case(S, T, devices, reps):
     r_sharded = jax.device_put(r, NamedSharding(mesh, P(sharding.AXIS)))
     rows = []
     ref = None
-    for name, native, args in (("one device, kernels", "1", (mdp, r)),
-                               ("sharded, kernels", "1", (sharded, r_sharded)),
-                               ("sharded, jnp", "0", (sharded, r_sharded))):
+    for name, native, args in (
+        ("one device, kernels", "1", (mdp, r)),
+        ("sharded, kernels", "1", (sharded, r_sharded)),
+        ("sharded, jnp", "0", (sharded, r_sharded)),
+    ):
         os.environ["MAXENT_JAX_NATIVE"] = native
 
         def f(mdp, r):  # a new function each time: jax's caches would reuse another way's lowering
@@ -108,11 +111,19 @@ def case(S, T, devices, reps):
         grad = np.asarray(grad)
         if ref is None:
             ref = grad
-        rows.append({"S": S, "way": name, "wall": pc.fmt_time(wall), "cpu": pc.fmt_time(cpu),
-                     "compile": f"{compile_s:.1f} s", "kernels": calls, "rows": kernel_state_rows or "-",
-                     "agreement": f"{np.max(np.abs(grad - ref)) / np.max(np.abs(ref)):.1e}"})
-        print(f"  S = {S}, {name}: {pc.fmt_time(wall)} wall, {pc.fmt_time(cpu)} CPU, {calls} kernel calls",
-              flush=True)
+        rows.append(
+            {
+                "S": S,
+                "way": name,
+                "wall": pc.fmt_time(wall),
+                "cpu": pc.fmt_time(cpu),
+                "compile": f"{compile_s:.1f} s",
+                "kernels": calls,
+                "rows": kernel_state_rows or "-",
+                "agreement": f"{np.max(np.abs(grad - ref)) / np.max(np.abs(ref)):.1e}",
+            }
+        )
+        print(f"  S = {S}, {name}: {pc.fmt_time(wall)} wall, {pc.fmt_time(cpu)} CPU, {calls} kernel calls", flush=True)
     os.environ.pop("MAXENT_JAX_NATIVE", None)
     return rows
 
@@ -120,17 +131,29 @@ def case(S, T, devices, reps):
 def main():
     if jax.device_count() < ARGS.devices:
         raise SystemExit(f"{jax.device_count()} devices, {ARGS.devices} asked for")
-    print(f"jax {jax.__version__}, {jax.device_count()} CPU devices on {os.cpu_count()} cores, "
-          f"kernels {'available' if _kernels.available() else 'off'}, T = {ARGS.horizon}, A = {A}, B = {B}, "
-          f"N = {N}, float32, median of {ARGS.repeats}")
+    print(
+        f"jax {jax.__version__}, {jax.device_count()} CPU devices on {os.cpu_count()} cores, "
+        f"kernels {'available' if _kernels.available() else 'off'}, T = {ARGS.horizon}, A = {A}, B = {B}, "
+        f"N = {N}, float32, median of {ARGS.repeats}"
+    )
     rows = []
     for S in ARGS.sizes:
         if S % ARGS.devices:
             raise SystemExit(f"S = {S} does not split over {ARGS.devices} devices")
         rows += case(S, ARGS.horizon, ARGS.devices, ARGS.repeats)
-    pc.print_table(rows, [("S", "S"), ("way", "way"), ("wall", "wall"), ("cpu", "CPU"),
-                          ("compile", "compile"), ("kernels", "kernels"), ("rows", "rows"),
-                          ("agreement", "agreement")])
+    pc.print_table(
+        rows,
+        [
+            ("S", "S"),
+            ("way", "way"),
+            ("wall", "wall"),
+            ("cpu", "CPU"),
+            ("compile", "compile"),
+            ("kernels", "kernels"),
+            ("rows", "rows"),
+            ("agreement", "agreement"),
+        ],
+    )
 
 
 if __name__ == "__main__":

@@ -26,14 +26,14 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-import maxent_jax as mj  # noqa: E402
-from maxent_jax.demo import default_features  # noqa: E402
-from maxent_jax.envs.gridworld import gridworld  # noqa: E402
-from maxent_jax.sweep import sweep  # noqa: E402
+import maxent_jax as mj
+from maxent_jax.demo import default_features
+from maxent_jax.envs.gridworld import gridworld
+from maxent_jax.sweep import sweep
 
 LRS = (0.02, 0.05, 0.1, 0.2)
 L2S = (0.0, 0.001, 0.01, 0.1)
@@ -54,17 +54,27 @@ def main(argv=None):
     mdp = gridworld(args.size, slip=0.1, features=default_features(args.size))
     r_true = mdp.features @ jnp.asarray([2.0, -1.5, 0.5, 0.3], mdp.features.dtype)
     expert = mj.soft_value_iteration(mdp, r_true, horizon=args.horizon)
-    demos = mj.sample_demonstrations(jax.random.PRNGKey(0), mdp, expert.policy,
-                                     num_trajectories=args.demos)
+    demos = mj.sample_demonstrations(jax.random.PRNGKey(0), mdp, expert.policy, num_trajectories=args.demos)
     grid = list(itertools.product(LRS, L2S, TEMPS, SEEDS))
-    print(f"jax {jax.__version__} on {jax.devices()[0].platform} ({platform.processor() or '?'}, "
-          f"{os.cpu_count()} CPUs); grid world {args.size}x{args.size} (S = {mdp.num_states}, "
-          f"A = {mdp.num_actions}), T = {args.horizon}, {args.demos} demonstrations, "
-          f"{args.steps} steps per fit, {len(grid)} grid points")
+    print(
+        f"jax {jax.__version__} on {jax.devices()[0].platform} ({platform.processor() or '?'}, "
+        f"{os.cpu_count()} CPUs); grid world {args.size}x{args.size} (S = {mdp.num_states}, "
+        f"A = {mdp.num_actions}), T = {args.horizon}, {args.demos} demonstrations, "
+        f"{args.steps} steps per fit, {len(grid)} grid points"
+    )
 
     def run_sweep():
-        res = sweep(mdp, demos, horizon=args.horizon, learning_rate=LRS, l2=L2S,
-                    temperature=TEMPS, seeds=SEEDS, steps=args.steps, progress=progress)
+        res = sweep(
+            mdp,
+            demos,
+            horizon=args.horizon,
+            learning_rate=LRS,
+            l2=L2S,
+            temperature=TEMPS,
+            seeds=SEEDS,
+            steps=args.steps,
+            progress=progress,
+        )
         jax.block_until_ready(res.params)
         return res
 
@@ -79,8 +89,16 @@ def main(argv=None):
             bar = tqdm(total=len(grid), desc="64 separate fits", unit="fit")
         out = []
         for lr, l2, temp, seed in grid:
-            r = mj.fit(mdp, demos, horizon=args.horizon, reward_model=models[temp],
-                       learning_rate=lr, l2=l2, key=jax.random.PRNGKey(seed), steps=args.steps)
+            r = mj.fit(
+                mdp,
+                demos,
+                horizon=args.horizon,
+                reward_model=models[temp],
+                learning_rate=lr,
+                l2=l2,
+                key=jax.random.PRNGKey(seed),
+                steps=args.steps,
+            )
             out.append(r.params)
             if bar is not None:
                 bar.update(1)
@@ -106,17 +124,16 @@ def main(argv=None):
     print("wall = elapsed seconds; cpu = CPU seconds of this process, all threads (robust to other")
     print("load on a shared machine)")
     print(f"{'':>28} {'first call':>21} {'steady state':>21} {'per fit, steady':>16}")
-    print(f"{'':>28} {'wall (s)':>10} {'cpu (s)':>10} {'wall (s)':>10} {'cpu (s)':>10} "
-          f"{'cpu (ms)':>16}")
-    for name, label in (("sweep", "sweep: one compiled vmap"),
-                        ("separate", "64 separate fit calls")):
+    print(f"{'':>28} {'wall (s)':>10} {'cpu (s)':>10} {'wall (s)':>10} {'cpu (s)':>10} {'cpu (ms)':>16}")
+    for name, label in (("sweep", "sweep: one compiled vmap"), ("separate", "64 separate fit calls")):
         a, b, _, ca, cb = times[name]
-        print(f"{label:>28} {a:10.2f} {ca:10.2f} {b:10.2f} {cb:10.2f} "
-              f"{1000 * cb / len(grid):16.1f}")
+        print(f"{label:>28} {a:10.2f} {ca:10.2f} {b:10.2f} {cb:10.2f} {1000 * cb / len(grid):16.1f}")
     sw, se = times["sweep"], times["separate"]
-    print(f"sweep vs separate, first call: {se[0] / sw[0]:.1f}x less wall time, "
-          f"{se[3] / sw[3]:.1f}x less CPU time; steady state: {se[1] / sw[1]:.1f}x less wall, "
-          f"{se[4] / sw[4]:.1f}x less CPU")
+    print(
+        f"sweep vs separate, first call: {se[0] / sw[0]:.1f}x less wall time, "
+        f"{se[3] / sw[3]:.1f}x less CPU time; steady state: {se[1] / sw[1]:.1f}x less wall, "
+        f"{se[4] / sw[4]:.1f}x less CPU"
+    )
     print(f"max |params(sweep) - params(separate)| = {err:.2e}")
     return times
 

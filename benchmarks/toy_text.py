@@ -34,8 +34,21 @@ ENVS = (
 )
 
 
-def run_one(env_id, kwargs, *, success_reward, horizon, discount, demos, eval_episodes, steps,
-            learning_rate, features, method, seed):
+def run_one(
+    env_id,
+    kwargs,
+    *,
+    success_reward,
+    horizon,
+    discount,
+    demos,
+    eval_episodes,
+    steps,
+    learning_rate,
+    features,
+    method,
+    seed,
+):
     env = gym.make(env_id, **kwargs)
     t0 = time.perf_counter()
     model = tt.toy_text_model(env, features=features)
@@ -45,30 +58,33 @@ def run_one(env_id, kwargs, *, success_reward, horizon, discount, demos, eval_ep
     sparse = mj.SparseMDP.from_dense(mdp)
     reward = np.asarray(model.reward)
     expert = np.asarray(mj.value_iteration(sparse, reward, horizon=H, discount=discount).policy)
-    demo = tt.record_demonstrations(env, model, expert, num_episodes=demos, seed=seed,
-                                    max_steps=H)
+    demo = tt.record_demonstrations(env, model, expert, num_episodes=demos, seed=seed, max_steps=H)
     t0 = time.perf_counter()
-    res = mj.fit(sparse, demo, horizon=H, discount=discount, method=method, steps=steps,
-                 learning_rate=learning_rate)
+    res = mj.fit(sparse, demo, horizon=H, discount=discount, method=method, steps=steps, learning_rate=learning_rate)
     learned_reward = jax.block_until_ready(res.reward)
     t_fit = time.perf_counter() - t0
     learned = np.asarray(mj.value_iteration(sparse, learned_reward, horizon=H, discount=discount).policy)
     valid = np.asarray(mdp.mask, float)
     uniform = valid / valid.sum(-1, keepdims=True)
-    out = {"states": mdp.num_states, "actions": mdp.num_actions, "horizon": H,
-           "demo_steps": int(np.asarray(demo.lengths).sum()),
-           "discount": discount,
-           "evd": float(mj.expected_value_difference(sparse, reward, learned_reward, horizon=H,
-                                                     discount=discount)),
-           "seconds_build": t_build, "seconds_fit": t_fit,
-           "loss_first_last": [float(res.history.loss[0]), float(res.history.loss[-1])]}
+    out = {
+        "states": mdp.num_states,
+        "actions": mdp.num_actions,
+        "horizon": H,
+        "demo_steps": int(np.asarray(demo.lengths).sum()),
+        "discount": discount,
+        "evd": float(mj.expected_value_difference(sparse, reward, learned_reward, horizon=H, discount=discount)),
+        "seconds_build": t_build,
+        "seconds_fit": t_fit,
+        "loss_first_last": [float(res.history.loss[0]), float(res.history.loss[-1])],
+    }
     if model.reward_weights is not None:
         out["true_weights"] = dict(zip(model.feature_names, model.reward_weights.tolist()))
         out["learned_weights"] = dict(zip(model.feature_names, np.asarray(res.params).tolist()))
     ev_seed = seed + 100_000
     for name, pol in (("expert", expert), ("learned", learned), ("random", uniform)):
-        out[name] = tt.evaluate(env, model, pol, num_episodes=eval_episodes, seed=ev_seed,
-                                max_steps=H, success_reward=success_reward)
+        out[name] = tt.evaluate(
+            env, model, pol, num_episodes=eval_episodes, seed=ev_seed, max_steps=H, success_reward=success_reward
+        )
     env.close()
     return out
 
@@ -76,14 +92,23 @@ def run_one(env_id, kwargs, *, success_reward, horizon, discount, demos, eval_ep
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--demos", type=int, default=50, help="expert episodes recorded (default: %(default)s)")
-    p.add_argument("--eval-episodes", type=int, default=500,
-                   help="real episodes per policy and environment (default: %(default)s)")
+    p.add_argument(
+        "--eval-episodes", type=int, default=500, help="real episodes per policy and environment (default: %(default)s)"
+    )
     p.add_argument("--steps", type=int, default=300, help="fit steps (default: %(default)s)")
     p.add_argument("--learning-rate", type=float, default=0.1, help="Adam step (default: %(default)s)")
-    p.add_argument("--features", choices=tt.FEATURE_KINDS, default="outcomes",
-                   help="feature kind of the adapter (default: %(default)s)")
-    p.add_argument("--method", choices=("causal", "ziebart2008"), default="causal",
-                   help="soft Bellman backup of the likelihood (default: %(default)s)")
+    p.add_argument(
+        "--features",
+        choices=tt.FEATURE_KINDS,
+        default="outcomes",
+        help="feature kind of the adapter (default: %(default)s)",
+    )
+    p.add_argument(
+        "--method",
+        choices=("causal", "ziebart2008"),
+        default="causal",
+        help="soft Bellman backup of the likelihood (default: %(default)s)",
+    )
     p.add_argument("--seed", type=int, default=0, help="demonstration seeds start here (default: %(default)s)")
     p.add_argument("--only", default=None, help="run only environments whose label contains this")
     p.add_argument("--json", default=None, metavar="PATH", help="also write the results as JSON")
@@ -94,24 +119,37 @@ def main(argv=None):
     for label, env_id, kwargs, success, horizon, discount in ENVS:
         if args.only and args.only not in label:
             continue
-        r = run_one(env_id, kwargs, success_reward=success, horizon=horizon, discount=discount,
-                    demos=args.demos,
-                    eval_episodes=args.eval_episodes, steps=args.steps,
-                    learning_rate=args.learning_rate, features=args.features, method=args.method,
-                    seed=args.seed)
+        r = run_one(
+            env_id,
+            kwargs,
+            success_reward=success,
+            horizon=horizon,
+            discount=discount,
+            demos=args.demos,
+            eval_episodes=args.eval_episodes,
+            steps=args.steps,
+            learning_rate=args.learning_rate,
+            features=args.features,
+            method=args.method,
+            seed=args.seed,
+        )
         results[label] = r
         for name in ("expert", "learned", "random"):
             e = r[name]
-            print(f"| {label} | {r['states']} | {r['demo_steps']} | {name} | "
-                  f"{e['success']:.3f} ± {e['success_se']:.3f} | {e['return']:.2f} ± {e['return_se']:.2f} | "
-                  f"{e['length']:.1f} |")
+            print(
+                f"| {label} | {r['states']} | {r['demo_steps']} | {name} | "
+                f"{e['success']:.3f} ± {e['success_se']:.3f} | {e['return']:.2f} ± {e['return_se']:.2f} | "
+                f"{e['length']:.1f} |"
+            )
     print()
     for label, r in results.items():
         w = ""
         if "learned_weights" in r:
             w = "; learned weights " + ", ".join(f"{k}: {v:+.3f}" for k, v in r["learned_weights"].items())
-        print(f"{label}: EVD {r['evd']:.4f} (model, true reward, horizon {r['horizon']}, discount {r['discount']}); fit "
-              f"{r['seconds_fit']:.2f} s incl. compile, build {r['seconds_build']:.2f} s{w}")
+        print(
+            f"{label}: EVD {r['evd']:.4f} (model, true reward, horizon {r['horizon']}, discount {r['discount']}); fit "
+            f"{r['seconds_fit']:.2f} s incl. compile, build {r['seconds_build']:.2f} s{w}"
+        )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)

@@ -71,7 +71,7 @@ def _softmax_terms(v_next, reward, discount, succ, prob, pmask, *, causal):
     B, A, _ = succ.shape
     # [S, G] values (a batch of G columns sharing the MDP and the reward): the per-state arrays
     # broadcast along the columns
-    col = (lambda x: x[:, None]) if v_next.ndim == 2 else (lambda x: x)  # noqa: E731
+    col = (lambda x: x[:, None]) if v_next.ndim == 2 else (lambda x: x)
     xs = []
     for a in range(A):
         if causal:
@@ -106,8 +106,9 @@ def softmax_policy(x, m, e, total, pmask, terminal, dead_end, v_terminal):
     return v, jnp.where(live, pi, 0.0), jnp.where(live, log_pi, V.NEG), log_total
 
 
-def plain_soft_policy(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, dead_end, *, causal,
-                      keep=(True, True)):
+def plain_soft_policy(
+    v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, dead_end, *, causal, keep=(True, True)
+):
     """[V ``[S]``, π ``[A, S]``, log π ``[A, S]``] of one backup from V_{t+1} ``[S]``, as
     ``planning.soft_backup`` computes them (jnp); ``dead_end`` bool ``[S]``. ``keep``: whether π
     and log π are among the outputs (V always is)."""
@@ -191,16 +192,23 @@ def kernels_cover(num_actions: int, num_successors: int, method: str) -> bool:
     """Whether the native kernels take backups of these sizes: at most 8 actions and 16
     successors (one for ``ziebart2008``), on a CPU backend. Whether they are on and built is
     decided when a program is lowered."""
-    return (jax.default_backend() == "cpu" and num_actions <= MAX_ACTIONS
-            and (num_successors <= MAX_SUCCESSORS if method == "causal" else num_successors == 1))
+    return (
+        jax.default_backend() == "cpu"
+        and num_actions <= MAX_ACTIONS
+        and (num_successors <= MAX_SUCCESSORS if method == "causal" else num_successors == 1)
+    )
 
 
 def runs_natively(mdp, method: str) -> bool:
     """Whether the likelihood's backups of ``mdp`` run on the native kernels here: a SparseMDP
     whose backups run per action, of sizes :func:`kernels_cover` takes, the kernels on and a
     compiler found."""
-    return (isinstance(mdp, SparseMDP) and backs_up_per_action(mdp) and _kernels.available()
-            and kernels_cover(mdp.num_actions, mdp.successors.shape[-1], method))
+    return (
+        isinstance(mdp, SparseMDP)
+        and backs_up_per_action(mdp)
+        and _kernels.available()
+        and kernels_cover(mdp.num_actions, mdp.successors.shape[-1], method)
+    )
 
 
 def _plain_value(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, *, causal):
@@ -227,13 +235,20 @@ def kernel_runs(v_next, reward, discount, succ, prob, pmask, terminal, *, causal
     B, A, S = succ.shape
     dtype = np.dtype(v_next.dtype)
     out = (S,) + v_next.shape[1:]
-    return (dtype in (np.float32, np.float64) and A <= MAX_ACTIONS
-            and (B <= MAX_SUCCESSORS if causal else B == 1) and np.dtype(succ.dtype) == np.int32
-            and all(np.dtype(x.dtype) == dtype for x in (reward, discount, prob, *more))
-            and v_next.ndim in (1, 2) and v_next.shape[0] >= 1 and terminal.shape in ((S,), out)
-            and all(x.shape == out for x in more)
-            and reward.shape == pmask.shape == (A, S) and prob.shape == succ.shape
-            and discount.shape in ((1,), (S,)))
+    return (
+        dtype in (np.float32, np.float64)
+        and A <= MAX_ACTIONS
+        and (B <= MAX_SUCCESSORS if causal else B == 1)
+        and np.dtype(succ.dtype) == np.int32
+        and all(np.dtype(x.dtype) == dtype for x in (reward, discount, prob, *more))
+        and v_next.ndim in (1, 2)
+        and v_next.shape[0] >= 1
+        and terminal.shape in ((S,), out)
+        and all(x.shape == out for x in more)
+        and reward.shape == pmask.shape == (A, S)
+        and prob.shape == succ.shape
+        and discount.shape in ((1,), (S,))
+    )
 
 
 def _native_lowering(kind, plain_lowering, split):
@@ -247,7 +262,9 @@ def _native_lowering(kind, plain_lowering, split):
         if parts is not None and native_lowering_on(ctx) and kernel_runs(*parts[0], causal=causal, more=parts[1]):
             targets = _kernels.targets()
             if targets is not None:
-                sharded = _spmd.lower_sharded(ctx, kind, args, dict(causal=causal, batch=batch, **params), plain_lowering)
+                sharded = _spmd.lower_sharded(
+                    ctx, kind, args, dict(causal=causal, batch=batch, **params), plain_lowering
+                )
                 if sharded is not None:
                     return sharded
                 dtype = "f32" if np.dtype(ctx.avals_in[0].dtype) == np.float32 else "f64"
@@ -274,8 +291,10 @@ def warn_batch_falls_off(kind: str, avals) -> None:
         return
     _WARNED_BATCHES.add(kind)
     shapes = ", ".join(f"{a.dtype}{list(a.shape)}" for a in avals)
-    _kernels._warn(f"maxent_jax: a vmapped {kind} step of these operands ({shapes}) runs XLA's jnp definition, "
-                   "not the native kernel, which does not take them (docs/api.md, 'Batching')")
+    _kernels._warn(
+        f"maxent_jax: a vmapped {kind} step of these operands ({shapes}) runs XLA's jnp definition, "
+        "not the native kernel, which does not take them (docs/api.md, 'Batching')"
+    )
 
 
 # The reverse step runs in two chunks of states (on two threads where XLA has them) from this
@@ -338,8 +357,20 @@ def soft_policy(v_next, reward, discount, v_terminal, succ, prob, pmask, termina
     """(V_t ``[S]``, π_t ``[A, S]``, log π_t ``[A, S]``) from V_{t+1} ``[R]`` (see the module's
     docstring for the arguments; ``v_terminal`` ``[S]``, ``dead_end`` bool ``[S]``). Where a
     program uses only some of them, the kernel computes only those (:func:`_policy_dce`)."""
-    return _policy_p.bind(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, dead_end,
-                          causal=causal, keep=(True, True), batch=())
+    return _policy_p.bind(
+        v_next,
+        reward,
+        discount,
+        v_terminal,
+        succ,
+        prob,
+        pmask,
+        terminal,
+        dead_end,
+        causal=causal,
+        keep=(True, True),
+        batch=(),
+    )
 
 
 def _policy_dce(used_outputs, eqn):
@@ -358,8 +389,11 @@ def _policy_dce(used_outputs, eqn):
             if n:
                 outvars.append(o)
     params = dict(eqn.params, keep=now)
-    new = eqn.replace(params=params, outvars=outvars) if hasattr(eqn, "replace") else eqn._replace(
-        params=params, outvars=outvars)
+    new = (
+        eqn.replace(params=params, outvars=outvars)
+        if hasattr(eqn, "replace")
+        else eqn._replace(params=params, outvars=outvars)
+    )
     return [True] * len(eqn.invars), new
 
 
@@ -369,14 +403,19 @@ if hasattr(pe, "dce_rules"):  # older JAX: no rule, every output computed
 
 # value(v_next, reward, discount, v_terminal, succ, ...); vjp(ct, v_next, reward, discount, succ, ...);
 # policy(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, dead_end)
-mlir.register_lowering(_value_p, _native_lowering(
-    "value", _plain_value_lowering, lambda a: ((*a[:3], *a[4:]), (a[3],))), platform="cpu")
-mlir.register_lowering(_policy_p, _native_lowering(
-    "policy", _plain_policy_lowering,
-    lambda a: ((*a[:3], *a[4:8]), (a[3],)) if a[0].ndim == 1 and a[8].shape == a[3].shape else None),
-    platform="cpu")
-mlir.register_lowering(_vjp_p, _native_lowering(
-    "vjp", _plain_vjp_lowering, lambda a: (a[1:], (a[0],))), platform="cpu")
+mlir.register_lowering(
+    _value_p, _native_lowering("value", _plain_value_lowering, lambda a: ((*a[:3], *a[4:]), (a[3],))), platform="cpu"
+)
+mlir.register_lowering(
+    _policy_p,
+    _native_lowering(
+        "policy",
+        _plain_policy_lowering,
+        lambda a: ((*a[:3], *a[4:8]), (a[3],)) if a[0].ndim == 1 and a[8].shape == a[3].shape else None,
+    ),
+    platform="cpu",
+)
+mlir.register_lowering(_vjp_p, _native_lowering("vjp", _plain_vjp_lowering, lambda a: (a[1:], (a[0],))), platform="cpu")
 _spmd.register(value=_value_p, policy=_policy_p, vjp=_vjp_p)  # under SPMD the lowerings partition the kernels
 
 
@@ -392,9 +431,13 @@ def _jvp_transpose(ct, dv_next, dreward, v_next, reward, *rest, causal, batch=()
     out_b = any(b)
     ct = ad.instantiate_zeros(ct)
     ct_v, ct_r = _vjp_p.bind(ct, v_next, reward, *rest, causal=causal, batch=(True, *b[2:]) if out_b else ())
-    return (_unbatch(ct_v, b[0], out_b) if ad.is_undefined_primal(dv_next) else None,
-            _unbatch(ct_r, b[1], out_b) if ad.is_undefined_primal(dreward) else None, None, None,
-            *([None] * len(rest)))
+    return (
+        _unbatch(ct_v, b[0], out_b) if ad.is_undefined_primal(dv_next) else None,
+        _unbatch(ct_r, b[1], out_b) if ad.is_undefined_primal(dreward) else None,
+        None,
+        None,
+        *([None] * len(rest)),
+    )
 
 
 def _vjp_transpose(cts, ct, v_next, reward, *rest, causal, batch=()):
@@ -451,8 +494,19 @@ def _value_jvp(primals, tangents, *, causal, batch=()):
     out = _value_p.bind(*primals, causal=causal, batch=batch)
     b = _flags(batch, len(primals))
     jvp_batch = (b[0], b[1], b[0], b[1], b[2], b[4], b[5], b[6], b[7]) if any(b) else ()
-    tangent = _jvp_p.bind(ad.instantiate_zeros(dv_next), ad.instantiate_zeros(dreward), v_next, reward, discount,
-                          succ, prob, pmask, terminal, causal=causal, batch=jvp_batch)
+    tangent = _jvp_p.bind(
+        ad.instantiate_zeros(dv_next),
+        ad.instantiate_zeros(dreward),
+        v_next,
+        reward,
+        discount,
+        succ,
+        prob,
+        pmask,
+        terminal,
+        causal=causal,
+        batch=jvp_batch,
+    )
     if type(dv_terminal) is not ad.Zero:
         at_terminal = lambda term, dvt: jnp.where(_like(term, dvt), dvt, 0.0)  # noqa: E731
         if b[3] or b[7]:
@@ -461,8 +515,9 @@ def _value_jvp(primals, tangents, *, causal, batch=()):
     return out, tangent.astype(out.dtype)
 
 
-def _vjp_tangent(ct, v_next, reward, discount, succ, prob, pmask, terminal, dct, dv_next, dreward, *, causal,
-                 batch_last=False):
+def _vjp_tangent(
+    ct, v_next, reward, discount, succ, prob, pmask, terminal, dct, dv_next, dreward, *, causal, batch_last=False
+):
     """The tangent of one reverse step's outputs (ct_v_next, ct_reward) in its cotangent, V_{t+1}
     and the reward.
 
@@ -478,7 +533,7 @@ def _vjp_tangent(ct, v_next, reward, discount, succ, prob, pmask, terminal, dct,
     B, A, _ = succ.shape
     nb = B if causal else 1
     # [A, S] arrays against values [A, S, G] (G columns, or a trailing batch)
-    col = (lambda x: x[..., None]) if v_next.ndim == 2 else (lambda x: x)  # noqa: E731
+    col = (lambda x: x[..., None]) if v_next.ndim == 2 else (lambda x: x)
     vs, dvs = take_rows(v_next, succ[:nb]), take_rows(dv_next, succ[:nb])  # [nb, A, S, (G)]
     c, dc = vs[0], dvs[0]
     if causal:
@@ -512,8 +567,9 @@ def _vjp_tangent(ct, v_next, reward, discount, succ, prob, pmask, terminal, dct,
     if dgs.ndim == 2:
         d_ct_v = push_rows(dgs * d, weights, succ[:nb], v_next.shape[0])
     else:  # a trailing axis (columns, or the batch): the push kernel's batch of [A, S] pushes over it
-        d_ct_v = _push_p.bind(jnp.moveaxis(dgs * d, -1, 0), weights, succ[:nb], num_rows=v_next.shape[0],
-                              batch=(True, False, False))  # [G or N, R]
+        d_ct_v = _push_p.bind(
+            jnp.moveaxis(dgs * d, -1, 0), weights, succ[:nb], num_rows=v_next.shape[0], batch=(True, False, False)
+        )  # [G or N, R]
         if not batch_last:
             d_ct_v = d_ct_v.T
     return d_ct_v.astype(v_next.dtype), d_ct_reward.astype(reward.dtype)
@@ -537,10 +593,12 @@ def _vjp_jvp(primals, tangents, *, causal, batch=()):
         n = next(x.shape[0] for x, flagged in zip(args[:3], b[:3]) if flagged)
         ct, v_next, reward = (last(x, flagged) for x, flagged in zip(args[:3], b[:3]))
         dct, dv_next, dreward = (last(x, flagged) for x, flagged in zip(args[8:], b[:3]))
-        ct, v_next, dct, dv_next = (jnp.broadcast_to(x if x.ndim == 2 else x[:, None], x.shape[:1] + (n,))
-                                    for x in (ct, v_next, dct, dv_next))
-        d_ct_v, d_ct_r = _vjp_tangent(ct, v_next, reward, *args[3:8], dct, dv_next, dreward, causal=causal,
-                                      batch_last=True)
+        ct, v_next, dct, dv_next = (
+            jnp.broadcast_to(x if x.ndim == 2 else x[:, None], x.shape[:1] + (n,)) for x in (ct, v_next, dct, dv_next)
+        )
+        d_ct_v, d_ct_r = _vjp_tangent(
+            ct, v_next, reward, *args[3:8], dct, dv_next, dreward, causal=causal, batch_last=True
+        )
         if d_ct_r.ndim == 2:
             d_ct_r = jnp.broadcast_to(d_ct_r[..., None], d_ct_r.shape + (n,))
         return out, [d_ct_v, jnp.moveaxis(d_ct_r, -1, 0)]
@@ -595,12 +653,23 @@ def _soft_value_jvp(causal, primals, tangents):
     if not (_is_zero(dv_next) and _is_zero(dreward)):
         dv_next = jnp.zeros_like(v_next) if _is_zero(dv_next) else dv_next
         dreward = jnp.zeros_like(reward) if _is_zero(dreward) else dreward
-        terms.append(_jvp_p.bind(dv_next, dreward, v_next, reward, discount, succ, prob, pmask, terminal,
-                                 causal=causal, batch=()))
+        terms.append(
+            _jvp_p.bind(
+                dv_next, dreward, v_next, reward, discount, succ, prob, pmask, terminal, causal=causal, batch=()
+            )
+        )
     if not (_is_zero(ddiscount) and _is_zero(dprob)):
         f = lambda d, p: plain_soft_value(v_next, reward, d, succ, p, pmask, terminal, causal=causal)  # noqa: E731
-        terms.append(jax.jvp(f, (discount, prob), (jnp.zeros_like(discount) if _is_zero(ddiscount) else ddiscount,
-                                                   jnp.zeros_like(prob) if _is_zero(dprob) else dprob))[1])
+        terms.append(
+            jax.jvp(
+                f,
+                (discount, prob),
+                (
+                    jnp.zeros_like(discount) if _is_zero(ddiscount) else ddiscount,
+                    jnp.zeros_like(prob) if _is_zero(dprob) else dprob,
+                ),
+            )[1]
+        )
     if not _is_zero(dv_terminal):
         terms.append(jnp.where(_like(terminal, dv_terminal), dv_terminal, 0.0))
     if not terms:

@@ -26,6 +26,7 @@ def _flags(mdp):
 
 def _boundaries(mdp, r_sa, discount, *, boundary, max_iterations, stacked) -> Array:
     """V_T ``[M, S]`` per batch element: a reward-free constant, or MaxEnt++'s best-path solve."""
+
     def one(m, r, g):
         return goal_boundary(m, r, g, boundary, None, max_iterations=max_iterations)[1]
 
@@ -41,10 +42,10 @@ def soft_batch(mdp, r_sa, discount, *, horizon, method, boundary, max_iterations
         return soft_finite_batched(mdp, r_sa, discount, v_T, horizon=horizon, method=method)
     if isinstance(mdp, SparseMDP):
         xs = (mdp, r_sa, discount, v_T)
-        return soft_finite_stacked(r_sa.shape[0], (_flags(mdp), True, True, True), xs,
-                                   horizon=horizon, method=method)
+        return soft_finite_stacked(r_sa.shape[0], (_flags(mdp), True, True, True), xs, horizon=horizon, method=method)
     return jax.vmap(lambda m, r, g, v: soft_finite_plain(m, r, g, v, horizon=horizon, method=method))(
-        mdp, r_sa, discount, v_T)
+        mdp, r_sa, discount, v_T
+    )
 
 
 @functools.partial(jax.jit, static_argnames=("stacked",))
@@ -57,21 +58,25 @@ def forward_batch(mdp, policies, d0, *, stacked):
     return jax.vmap(forward_plain)(mdp, policies, d0)
 
 
-@functools.partial(jax.jit, static_argnames=("horizon", "method", "boundary", "every", "max_iterations",
-                                             "stacked", "demos_stacked"))
-def log_probs_batch(mdp, r_sa, discount, demos, *, horizon, method, boundary, every, max_iterations, stacked,
-                    demos_stacked):
+@functools.partial(
+    jax.jit, static_argnames=("horizon", "method", "boundary", "every", "max_iterations", "stacked", "demos_stacked")
+)
+def log_probs_batch(
+    mdp, r_sa, discount, demos, *, horizon, method, boundary, every, max_iterations, stacked, demos_stacked
+):
     """Σ_t log π_t(a_t | s_t) ``[M, N]`` of prepared demonstrations (shared, or ``[M, N, ...]``
     with ``demos_stacked``) under M rewards; ``every``: the rematerialisation segment."""
     opts = dict(horizon=horizon, method=method, every=every)
     v_T = _boundaries(mdp, r_sa, discount, boundary=boundary, max_iterations=max_iterations, stacked=stacked)
     if not stacked:
-        return finite_log_probs_batched(mdp, r_sa, discount, v_T, demos.states, demos.actions,
-                                        demos.step_mask, demos_batched=demos_stacked, **opts)
+        return finite_log_probs_batched(
+            mdp, r_sa, discount, v_T, demos.states, demos.actions, demos.step_mask, demos_batched=demos_stacked, **opts
+        )
     xs = (mdp, r_sa, discount, v_T, demos.states, demos.actions, demos.step_mask)
     if isinstance(mdp, SparseMDP):
         flags = (_flags(mdp), True, True, True) + (demos_stacked,) * 3
         return finite_log_probs_stacked(r_sa.shape[0], flags, xs, **opts)
     d_axis = 0 if demos_stacked else None
-    return jax.vmap(functools.partial(finite_log_probs_plain, **opts),
-                    in_axes=(0, 0, 0, 0, d_axis, d_axis, d_axis))(*xs)
+    return jax.vmap(functools.partial(finite_log_probs_plain, **opts), in_axes=(0, 0, 0, 0, d_axis, d_axis, d_axis))(
+        *xs
+    )

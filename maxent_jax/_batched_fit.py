@@ -35,13 +35,18 @@ def covers(*, kind, groups, horizon, gradient, optimizer, ll_opts) -> bool:
     """Whether the batched loop serves this configuration (else: ``jax.vmap`` of the fit)."""
     optimizer = unwrap(optimizer)
     opts = dict(ll_opts)
-    return (kind == "demos" and groups is None and horizon is not None and gradient == "likelihood"
-            and not opts.get("receding") and opts.get("mesh") is None
-            and not isinstance(optimizer, optax.GradientTransformationExtraArgs))
+    return (
+        kind == "demos"
+        and groups is None
+        and horizon is not None
+        and gradient == "likelihood"
+        and not opts.get("receding")
+        and opts.get("mesh") is None
+        and not isinstance(optimizer, optax.GradientTransformationExtraArgs)
+    )
 
 
-def objective(mdp, demos, emp, discount, l2, scale, *, apply_fn, horizon, method, boundary, max_iterations,
-              every):
+def objective(mdp, demos, emp, discount, l2, scale, *, apply_fn, horizon, method, boundary, max_iterations, every):
     """``P -> (loss [K], grads, feature_gap [K])`` for parameters ``P`` with a leading ``[K]``: the
     per-element ``train._objective`` (likelihood gradient) of K fits at once. ``emp``: the
     demonstrations' discounted state-action counts ``[S, A]`` (``_fit_setup.empirical_sa``); ``l2``
@@ -60,8 +65,19 @@ def objective(mdp, demos, emp, discount, l2, scale, *, apply_fn, horizon, method
         K = jax.tree_util.tree_leaves(P)[0].shape[0]
         R = rewards(P)
         g = jnp.broadcast_to(discount, (K,))
-        lp = log_probs_batch(mdp, R, g, demos, horizon=horizon, method=method, boundary=boundary,
-                             every=every, max_iterations=max_iterations, stacked=False, demos_stacked=False)
+        lp = log_probs_batch(
+            mdp,
+            R,
+            g,
+            demos,
+            horizon=horizon,
+            method=method,
+            boundary=boundary,
+            every=every,
+            max_iterations=max_iterations,
+            stacked=False,
+            demos_stacked=False,
+        )
         sq = sum(jnp.sum(x.reshape(K, -1) ** 2, axis=1) for x in jax.tree_util.tree_leaves(P))
         loss = -jnp.mean(lp, axis=-1) + 0.5 * jnp.broadcast_to(l2, (K,)) * sq
         return jnp.sum(loss), (loss, R)
@@ -70,8 +86,16 @@ def objective(mdp, demos, emp, discount, l2, scale, *, apply_fn, horizon, method
         (_, (loss, R)), grads = jax.value_and_grad(losses, has_aux=True)(P)
         K = loss.shape[0]
         g = jnp.broadcast_to(discount, (K,))
-        sv = soft_batch(mdp, jax.lax.stop_gradient(R), g, horizon=horizon, method=method, boundary=boundary,
-                        max_iterations=max_iterations, stacked=False)
+        sv = soft_batch(
+            mdp,
+            jax.lax.stop_gradient(R),
+            g,
+            horizon=horizon,
+            method=method,
+            boundary=boundary,
+            max_iterations=max_iterations,
+            stacked=False,
+        )
         d_as = forward_batched(mdp, sv.policy, jnp.broadcast_to(d0, (K, S)))[1]
         diff = emp - jnp.einsum("t,ktsa->ksa", w, d_as)
         if f is not None:
@@ -90,16 +114,48 @@ def _all_finite(tree) -> Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x.reshape(K, -1)), axis=1) for x in leaves]), axis=0)
 
 
-@functools.partial(jax.jit, static_argnames=("apply_fn", "optimizer", "horizon", "method", "boundary",
-                                             "num_steps", "max_iterations", "every"))
-def run(params, opt_state, mdp, demos, emp, learning_rate, l2, discount, scale, *, apply_fn, optimizer, horizon,
-        method, boundary, num_steps, max_iterations, every):
+@functools.partial(
+    jax.jit,
+    static_argnames=("apply_fn", "optimizer", "horizon", "method", "boundary", "num_steps", "max_iterations", "every"),
+)
+def run(
+    params,
+    opt_state,
+    mdp,
+    demos,
+    emp,
+    learning_rate,
+    l2,
+    discount,
+    scale,
+    *,
+    apply_fn,
+    optimizer,
+    horizon,
+    method,
+    boundary,
+    num_steps,
+    max_iterations,
+    every,
+):
     """``num_steps`` steps of K fits: ``(params, opt_state, (loss, grad_norm, feature_gap,
     finite))`` with ``[K]`` / ``[K, steps]`` leaves (``train.History``'s fields), as ``jax.vmap``
     of ``train._run`` gives them. ``learning_rate`` scalar or ``[K]``; ``emp`` as in
     :func:`objective`."""
-    obj = objective(mdp, demos, emp, discount, l2, scale, apply_fn=apply_fn, horizon=horizon, method=method,
-                    boundary=boundary, max_iterations=max_iterations, every=every)
+    obj = objective(
+        mdp,
+        demos,
+        emp,
+        discount,
+        l2,
+        scale,
+        apply_fn=apply_fn,
+        horizon=horizon,
+        method=method,
+        boundary=boundary,
+        max_iterations=max_iterations,
+        every=every,
+    )
     K = jax.tree_util.tree_leaves(params)[0].shape[0]
     lr = jnp.broadcast_to(learning_rate, (K,))
 

@@ -58,8 +58,14 @@ class _SparseBatchPlanes(SparsePlanes):
         if s.ndim == 1 or self.successors.shape[0] > UNROLL:
             return super().continuation_at(v, s, a, method)
         column = jnp.arange(v.shape[-1])
-        return self._continuation(v, self.successors[:, a, s], self.probabilities[:, a, s], method,
-                                  lambda v, i: v[i, column], column=lambda x: x)
+        return self._continuation(
+            v,
+            self.successors[:, a, s],
+            self.probabilities[:, a, s],
+            method,
+            lambda v, i: v[i, column],
+            column=lambda x: x,
+        )
 
     def push_forward(self, d_as):  # [A, S, M] -> [S, M]
         # A scatter-add of whole rows: M contiguous values per index (0.4 ns per value at S = 4096,
@@ -132,7 +138,7 @@ def per_state(x, batched: bool, num_states: int):
 def split_states(y, axis_size: int, axis: int):
     """The inverse of :func:`merge_states` on axis ``axis`` of ``y``, with the batch moved first:
     ``[..., M·S, ...] -> [M, ..., S, ...]``."""
-    y = y.reshape(y.shape[:axis] + (axis_size, -1) + y.shape[axis + 1:])
+    y = y.reshape(y.shape[:axis] + (axis_size, -1) + y.shape[axis + 1 :])
     return jnp.moveaxis(y, axis, 0)
 
 
@@ -147,13 +153,20 @@ def block_diagonal(mdp, flags, axis_size: int):
     with block-local (cache-friendly) indices, and one call runs all M. ``features`` are
     dropped (the kernels take rewards, not features)."""
     M, S = axis_size, mdp.num_states
-    merge = lambda name: (None if getattr(mdp, name) is None  # noqa: E731
-                          else merge_states(getattr(mdp, name), bool(getattr(flags, name)), M))
+
+    def merge(name):
+        return None if getattr(mdp, name) is None else merge_states(getattr(mdp, name), bool(getattr(flags, name)), M)
+
     succ = mdp.successors if flags.successors else jnp.broadcast_to(mdp.successors, (M,) + mdp.successors.shape)
     succ = succ + (jnp.arange(M, dtype=succ.dtype) * S)[:, None, None, None]
-    return mdp.replace(successors=succ.reshape((M * S,) + succ.shape[2:]), probabilities=merge("probabilities"),
-                       initial=merge("initial"), action_mask=merge("action_mask"), features=None,
-                       terminal=merge("terminal"))
+    return mdp.replace(
+        successors=succ.reshape((M * S,) + succ.shape[2:]),
+        probabilities=merge("probabilities"),
+        initial=merge("initial"),
+        action_mask=merge("action_mask"),
+        features=None,
+        terminal=merge("terminal"),
+    )
 
 
 def each_column(log_policy_at):
@@ -163,11 +176,12 @@ def each_column(log_policy_at):
 
     def at(ops, b, s: Array, a: Array) -> Array:
         A, S, M = b.q.shape
-        view = _FlatView(jnp.broadcast_to(ops.policy_mask, (A, S, M)).reshape(A, S * M),
-                         jnp.broadcast_to(ops.terminal, (S, M)).reshape(S * M),
-                         jnp.broadcast_to(ops.dead_end, (S, M)).reshape(S * M))
-        flat = b._replace(q=b.q.reshape(A, S * M), q_max=b.q_max.reshape(S * M),
-                          log_total=b.log_total.reshape(S * M))
+        view = _FlatView(
+            jnp.broadcast_to(ops.policy_mask, (A, S, M)).reshape(A, S * M),
+            jnp.broadcast_to(ops.terminal, (S, M)).reshape(S * M),
+            jnp.broadcast_to(ops.dead_end, (S, M)).reshape(S * M),
+        )
+        flat = b._replace(q=b.q.reshape(A, S * M), q_max=b.q_max.reshape(S * M), log_total=b.log_total.reshape(S * M))
         return log_policy_at(view, flat, s * M + jnp.arange(M), a)
 
     return at

@@ -65,8 +65,14 @@ def structure(x, found, depth=0, active=()):
                 cells.append(rec(c.cell_contents))
             except ValueError:  # an empty cell
                 cells.append(("empty",))
-        return ("function", x.__code__, _Identity(x.__globals__), rec(x.__defaults__),
-                rec(x.__kwdefaults__), tuple(cells))
+        return (
+            "function",
+            x.__code__,
+            _Identity(x.__globals__),
+            rec(x.__defaults__),
+            rec(x.__kwdefaults__),
+            tuple(cells),
+        )
     if isinstance(x, functools.partial):
         return ("partial", type(x), rec(x.func), rec(x.args), rec(x.keywords))
     if isinstance(x, types.MethodType):
@@ -105,7 +111,8 @@ class OptimizerKey:
 
     def __eq__(self, other):
         return isinstance(other, OptimizerKey) and (
-            other.optimizer is self.optimizer or other.structure == self.structure)
+            other.optimizer is self.optimizer or other.structure == self.structure
+        )
 
 
 KEYS_KEPT = 32  # distinct optimizers whose compiled loops are kept

@@ -85,18 +85,24 @@ def checked_params(params, reward_model: RewardModel, mdp):
         shape = tuple(np.shape(params)) if not isinstance(params, (list, tuple, dict)) else None
         if shape != (f.shape[-1],):
             got = shape if shape is not None else jax.tree_util.tree_map(np.shape, params)
-            raise ValueError(f"params of linear_reward() must have shape [K] = ({f.shape[-1]},) "
-                             f"for features of shape {tuple(f.shape)}, got {got}")
+            raise ValueError(
+                f"params of linear_reward() must have shape [K] = ({f.shape[-1]},) "
+                f"for features of shape {tuple(f.shape)}, got {got}"
+            )
         return params
     try:
         out = jax.eval_shape(reward_model.apply, params, f)
     except Exception as err:  # a shape or dtype error inside the user's model
         shapes = jax.tree_util.tree_map(np.shape, params)
-        raise ValueError(f"params (shapes {shapes}) do not fit the reward model on features of "
-                         f"shape {tuple(f.shape)}: {type(err).__name__}: {err}") from None
+        raise ValueError(
+            f"params (shapes {shapes}) do not fit the reward model on features of "
+            f"shape {tuple(f.shape)}: {type(err).__name__}: {err}"
+        ) from None
     if tuple(out.shape) not in ((S,), (S, A)):
-        raise ValueError(f"the reward model maps params and features {tuple(f.shape)} to shape "
-                         f"{tuple(out.shape)}; it must give [S] = ({S},) or [S, A] = ({S}, {A})")
+        raise ValueError(
+            f"the reward model maps params and features {tuple(f.shape)} to shape "
+            f"{tuple(out.shape)}; it must give [S] = ({S},) or [S, A] = ({S}, {A})"
+        )
     return params
 
 
@@ -108,8 +114,10 @@ def as_target(mdp, occupancy, *, horizon, discount, gradient):
     which are discounted (γ^t) and summed here.
     """
     if gradient != "feature_matching":
-        raise ValueError('an occupancy measure in place of Demonstrations needs gradient="feature_matching" '
-                         "(the likelihood needs trajectories)")
+        raise ValueError(
+            'an occupancy measure in place of Demonstrations needs gradient="feature_matching" '
+            "(the likelihood needs trajectories)"
+        )
     S, A = mdp.num_states, mdp.num_actions
     if not V.is_concrete(occupancy):
         raise ValueError("the occupancy measure must be a concrete array (call fit outside jit)")
@@ -119,15 +127,21 @@ def as_target(mdp, occupancy, *, horizon, discount, gradient):
         shapes.setdefault((horizon + 1, S), "state_t")
         shapes.setdefault((horizon, S, A), "state_action_t")
         if (S, A) == (horizon + 1, S):
-            raise ValueError(f"an occupancy of shape {tuple(occ.shape)} is ambiguous ([S, A] or "
-                             "[T + 1, S]): sum the time-indexed one over time first")
+            raise ValueError(
+                f"an occupancy of shape {tuple(occ.shape)} is ambiguous ([S, A] or "
+                "[T + 1, S]): sum the time-indexed one over time first"
+            )
     kind = shapes.get(tuple(occ.shape))
     if kind is None:
         doc = "[S], [S, A]" + ("" if horizon is None else ", [T + 1, S] or [T, S, A]")
-        raise ValueError(f"the occupancy measure must have shape {doc} with S={S}, A={A}, "
-                         f"T={horizon}; got {tuple(occ.shape)}")
-    V.check_finite(occ, "occupancy", ("time", "state", "action")[-occ.ndim:] if kind.endswith("_t")
-                   else ("state", "action")[: occ.ndim])
+        raise ValueError(
+            f"the occupancy measure must have shape {doc} with S={S}, A={A}, T={horizon}; got {tuple(occ.shape)}"
+        )
+    V.check_finite(
+        occ,
+        "occupancy",
+        ("time", "state", "action")[-occ.ndim :] if kind.endswith("_t") else ("state", "action")[: occ.ndim],
+    )
     a = np.asarray(occ)
     if (a < 0).any():
         idx = tuple(int(i) for i in np.argwhere(a < 0)[0])
@@ -144,12 +158,12 @@ def as_target(mdp, occupancy, *, horizon, discount, gradient):
         raise ValueError(
             f"the occupancy measure sums to {a.sum():.6g}, more than one trajectory can visit "
             f"({total:.6g} = Σ_t γ^t over {'all' if rows is None else rows} rows for a "
-            f"{kind.replace('_', '-')} occupancy): give it per trajectory, discounted by the same γ")
+            f"{kind.replace('_', '-')} occupancy): give it per trajectory, discounted by the same γ"
+        )
     return jnp.asarray(a, V.float_dtype()), kind
 
 
-def bias_is_inert(mdp, target, kind, *, horizon, boundary, discount, gradient, goals,
-                   receding) -> bool:
+def bias_is_inert(mdp, target, kind, *, horizon, boundary, discount, gradient, goals, receding) -> bool:
     """Whether a constant added to the reward leaves the objective unchanged (concrete inputs
     only; False when unsure): no path stops early (no terminal state, no dead end, the fixed
     boundary, no per-trajectory goal, no RHIP), so every soft-optimal policy and the likelihood
@@ -160,8 +174,7 @@ def bias_is_inert(mdp, target, kind, *, horizon, boundary, discount, gradient, g
     discounted) and a shift adds the same to each; not under "shortest_path", whose boundary
     counts the moves of each best path."""
     state_form = kind == "state"
-    if goals or receding or (horizon is not None and boundary not in (("fixed", "goal") if state_form
-                                                                       else ("fixed",))):
+    if goals or receding or (horizon is not None and boundary not in (("fixed", "goal") if state_form else ("fixed",))):
         return False
     if not V.is_concrete(mdp.terminal, mdp.action_mask, target, discount):
         return False
@@ -181,13 +194,27 @@ def bias_is_inert(mdp, target, kind, *, horizon, boundary, discount, gradient, g
     return bool(np.isclose(float(np.sum(np.asarray(target, np.float64))), total, rtol=1e-5))
 
 
-def setup(mdp, demos, *, horizon, method, boundary, discount, reward_model, params, gradient, key,
-          receding=False, goal_batch_size="auto", checkpoint_every="auto", mesh=None):
+def setup(
+    mdp,
+    demos,
+    *,
+    horizon,
+    method,
+    boundary,
+    discount,
+    reward_model,
+    params,
+    gradient,
+    key,
+    receding=False,
+    goal_batch_size="auto",
+    checkpoint_every="auto",
+    mesh=None,
+):
     """The checks and defaults shared by :func:`~maxent_jax.fit`, :func:`~maxent_jax.loss_and_grad`
     and :func:`~maxent_jax.standard_errors`; returns ``(mdp, demos or target, kind, reward_model,
     params, groups, ll_opts)`` (the MDP with float features)."""
-    goal_batch_size = check_likelihood_options(method, boundary, horizon, discount, receding,
-                                               goal_batch_size, mdp)
+    goal_batch_size = check_likelihood_options(method, boundary, horizon, discount, receding, goal_batch_size, mdp)
     if gradient not in GRADIENTS:
         raise ValueError(f"gradient must be one of {GRADIENTS}, got {gradient!r}")
     if reward_model is None:
@@ -206,13 +233,17 @@ def setup(mdp, demos, *, horizon, method, boundary, discount, reward_model, para
         demos, kind = prepare(mdp, demos, horizon, receding), "demos"
         groups = goal_groups(demos)
         if gradient == "feature_matching" and (groups is not None or receding):
-            raise ValueError('gradient="feature_matching" supports neither per-trajectory goals nor '
-                             'receding=True: use gradient="likelihood"')
+            raise ValueError(
+                'gradient="feature_matching" supports neither per-trajectory goals nor '
+                'receding=True: use gradient="likelihood"'
+            )
         if mesh is not None and groups is None:
             raise ValueError("mesh= splits destinations over devices: it needs Demonstrations(goals=)")
     elif not isinstance(demos, (np.ndarray, jax.Array)):
-        raise ValueError("demos must be a maxent_jax.Demonstrations (or, with gradient=\"feature_matching\", "
-                         f"an occupancy measure array), got {type(demos).__name__}")
+        raise ValueError(
+            'demos must be a maxent_jax.Demonstrations (or, with gradient="feature_matching", '
+            f"an occupancy measure array), got {type(demos).__name__}"
+        )
     else:
         demos, kind = as_target(mdp, demos, horizon=horizon, discount=discount, gradient=gradient)
     if params is None:
@@ -221,14 +252,28 @@ def setup(mdp, demos, *, horizon, method, boundary, discount, reward_model, para
     if kind == "state":
         out = jax.eval_shape(reward_model.apply, params, mdp.features)
         if out.shape != (mdp.num_states,):
-            raise ValueError(f"a state occupancy [S] needs a state reward [S]; the reward model gives "
-                             f"shape {tuple(out.shape)}: pass a state-action occupancy [S, A]")
+            raise ValueError(
+                f"a state occupancy [S] needs a state reward [S]; the reward model gives "
+                f"shape {tuple(out.shape)}: pass a state-action occupancy [S, A]"
+            )
     if reward_model.apply is linear_bias_apply and bias_is_inert(
-            mdp, demos, kind, horizon=horizon, boundary=boundary, discount=discount, gradient=gradient,
-            goals=groups is not None, receding=receding):
+        mdp,
+        demos,
+        kind,
+        horizon=horizon,
+        boundary=boundary,
+        discount=discount,
+        gradient=gradient,
+        goals=groups is not None,
+        receding=receding,
+    ):
         reward_model = RewardModel(reward_model.init, linear_bias_inert_apply)
     # boundary="goal" needs a goal: the MDP's terminal states, or the trajectories' own goals.
     check_goal_boundary(mdp, boundary, goal=None if groups is None else demos.goals)
-    ll_opts = (("receding", receding), ("goal_batch_size", goal_batch_size),
-               ("checkpoint_every", checkpoint_every), ("mesh", mesh))
+    ll_opts = (
+        ("receding", receding),
+        ("goal_batch_size", goal_batch_size),
+        ("checkpoint_every", checkpoint_every),
+        ("mesh", mesh),
+    )
     return mdp, demos, kind, reward_model, params, groups, ll_opts

@@ -89,8 +89,10 @@ def linear_fixed_point_solver(discount, tol, max_iterations, norm: str = "inf"):
 
     def iterate(which):
         def solve(matvec, b):
-            return fixed_point_iterate(lambda x: matvec(x) + x - b, jnp.zeros_like(b), discount, tol,
-                                        max_iterations, which)[0]
+            return fixed_point_iterate(
+                lambda x: matvec(x) + x - b, jnp.zeros_like(b), discount, tol, max_iterations, which
+            )[0]
+
         return solve
 
     def tangent_solve(g, y):

@@ -49,12 +49,14 @@ def forward_scan(ops, pi_as: Array, d0: Array, out=lambda d: d):
 
 def forward_plain(mdp, policy, d0):
     """``(D [T + 1, S], state-action mass [T, S, A])`` under ``policy`` ``[T, S, A]`` from ``d0``."""
-    copy = (isinstance(mdp, TabularMDP) and policy.shape[0] >= FORWARD_COPY_MIN_STEPS
-            and mdp.transitions.size * mdp.transitions.dtype.itemsize <= FORWARD_COPY_MAX_BYTES)
+    copy = (
+        isinstance(mdp, TabularMDP)
+        and policy.shape[0] >= FORWARD_COPY_MIN_STEPS
+        and mdp.transitions.size * mdp.transitions.dtype.itemsize <= FORWARD_COPY_MAX_BYTES
+    )
     # The loop runs on action planes [A, S]; under one jit the two transposes cancel against those
     # of soft_value_iteration.
-    d, d_as = forward_scan(mdp.planes(forward_copy=copy), jnp.swapaxes(policy, -1, -2),
-                           d0.astype(policy.dtype))
+    d, d_as = forward_scan(mdp.planes(forward_copy=copy), jnp.swapaxes(policy, -1, -2), d0.astype(policy.dtype))
     return d, jnp.swapaxes(d_as, -1, -2)
 
 
@@ -65,8 +67,9 @@ def forward_batched(mdp, policy, d0, *, demos_batched=False):
     pi_as = jnp.transpose(policy, (1, 3, 2, 0))  # [T, A, S, M]
     # D is stored per step as [M, S] (a transpose of cache-sized rows): one transpose of the
     # whole [T + 1, S, M] afterwards ran at ~40 ns per element (a cache miss each).
-    d, d_as = forward_scan(_batching.batch_planes(mdp), pi_as, _batching.innermost(d0).astype(policy.dtype),
-                           out=jnp.transpose)
+    d, d_as = forward_scan(
+        _batching.batch_planes(mdp), pi_as, _batching.innermost(d0).astype(policy.dtype), out=jnp.transpose
+    )
     return jnp.swapaxes(d, 0, 1), jnp.transpose(d_as, (3, 0, 2, 1))
 
 

@@ -60,8 +60,9 @@ def resolve_batch_size(goal_batch_size, native: bool = False):
         if backend == "cpu" and native:
             return AUTO_BATCH_NATIVE
         return AUTO_BATCH.get(backend, AUTO_BATCH_OTHER)
-    if goal_batch_size is not None and (isinstance(goal_batch_size, bool)
-                                        or not isinstance(goal_batch_size, int) or goal_batch_size < 1):
+    if goal_batch_size is not None and (
+        isinstance(goal_batch_size, bool) or not isinstance(goal_batch_size, int) or goal_batch_size < 1
+    ):
         raise ValueError(f'goal_batch_size must be "auto", a positive int or None, got {goal_batch_size!r}')
     return goal_batch_size
 

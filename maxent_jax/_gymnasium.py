@@ -16,7 +16,6 @@ FEATURE_KINDS = ("outcomes", "state", "state_action")
 _MAX_ONE_HOT = 20_000_000  # entries of a one-hot feature array before we refuse to build it
 
 
-
 class ToyTextArrays(NamedTuple):
     """The model of a toy_text environment before it becomes a ``TabularMDP``.
 
@@ -172,5 +171,4 @@ def toy_text_arrays(env, *, features: str = "outcomes") -> ToyTextArrays:
         weights = None
     spec = getattr(env, "spec", None)
     horizon = getattr(spec, "max_episode_steps", None)
-    return ToyTextArrays(T, init_model, feats, term_model, R, weights, terminal_index, horizon,
-                         names)
+    return ToyTextArrays(T, init_model, feats, term_model, R, weights, terminal_index, horizon, names)

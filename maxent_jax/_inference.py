@@ -41,14 +41,25 @@ Array = jax.Array
 _STATIC = ("apply_fn", "horizon", "method", "boundary", "tol", "max_iterations", "ll_opts")
 
 
-def total_log_likelihood(params, mdp, demos, groups, l2, discount, *, apply_fn, horizon, method,
-                         boundary, tol, max_iterations, ll_opts=()):
+def total_log_likelihood(
+    params, mdp, demos, groups, l2, discount, *, apply_fn, horizon, method, boundary, tol, max_iterations, ll_opts=()
+):
     """``(Σ_n log P(ζ_n) - N · l2/2 · |params|², converged)``: N times the objective of ``fit``
     (prepared demonstrations, ``groups`` from ``likelihood.goal_groups``). Traceable."""
     r_sa = reward_to_sa(mdp, apply_fn(params, mdp.features))
-    lp, converged = log_probs(mdp, r_sa, discount, demos, groups, horizon=horizon, method=method,
-                              boundary=boundary, tol=tol, max_iterations=max_iterations,
-                              **dict(ll_opts))
+    lp, converged = log_probs(
+        mdp,
+        r_sa,
+        discount,
+        demos,
+        groups,
+        horizon=horizon,
+        method=method,
+        boundary=boundary,
+        tol=tol,
+        max_iterations=max_iterations,
+        **dict(ll_opts),
+    )
     penalty = 0.5 * l2 * sum(jnp.sum(x**2) for x in jax.tree_util.tree_leaves(params))
     return jnp.sum(lp) - demos.num_trajectories * penalty, converged
 
@@ -60,8 +71,8 @@ def information(params, mdp, demos, groups, l2, discount, **static):
     Traceable and vmappable (the coverage test vmaps it over data sets)."""
     flat, unravel = ravel_pytree(params)
     hess, converged = jax.hessian(
-        lambda x: total_log_likelihood(unravel(x), mdp, demos, groups, l2, discount, **static),
-        has_aux=True)(flat)
+        lambda x: total_log_likelihood(unravel(x), mdp, demos, groups, l2, discount, **static), has_aux=True
+    )(flat)
     return -hess, converged
 
 
@@ -73,8 +84,8 @@ def _information_and_gradient(params, mdp, demos, groups, l2, discount, **static
 
     def grad(x):
         g, converged = jax.grad(
-            lambda x: total_log_likelihood(unravel(x), mdp, demos, groups, l2, discount, **static),
-            has_aux=True)(x)
+            lambda x: total_log_likelihood(unravel(x), mdp, demos, groups, l2, discount, **static), has_aux=True
+        )(x)
         return g, (g, converged)
 
     hess, (g, converged) = jax.jacfwd(grad, has_aux=True)(flat)
@@ -103,7 +114,10 @@ def _warn_if_not_stationary(grad: np.ndarray, cov: np.ndarray, names) -> None:
         f"and a Newton step would move {names[i]} by {float(z[i]):.3g} standard errors (more than "
         f"GRADIENT_SE = {GRADIENT_SE}) and raise the total log-likelihood by {gain:.3g}. The "
         "standard errors describe the curvature at the maximum: fit to convergence first (more "
-        "steps, or optimizer=optax.lbfgs())", UserWarning, stacklevel=3)
+        "steps, or optimizer=optax.lbfgs())",
+        UserWarning,
+        stacklevel=3,
+    )
 
 
 def parameter_names(params) -> list:
@@ -127,8 +141,7 @@ def _feature_columns(apply_fn, indices, num_params) -> Optional[str]:
     elif apply_fn in (linear_bias_apply, linear_bias_inert_apply):  # setup may swap in the inert one
         cols = [i for i in indices if i < num_params - 1]
         if len(cols) < len(indices):
-            return (f"feature columns {', '.join(map(str, cols))} and the bias" if cols
-                    else "the bias")
+            return f"feature columns {', '.join(map(str, cols))} and the bias" if cols else "the bias"
     else:
         return None
     return f"feature column{'s' if len(cols) > 1 else ''} {', '.join(map(str, cols))} of mdp.features"
@@ -146,9 +159,11 @@ def _check_information(info: np.ndarray, names, apply_fn, rcond: float):
     definite, naming the parameters (and feature columns) of its flat or rising directions."""
     if not np.all(np.isfinite(info)):
         i, j = V.first_bad(~np.isfinite(info))
-        raise ValueError(f"standard_errors: the observed information is not finite (entry "
-                         f"{names[i]}, {names[j]}: {info[i, j]}); the likelihood overflows at "
-                         "these params: rescale the features or check the params")
+        raise ValueError(
+            f"standard_errors: the observed information is not finite (entry "
+            f"{names[i]}, {names[j]}: {info[i, j]}); the likelihood overflows at "
+            "these params: rescale the features or check the params"
+        )
     info = 0.5 * (info + info.T)
     w, v = np.linalg.eigh(info)
     scale = float(np.max(np.abs(w))) if w.size else 0.0
@@ -167,66 +182,137 @@ def _check_information(info: np.ndarray, names, apply_fn, rcond: float):
             + (f" ({cols})" if cols else "")
             + f"; the log-likelihood is flat along {dirs}. Identical or linearly dependent "
             "feature columns, or a feature that no choice of action changes, do this: drop or "
-            "merge those columns, or pass l2 > 0 (the information then includes N·l2·I)")
+            "merge those columns, or pass l2 > 0 (the information then includes N·l2·I)"
+        )
     if w[0] < -cut:
         raise ValueError(
             f"standard_errors: the observed information is not positive definite (eigenvalue "
             f"{w[0]:.4g}, largest {w[-1]:.4g}): the log-likelihood curves upward along "
             f"{_direction(v[:, 0], names)}, so params is not a maximum: fit to convergence first "
-            "(ziebart2008 with stochastic dynamics and non-linear reward models are not concave)")
+            "(ziebart2008 with stochastic dynamics and non-linear reward models are not concave)"
+        )
     return w, v
 
 
 def _checked_inputs(demos, params, l2, rcond):
     if not isinstance(demos, Demonstrations):
-        raise ValueError("standard_errors: demos must be a maxent_jax.Demonstrations (the "
-                         f"likelihood needs trajectories), got {type(demos).__name__}")
+        raise ValueError(
+            "standard_errors: demos must be a maxent_jax.Demonstrations (the "
+            f"likelihood needs trajectories), got {type(demos).__name__}"
+        )
     if params is None:
-        raise ValueError("standard_errors: params is required (the fitted parameters, e.g. "
-                         "fit(...).params)")
+        raise ValueError("standard_errors: params is required (the fitted parameters, e.g. fit(...).params)")
     if not V.is_concrete(params, l2, demos):
-        raise ValueError("standard_errors runs eagerly (it checks the information matrix on the "
-                         "host): call it outside jit / vmap / grad; inside them use "
-                         "maxent_jax._inference.information")
+        raise ValueError(
+            "standard_errors runs eagerly (it checks the information matrix on the "
+            "host): call it outside jit / vmap / grad; inside them use "
+            "maxent_jax._inference.information"
+        )
     l2_arr = np.asarray(l2)
-    if l2_arr.shape != () or not np.issubdtype(l2_arr.dtype, np.number) \
-            or not np.isfinite(l2_arr) or l2_arr < 0:
+    if l2_arr.shape != () or not np.issubdtype(l2_arr.dtype, np.number) or not np.isfinite(l2_arr) or l2_arr < 0:
         raise ValueError(f"standard_errors: l2 must be a finite number >= 0, got {l2!r}")
-    if rcond is not None and (isinstance(rcond, bool) or not isinstance(rcond, (int, float))
-                              or not 0 < rcond < 1):
+    if rcond is not None and (isinstance(rcond, bool) or not isinstance(rcond, (int, float)) or not 0 < rcond < 1):
         raise ValueError(f"standard_errors: rcond must be None or a number in (0, 1), got {rcond!r}")
 
 
-def covariance(mdp, demos, params, *, horizon, method="causal", boundary="fixed", discount=1.0,
-               reward_model=None, l2=0.0, tol=1e-6, max_iterations=10_000, receding=False,
-               goal_batch_size="auto", checkpoint_every="auto", mesh=None, rcond=None):
+def covariance(
+    mdp,
+    demos,
+    params,
+    *,
+    horizon,
+    method="causal",
+    boundary="fixed",
+    discount=1.0,
+    reward_model=None,
+    l2=0.0,
+    tol=1e-6,
+    max_iterations=10_000,
+    receding=False,
+    goal_batch_size="auto",
+    checkpoint_every="auto",
+    mesh=None,
+    rcond=None,
+):
     """``(cov [P, P] float64 NumPy, unravel, names)``: the inverse observed information in the
     flattened parameters, ``unravel`` (flat ``[P]`` -> pytree like ``params``) and the ``[P]``
     parameter names. Arguments and errors as in :func:`standard_errors` (for the standard error
     of a function of the parameters by the delta method, e.g. a ratio of weights)."""
     cov, unravel, names, _ = _covariance(
-        mdp, demos, params, horizon=horizon, method=method, boundary=boundary, discount=discount,
-        reward_model=reward_model, l2=l2, tol=tol, max_iterations=max_iterations,
-        receding=receding, goal_batch_size=goal_batch_size, checkpoint_every=checkpoint_every,
-        mesh=mesh, rcond=rcond)
+        mdp,
+        demos,
+        params,
+        horizon=horizon,
+        method=method,
+        boundary=boundary,
+        discount=discount,
+        reward_model=reward_model,
+        l2=l2,
+        tol=tol,
+        max_iterations=max_iterations,
+        receding=receding,
+        goal_batch_size=goal_batch_size,
+        checkpoint_every=checkpoint_every,
+        mesh=mesh,
+        rcond=rcond,
+    )
     return cov, unravel, names
 
 
-def _covariance(mdp, demos, params, *, horizon, method, boundary, discount, reward_model, l2, tol,
-                max_iterations, receding, goal_batch_size, checkpoint_every, mesh, rcond):
+def _covariance(
+    mdp,
+    demos,
+    params,
+    *,
+    horizon,
+    method,
+    boundary,
+    discount,
+    reward_model,
+    l2,
+    tol,
+    max_iterations,
+    receding,
+    goal_batch_size,
+    checkpoint_every,
+    mesh,
+    rcond,
+):
     """:func:`covariance` and the flat gradient of the total objective at ``params``."""
     _checked_inputs(demos, params, l2, rcond)
     mdp, demos, _, reward_model, params, groups, ll_opts = setup(
-        mdp, demos, horizon=horizon, method=method, boundary=boundary, discount=discount,
-        reward_model=reward_model, params=params, gradient="likelihood", key=None,
-        receding=receding, goal_batch_size=goal_batch_size, checkpoint_every=checkpoint_every,
-        mesh=mesh)
+        mdp,
+        demos,
+        horizon=horizon,
+        method=method,
+        boundary=boundary,
+        discount=discount,
+        reward_model=reward_model,
+        params=params,
+        gradient="likelihood",
+        key=None,
+        receding=receding,
+        goal_batch_size=goal_batch_size,
+        checkpoint_every=checkpoint_every,
+        mesh=mesh,
+    )
     dtype = V.float_dtype()
     flat, unravel = ravel_pytree(params)
     info, grad, converged = _information_and_gradient(
-        params, mdp, demos, groups, jnp.asarray(l2, dtype), jnp.asarray(discount, dtype),
-        apply_fn=reward_model.apply, horizon=horizon, method=method, boundary=boundary,
-        tol=float(tol), max_iterations=int(max_iterations), ll_opts=ll_opts)
+        params,
+        mdp,
+        demos,
+        groups,
+        jnp.asarray(l2, dtype),
+        jnp.asarray(discount, dtype),
+        apply_fn=reward_model.apply,
+        horizon=horizon,
+        method=method,
+        boundary=boundary,
+        tol=float(tol),
+        max_iterations=int(max_iterations),
+        ll_opts=ll_opts,
+    )
     if horizon is None:
         warn_unconverged(converged, "standard_errors", max_iterations, discount)
     info = np.asarray(info, np.float64)
@@ -298,9 +384,22 @@ def standard_errors(
         that is not positive definite (``params`` is not a maximum).
     """
     cov, unravel, names, grad = _covariance(
-        mdp, demos, params, horizon=horizon, method=method, boundary=boundary, discount=discount,
-        reward_model=reward_model, l2=l2, tol=tol, max_iterations=max_iterations,
-        receding=receding, goal_batch_size=goal_batch_size, checkpoint_every=checkpoint_every,
-        mesh=mesh, rcond=rcond)
+        mdp,
+        demos,
+        params,
+        horizon=horizon,
+        method=method,
+        boundary=boundary,
+        discount=discount,
+        reward_model=reward_model,
+        l2=l2,
+        tol=tol,
+        max_iterations=max_iterations,
+        receding=receding,
+        goal_batch_size=goal_batch_size,
+        checkpoint_every=checkpoint_every,
+        mesh=mesh,
+        rcond=rcond,
+    )
     _warn_if_not_stationary(grad, cov, names)
     return unravel(jnp.asarray(np.sqrt(np.diag(cov))))  # unravel casts to the params' dtypes

@@ -68,8 +68,9 @@ def reverse_scan(step, init, xs, *, length: int, every: Optional[int]):
     split = lambda lo, hi: jax.tree_util.tree_map(lambda x: x[lo:hi], xs)  # noqa: E731
     carry, ys_tail = init, None
     if tail:
-        carry, ys_tail = jax.checkpoint(
-            lambda c, x: jax.lax.scan(step, c, x, length=tail, reverse=True))(carry, split(head, length))
+        carry, ys_tail = jax.checkpoint(lambda c, x: jax.lax.scan(step, c, x, length=tail, reverse=True))(
+            carry, split(head, length)
+        )
 
     @jax.checkpoint
     def segment(c, x):
@@ -112,8 +113,11 @@ def log_probs_scan(ops, r_as, v_T, discount, xs, *, horizon, method, every, poli
             # the step's value alone: the native backup where it applies, and the log-policy at
             # the demonstrated states from V_{t+1}
             lp = log_policy_from_next(ops, inputs, v_next, discount, s_t, a_t, method)
-            v = soft_backup(ops, r_as, v_next, discount, method, v_T, inputs=inputs).v if value is None \
+            v = (
+                soft_backup(ops, r_as, v_next, discount, method, v_T, inputs=inputs).v
+                if value is None
                 else value(v_next)
+            )
         else:
             b = soft_backup(ops, r_as, v_next, discount, method, v_T, inputs=inputs)
             lp, v = (policy_at or log_policy_at)(ops, b, s_t, a_t), b.v
@@ -133,22 +137,27 @@ def finite_log_probs_plain(mdp, r_sa, discount, v_T, states, actions, step_mask,
     return lp.sum(0)
 
 
-def finite_log_probs_batched(mdp, r_sa, discount, v_T, states, actions, step_mask, *, horizon, method, every,
-                              demos_batched):
+def finite_log_probs_batched(
+    mdp, r_sa, discount, v_T, states, actions, step_mask, *, horizon, method, every, demos_batched
+):
     """:func:`finite_log_probs_plain` for M rewards ``[M, S, A]`` (discounts ``[M]``, boundaries
     ``[M, S]``; the demonstrations shared, or ``[M, N, ...]`` when ``demos_batched``) on one MDP:
     ``[M, N]``."""
     v_T = _batching.innermost(v_T)
     r_as = jnp.transpose(r_sa, (2, 1, 0))
     if demos_batched:
-        xs = (jnp.transpose(states[:, :, :horizon], (2, 1, 0)), jnp.transpose(actions, (2, 1, 0)),
-              jnp.transpose(step_mask, (2, 1, 0)))
+        xs = (
+            jnp.transpose(states[:, :, :horizon], (2, 1, 0)),
+            jnp.transpose(actions, (2, 1, 0)),
+            jnp.transpose(step_mask, (2, 1, 0)),
+        )
         at = _batching.each_column(log_policy_at)
     else:
         xs = (states[:, :horizon].T, actions.T, step_mask.T[..., None])
         at = None  # the shared states scored as the plain pass scores them
-    lp = log_probs_scan(_batching.batch_planes(mdp), r_as, v_T, discount, xs, horizon=horizon, method=method,
-                         every=every, policy_at=at)
+    lp = log_probs_scan(
+        _batching.batch_planes(mdp), r_as, v_T, discount, xs, horizon=horizon, method=method, every=every, policy_at=at
+    )
     return lp.sum(0).T
 
 
@@ -163,8 +172,15 @@ def finite_log_probs_stacked(axis_size, in_batched, xs, *, horizon, method, ever
     states = states if flags[4] else jnp.broadcast_to(states, (M,) + states.shape)
     states = states + (jnp.arange(M, dtype=states.dtype) * S)[:, None, None]
     lp = finite_log_probs_plain(
-        _batching.block_diagonal(mdp, flags[0], M), _batching.merge_states(r_sa, flags[1], M),
-        _batching.per_state(discount, flags[2], S), _batching.merge_states(v_T, flags[3], M),
-        demo(states, True), demo(actions, flags[5]), demo(step_mask, flags[6]),
-        horizon=horizon, method=method, every=every)
+        _batching.block_diagonal(mdp, flags[0], M),
+        _batching.merge_states(r_sa, flags[1], M),
+        _batching.per_state(discount, flags[2], S),
+        _batching.merge_states(v_T, flags[3], M),
+        demo(states, True),
+        demo(actions, flags[5]),
+        demo(step_mask, flags[6]),
+        horizon=horizon,
+        method=method,
+        every=every,
+    )
     return lp.reshape(M, -1)

@@ -229,8 +229,10 @@ class SparsePlanes(Planes):
     def continuations(self, v, method):
         if self.successors.shape[0] > UNROLL:
             return super().continuations(v, method)
-        return [self._continuation(v, self.successors[:, a], self.probabilities[:, a], method, self._take)
-                for a in range(self.num_actions)]
+        return [
+            self._continuation(v, self.successors[:, a], self.probabilities[:, a], method, self._take)
+            for a in range(self.num_actions)
+        ]
 
     def continuation_planes(self, v, method):
         if self.successors.shape[0] > UNROLL:
@@ -240,5 +242,4 @@ class SparsePlanes(Planes):
     def continuation_at(self, v, s, a, method):
         if self.successors.shape[0] > UNROLL:
             return super().continuation_at(v, s, a, method)
-        return self._continuation(v, self.successors[:, a, s], self.probabilities[:, a, s], method,
-                                  lambda v, i: v[i])
+        return self._continuation(v, self.successors[:, a, s], self.probabilities[:, a, s], method, lambda v, i: v[i])

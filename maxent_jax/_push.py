@@ -62,8 +62,9 @@ def plain_push_batch(x, prob, succ, *, num_rows, batch=()):
     bx, bp, bs = batch
     if not (bp or bs):
         return jnp.moveaxis(plain_push(jnp.moveaxis(x, 0, -1), prob, succ, num_rows=num_rows), -1, 0)
-    return jax.vmap(lambda a, p, i: plain_push(a, p, i, num_rows=num_rows),
-                    in_axes=tuple(0 if b else None for b in batch))(x, prob, succ)
+    return jax.vmap(
+        lambda a, p, i: plain_push(a, p, i, num_rows=num_rows), in_axes=tuple(0 if b else None for b in batch)
+    )(x, prob, succ)
 
 
 def _push_abstract_eval(x, prob, succ, *, num_rows, batch=()):
@@ -88,17 +89,26 @@ def _push_lowering_cpu(ctx, x, prob, succ, *, num_rows, batch=()):
     flags = _flags(batch, 3)
     ax, ap, asucc = (_element(a, f) for a, f in zip(ctx.avals_in, flags))
     dtype = np.dtype(ax.dtype)
-    if (native_lowering_on(ctx) and ax.ndim == 2 and dtype in (np.float32, np.float64)
-            and np.dtype(ap.dtype) == dtype and np.dtype(asucc.dtype) == np.int32 and ap.shape == asucc.shape
-            and ax.shape == asucc.shape[1:] and num_rows >= 1):
+    if (
+        native_lowering_on(ctx)
+        and ax.ndim == 2
+        and dtype in (np.float32, np.float64)
+        and np.dtype(ap.dtype) == dtype
+        and np.dtype(asucc.dtype) == np.int32
+        and ap.shape == asucc.shape
+        and ax.shape == asucc.shape[1:]
+        and num_rows >= 1
+    ):
         targets = _kernels.targets()
         if targets is not None:
-            sharded = _spmd.lower_sharded(ctx, "push", (x, prob, succ), {"num_rows": num_rows, "batch": batch},
-                                          _plain_push_lowering)
+            sharded = _spmd.lower_sharded(
+                ctx, "push", (x, prob, succ), {"num_rows": num_rows, "batch": batch}, _plain_push_lowering
+            )
             if sharded is not None:
                 return sharded
             return jax.ffi.ffi_lowering(targets["push", "f32" if dtype == np.float32 else "f64"])(
-                ctx, x, prob, succ, threads=np.int32(_kernels.threads()), batched=batch_mask(flags))
+                ctx, x, prob, succ, threads=np.int32(_kernels.threads()), batched=batch_mask(flags)
+            )
     return _plain_push_lowering(ctx, x, prob, succ, num_rows=num_rows, batch=batch)
 
 
@@ -146,8 +156,9 @@ def _transpose(ct, x, prob, succ, *, num_rows, batch=()):
         # shares, the sum of the elements' cotangents
         bx, bp, bs = batch
         kb, tb = (bp, bx) if want_x else (bx, bp)
-        res = jax.vmap(lambda c, k, i: _cotangent(c, k, i, want_x),
-                       in_axes=(0, 0 if kb else None, 0 if bs else None))(ct, known, succ)
+        res = jax.vmap(lambda c, k, i: _cotangent(c, k, i, want_x), in_axes=(0, 0 if kb else None, 0 if bs else None))(
+            ct, known, succ
+        )
         res = res if tb else res.sum(0)
     else:
         res = _cotangent(ct, known, succ, want_x)
@@ -189,7 +200,7 @@ def plain_take(v, idx):
 
 
 def plain_add(x, idx, *, num_rows):
-    tail = x.shape[idx.ndim:]
+    tail = x.shape[idx.ndim :]
     return jnp.zeros((num_rows,) + tail, x.dtype).at[idx.reshape(-1)].add(x.reshape((-1,) + tail))
 
 
@@ -200,8 +211,7 @@ mlir.register_lowering(_take_p, mlir.lower_fun(plain_take, multiple_results=Fals
 
 _add_p = Primitive("maxent_add_rows")
 _add_p.def_impl(plain_add)
-_add_p.def_abstract_eval(
-    lambda x, idx, *, num_rows: jax.core.ShapedArray((num_rows,) + x.shape[idx.ndim:], x.dtype))
+_add_p.def_abstract_eval(lambda x, idx, *, num_rows: jax.core.ShapedArray((num_rows,) + x.shape[idx.ndim :], x.dtype))
 mlir.register_lowering(_add_p, mlir.lower_fun(plain_add, multiple_results=False))
 
 

@@ -90,8 +90,7 @@ def _max_exps_and_total(xs):
     return m, jnp.stack(exps), total
 
 
-def soft_backup(ops, r_as: Array, v_next: Array, discount, method: str, v_terminal=0.0,
-                inputs=None) -> Backup:
+def soft_backup(ops, r_as: Array, v_next: Array, discount, method: str, v_terminal=0.0, inputs=None) -> Backup:
     """One step of the soft Bellman recursion from V_{t+1} ``[S]``, on action planes
     (``ops = mdp.planes()``, ``r_as`` = the reward ``[A, S]``; ``inputs``: its
     :func:`backup_inputs`, computed here when not given).
@@ -143,8 +142,9 @@ def soft_value_per_action(ops, inputs, discount, method: str, v_terminal=0.0):
     causal = method == "causal"
     if not causal and succ.shape[0] != 1:
         return None
-    if not ops.per_action and not (_kernels.available()
-                                   and _backup.kernels_cover(ops.num_actions, succ.shape[0], method)):
+    if not ops.per_action and not (
+        _kernels.available() and _backup.kernels_cover(ops.num_actions, succ.shape[0], method)
+    ):
         return None  # the planes' jnp backup, which XLA runs faster than the primitive's jnp lowering
     reward = jnp.stack(inputs) if isinstance(inputs, list) else inputs
     S, dtype = ops.num_states, reward.dtype
@@ -189,8 +189,16 @@ def soft_policy_step(ops, r_as: Array, discount, method: str, v_terminal):
         return None
     inputs = backup_inputs(ops, r_as, discount, method)
     reward = jnp.stack(inputs) if ops.per_action else inputs
-    args = (reward, jnp.reshape(d, (-1,)), v_T, succ.astype(jnp.int32), ops.probabilities.astype(r_as.dtype),
-            ops.policy_mask, ops.terminal, ops.dead_end)
+    args = (
+        reward,
+        jnp.reshape(d, (-1,)),
+        v_T,
+        succ.astype(jnp.int32),
+        ops.probabilities.astype(r_as.dtype),
+        ops.policy_mask,
+        ops.terminal,
+        ops.dead_end,
+    )
 
     def step(v_next):
         v, pi, log_pi = _backup.soft_policy(v_next, *args, causal)
@@ -223,8 +231,7 @@ def _at_states(x: Array, s: Array) -> Array:
     return x[s, jnp.arange(s.shape[-1]) if x.shape[-1] != 1 else 0]
 
 
-def log_policy_from_next(ops, inputs, v_next: Array, discount, s: Array, a: Array,
-                         method: str) -> Array:
+def log_policy_from_next(ops, inputs, v_next: Array, discount, s: Array, a: Array, method: str) -> Array:
     """``log_policy_at(ops, soft_backup(...), s, a)``, the backup from ``v_next`` (with
     ``inputs``, its :func:`backup_inputs`), computed at the N states ``s`` only: Q of all A
     actions there from ``v_next``, then their log-softmax.
@@ -241,8 +248,11 @@ def log_policy_from_next(ops, inputs, v_next: Array, discount, s: Array, a: Arra
     d = discount[s] if per_state else discount
     A = ops.num_actions
     reward = inputs if isinstance(inputs, list) else [inputs[k] for k in range(A)]
-    q = _q_values([_at_states(r, s) for r in reward],
-                  [ops.continuation_at(v_next, s, jnp.full(s.shape, k), method) for k in range(A)], d)
+    q = _q_values(
+        [_at_states(r, s) for r in reward],
+        [ops.continuation_at(v_next, s, jnp.full(s.shape, k), method) for k in range(A)],
+        d,
+    )
     mask = [_at_states(ops.policy_mask[k], s) for k in range(A)]
     xs = [jnp.where(mask[k], q_k, -jnp.inf) for k, q_k in enumerate(q)]
     m, _, total = _max_exps_and_total(xs)
@@ -302,13 +312,18 @@ def soft_finite_stacked(axis_size, in_batched, xs, *, horizon, method):
     (``maxent_jax._batching.block_diagonal``): outputs with a leading ``[M]``."""
     mdp, r_sa, discount, v_T = xs
     M, S = axis_size, mdp.num_states
-    out = soft_finite_plain(_batching.block_diagonal(mdp, in_batched[0], M),
-                             _batching.merge_states(r_sa, in_batched[1], M),
-                             _batching.per_state(discount, in_batched[2], S),
-                             _batching.merge_states(v_T, in_batched[3], M), horizon=horizon, method=method)
+    out = soft_finite_plain(
+        _batching.block_diagonal(mdp, in_batched[0], M),
+        _batching.merge_states(r_sa, in_batched[1], M),
+        _batching.per_state(discount, in_batched[2], S),
+        _batching.merge_states(v_T, in_batched[3], M),
+        horizon=horizon,
+        method=method,
+    )
     split = lambda x: _batching.split_states(x, M, 1)  # noqa: E731  [T, M·S, ...] -> [M, T, S, ...]
-    return SoftValues(split(out.policy), split(out.log_policy), split(out.q), split(out.v),
-                      jnp.broadcast_to(out.converged, (M,)))
+    return SoftValues(
+        split(out.policy), split(out.log_policy), split(out.q), split(out.v), jnp.broadcast_to(out.converged, (M,))
+    )
 
 
 @functools.partial(jax.jit, static_argnames=("method", "tol", "max_iterations"))
@@ -326,9 +341,9 @@ def soft_infinite(mdp, r_sa, discount, *, method, tol, max_iterations) -> SoftVa
         return float_flag(fixed_point_iterate(lambda v: f(v) + v, v0, discount, tol, max_iterations))
 
     v0 = jnp.zeros(mdp.num_states, r_sa.dtype)
-    v, converged = jax.lax.custom_root(residual, v0, solve,
-                                       linear_fixed_point_solver(discount, tol, max_iterations),
-                                       has_aux=True)
+    v, converged = jax.lax.custom_root(
+        residual, v0, solve, linear_fixed_point_solver(discount, tol, max_iterations), has_aux=True
+    )
     converged = jax.lax.stop_gradient(converged) > 0
     # One more backup so that v = logsumexp(q) exactly and the policy rows sum to 1 (it is a
     # γ-contraction step: its error is at most γ times that of v).

@@ -122,8 +122,7 @@ def _element_roles(kind, avals, params):
             return None
         tail = tuple(f"g{k}" for k in range(x.ndim - 2))
         return ([("a", "s", *tail), ("b", "a", "s"), ("b", "a", "s")], [("r", *tail)], (0,), ())
-    v, r, d, succ, prob, pmask, term = ((avals[1], *avals[2:]) if kind == "vjp"
-                                        else (*avals[:3], *avals[4:8]))
+    v, r, d, succ, prob, pmask, term = (avals[1], *avals[2:]) if kind == "vjp" else (*avals[:3], *avals[4:8])
     _, A, S = succ.shape
     if r.shape != (A, S) or pmask.shape != (A, S) or prob.shape != succ.shape or v.ndim < 1:
         return None
@@ -267,27 +266,36 @@ def lower_sharded(ctx, kind, args, params, plain):
         return plain(ctx, *args, **params)
     in_roles, out_roles, partial_s, partial_g = roles
     # the value vector's rows: those the push scatters into, or v_next's
-    rows = params["num_rows"] if kind == "push" else next(
-        a.shape[rs.index("r")] for a, rs in zip(ctx.avals_in, in_roles) if "r" in rs)
+    rows = (
+        params["num_rows"]
+        if kind == "push"
+        else next(a.shape[rs.index("r")] for a, rs in zip(ctx.avals_in, in_roles) if "r" in rs)
+    )
     n = ctx.module_context.axis_context.num_devices
     if _states(ctx.avals_in, in_roles) % n or rows % n:
         return plain(ctx, *args, **params)
     cp = custom_partitioning(_global(kind, params, rows))
     rule, replicated = _rule(in_roles, out_roles)
-    cp.def_partition(partition=_partition_fn(kind, params, rows, in_roles, out_roles, partial_s, partial_g),
-                     sharding_rule=rule, need_replication_factors=replicated)
+    cp.def_partition(
+        partition=_partition_fn(kind, params, rows, in_roles, out_roles, partial_s, partial_g),
+        sharding_rule=rule,
+        need_replication_factors=replicated,
+    )
     return mlir.lower_fun(lambda *a: list(cp(*a)), multiple_results=True)(ctx, *args)
-
 
 
 # --------------------------------------------------------------------------------------------
 # reading a compiled program (``jax.jit(f).lower(...).compile().as_text()``): where the kernels ran
 
 _SHAPE = re.compile(r"\b(pred|s32|f32|f64)\[([0-9,]*)\]")
-_KERNEL = re.compile(r"=\s*(\(.*?\)|\S+)\s+custom-call\(.*custom_call_target=\"(Mj\w+)\""
-                     r".*?operand_layout_constraints=\{(.*?)\},\s*[a-z_]+=")
-_COLLECTIVE = re.compile(r"=\s*(\(.*?\)|\S+)\s+(all-gather|all-reduce|reduce-scatter|all-to-all|"
-                         r"collective-permute)(?:-start)?\(")
+_KERNEL = re.compile(
+    r"=\s*(\(.*?\)|\S+)\s+custom-call\(.*custom_call_target=\"(Mj\w+)\""
+    r".*?operand_layout_constraints=\{(.*?)\},\s*[a-z_]+="
+)
+_COLLECTIVE = re.compile(
+    r"=\s*(\(.*?\)|\S+)\s+(all-gather|all-reduce|reduce-scatter|all-to-all|"
+    r"collective-permute)(?:-start)?\("
+)
 
 
 def _shapes(text):

@@ -132,9 +132,12 @@ def policy_is_suspect(policy, mask, terminal, atol=1e-4):
     run only on a policy that needs a message, not on every call."""
     live = ~terminal
     rows = jnp.sum(policy, axis=-1)
-    return (~jnp.all(jnp.isfinite(policy)) | jnp.any(policy < 0)
-            | jnp.any(live & (jnp.abs(rows - 1.0) > atol))
-            | jnp.any(live[:, None] & ~mask & (policy > atol)))
+    return (
+        ~jnp.all(jnp.isfinite(policy))
+        | jnp.any(policy < 0)
+        | jnp.any(live & (jnp.abs(rows - 1.0) > atol))
+        | jnp.any(live[:, None] & ~mask & (policy > atol))
+    )
 
 
 def policy_needs_a_look(policy, mask, terminal) -> bool:
@@ -143,7 +146,7 @@ def policy_needs_a_look(policy, mask, terminal) -> bool:
     runs, as before these checks existed."""
     flag = policy_is_suspect(policy, mask, terminal)
     if not is_concrete(flag):
-        check_finite(policy, "policy", ("time", "state", "action")[-np.ndim(policy):])
+        check_finite(policy, "policy", ("time", "state", "action")[-np.ndim(policy) :])
         return False
     return bool(flag)
 
@@ -165,14 +168,15 @@ def check_policy_rows(policy, mask, terminal, axis_names: Sequence[str], atol: f
     bad = live & (np.abs(sums - 1.0) > atol)
     if bad.any():
         idx = first_bad(bad)
-        raise ValueError(f"policy rows must sum to 1 over the actions: the row at "
-                         f"{where_str(idx, axis_names[:-1])} sums to {sums[idx]:.8g}"
-                         f" ({int(bad.sum())} such rows in all)")
+        raise ValueError(
+            f"policy rows must sum to 1 over the actions: the row at "
+            f"{where_str(idx, axis_names[:-1])} sums to {sums[idx]:.8g}"
+            f" ({int(bad.sum())} such rows in all)"
+        )
     masked = live[..., None] & ~np.asarray(mask, bool) & (arr > atol)
     if masked.any():
         idx = first_bad(masked)
-        raise ValueError(f"policy puts probability {arr[idx]:.6g} on a masked action at "
-                         f"{where_str(idx, axis_names)}")
+        raise ValueError(f"policy puts probability {arr[idx]:.6g} on a masked action at {where_str(idx, axis_names)}")
 
 
 def np_mask(mdp) -> np.ndarray:

@@ -36,8 +36,13 @@ from maxent_jax.demonstrations import Demonstrations
 
 Array = jax.Array
 
-__all__ = ["log_likelihood", "soft_value_iteration", "state_action_visitation", "state_visitation",
-           "trajectory_log_probs"]
+__all__ = [
+    "log_likelihood",
+    "soft_value_iteration",
+    "state_action_visitation",
+    "state_visitation",
+    "trajectory_log_probs",
+]
 
 
 def _batch_size(mdp, x, stacked: bool, name: str) -> int:
@@ -45,8 +50,10 @@ def _batch_size(mdp, x, stacked: bool, name: str) -> int:
     if stacked:
         sizes = {leaf.shape[0] for leaf in jax.tree_util.tree_leaves(mdp)}
         if sizes != {M}:
-            raise ValueError(f"stacked=True: every leaf of mdp needs the leading batch axis M = {M} of "
-                             f"{name}, got leading sizes {sorted(sizes)}")
+            raise ValueError(
+                f"stacked=True: every leaf of mdp needs the leading batch axis M = {M} of "
+                f"{name}, got leading sizes {sorted(sizes)}"
+            )
     return M
 
 
@@ -56,9 +63,11 @@ def _one(mdp, stacked: bool):
         return mdp
     ref = mdp.transitions if hasattr(mdp, "transitions") else mdp.successors
     if ref.ndim != 4:
-        raise ValueError(f"stacked=True: every leaf of mdp needs the leading batch axis M (dynamics "
-                         f"[M, S, A, ...]), got {'transitions' if hasattr(mdp, 'transitions') else 'successors'} "
-                         f"of shape {tuple(ref.shape)}")
+        raise ValueError(
+            f"stacked=True: every leaf of mdp needs the leading batch axis M (dynamics "
+            f"[M, S, A, ...]), got {'transitions' if hasattr(mdp, 'transitions') else 'successors'} "
+            f"of shape {tuple(ref.shape)}"
+        )
     return jax.tree_util.tree_map(lambda x: x[0], mdp)
 
 
@@ -67,8 +76,7 @@ def _rewards(mdp1, rewards) -> Array:
     S, A = mdp1.num_states, mdp1.num_actions
     r = V.as_float(rewards, "rewards") if V.is_concrete(rewards) else jnp.asarray(rewards)
     if r.ndim not in (2, 3) or r.shape[1:] not in ((S,), (S, A)):
-        raise ValueError(f"rewards must have shape [M, S] or [M, S, A] with S = {S}, A = {A}, "
-                         f"got {tuple(r.shape)}")
+        raise ValueError(f"rewards must have shape [M, S] or [M, S, A] with S = {S}, A = {A}, got {tuple(r.shape)}")
     if V.is_concrete(r):
         V.check_finite(r, "rewards", ("batch element", "state", "action")[: r.ndim])
     return jnp.broadcast_to(r[..., None], r.shape + (A,)) if r.ndim == 2 else r
@@ -83,10 +91,18 @@ def _discounts(discount, M: int, dtype) -> Array:
     return d
 
 
-def soft_value_iteration(mdp, rewards, *, horizon: Optional[int], discount=1.0,
-                         method: Literal["causal", "ziebart2008"] = "causal",
-                         boundary: Literal["fixed", "goal", "shortest_path"] = "fixed", tol: float = 1e-6,
-                         max_iterations: int = 10_000, stacked: bool = False) -> _plan.SoftValues:
+def soft_value_iteration(
+    mdp,
+    rewards,
+    *,
+    horizon: Optional[int],
+    discount=1.0,
+    method: Literal["causal", "ziebart2008"] = "causal",
+    boundary: Literal["fixed", "goal", "shortest_path"] = "fixed",
+    tol: float = 1e-6,
+    max_iterations: int = 10_000,
+    stacked: bool = False,
+) -> _plan.SoftValues:
     """:func:`maxent_jax.soft_value_iteration` for M rewards at once.
 
     Args:
@@ -116,14 +132,23 @@ def soft_value_iteration(mdp, rewards, *, horizon: Optional[int], discount=1.0,
     M = _batch_size(mdp, r_sa, stacked, "rewards")
     discount = _discounts(discount, M, r_sa.dtype)
     if horizon is None:
+
         def one(m, r, g):
             return soft_infinite(m, r, g, method=method, tol=float(tol), max_iterations=int(max_iterations))
 
         out = jax.vmap(one, in_axes=(0 if stacked else None, 0, 0))(mdp, r_sa, discount)
         _plan.warn_unconverged(out.converged, "batched.soft_value_iteration", max_iterations, discount)
         return out
-    return soft_batch(mdp, r_sa, discount, horizon=int(horizon), method=method, boundary=boundary,
-                       max_iterations=int(max_iterations), stacked=stacked)
+    return soft_batch(
+        mdp,
+        r_sa,
+        discount,
+        horizon=int(horizon),
+        method=method,
+        boundary=boundary,
+        max_iterations=int(max_iterations),
+        stacked=stacked,
+    )
 
 
 def _visitations(mdp, policies, initial, stacked):
@@ -158,12 +183,22 @@ def state_action_visitation(mdp, policies, *, initial=None, stacked: bool = Fals
     return _visitations(mdp, policies, initial, stacked)[1]
 
 
-def trajectory_log_probs(mdp, rewards, demos: Demonstrations, *, horizon: Optional[int], discount=1.0,
-                         method: Literal["causal", "ziebart2008"] = "causal",
-                         boundary: Literal["fixed", "goal", "shortest_path"] = "fixed", receding: bool = False,
-                         tol: float = 1e-6, max_iterations: int = 10_000,
-                         goal_batch_size: int | Literal["auto"] | None = "auto",
-                         checkpoint_every: int | Literal["auto"] | None = "auto", stacked: bool = False) -> Array:
+def trajectory_log_probs(
+    mdp,
+    rewards,
+    demos: Demonstrations,
+    *,
+    horizon: Optional[int],
+    discount=1.0,
+    method: Literal["causal", "ziebart2008"] = "causal",
+    boundary: Literal["fixed", "goal", "shortest_path"] = "fixed",
+    receding: bool = False,
+    tol: float = 1e-6,
+    max_iterations: int = 10_000,
+    goal_batch_size: int | Literal["auto"] | None = "auto",
+    checkpoint_every: int | Literal["auto"] | None = "auto",
+    stacked: bool = False,
+) -> Array:
     """:func:`maxent_jax.trajectory_log_probs` for M rewards: ``[M, N]``.
 
     ``demos`` are shared by the batch, or (``stacked=True`` only) a :class:`Demonstrations` whose
@@ -183,16 +218,26 @@ def trajectory_log_probs(mdp, rewards, demos: Demonstrations, *, horizon: Option
     _lik.check_likelihood_options(method, boundary, horizon, discount, receding, goal_batch_size)
     if horizon is None or receding or demos.goals is not None:
         # No batch kernel for these: the plain function, vectorised (its own checks run inside).
-        opts = dict(horizon=horizon, method=method, boundary=boundary, receding=receding, tol=tol,
-                    max_iterations=max_iterations, goal_batch_size=goal_batch_size,
-                    checkpoint_every=checkpoint_every)
+        opts = dict(
+            horizon=horizon,
+            method=method,
+            boundary=boundary,
+            receding=receding,
+            tol=tol,
+            max_iterations=max_iterations,
+            goal_batch_size=goal_batch_size,
+            checkpoint_every=checkpoint_every,
+        )
         if demos_stacked:
+
             def one(m, r, g, d):
                 return _lik.trajectory_log_probs(m, r, d, discount=g, **opts)
 
             return jax.vmap(one)(mdp, r_sa, discount, demos)
-        return jax.vmap(lambda m, r, g: _lik.trajectory_log_probs(m, r, demos, discount=g, **opts),
-                        in_axes=(0 if stacked else None, 0, 0))(mdp, r_sa, discount)
+        return jax.vmap(
+            lambda m, r, g: _lik.trajectory_log_probs(m, r, demos, discount=g, **opts),
+            in_axes=(0 if stacked else None, 0, 0),
+        )(mdp, r_sa, discount)
     every = _lik.segment_length(int(horizon), checkpoint_every, mdp1, batch=M)
     if demos_stacked:
         if V.is_concrete(demos.states):
@@ -204,9 +249,19 @@ def trajectory_log_probs(mdp, rewards, demos: Demonstrations, *, horizon: Option
         if not stacked:
             _plan.check_goal_boundary(mdp, boundary)
         demos = prepare(mdp1, demos, horizon)
-    return log_probs_batch(mdp, r_sa, discount, demos, horizon=int(horizon), method=method, boundary=boundary,
-                           every=every, max_iterations=int(max_iterations), stacked=stacked,
-                           demos_stacked=demos_stacked)
+    return log_probs_batch(
+        mdp,
+        r_sa,
+        discount,
+        demos,
+        horizon=int(horizon),
+        method=method,
+        boundary=boundary,
+        every=every,
+        max_iterations=int(max_iterations),
+        stacked=stacked,
+        demos_stacked=demos_stacked,
+    )
 
 
 class _StackedDemos:
@@ -217,8 +272,9 @@ class _StackedDemos:
         self.step_mask = jnp.arange(actions.shape[-1]) < lengths[..., None]
 
 
-jax.tree_util.register_pytree_node(_StackedDemos, lambda d: ((d.states, d.actions, d.lengths), None),
-                                   lambda _, xs: _StackedDemos(*xs))
+jax.tree_util.register_pytree_node(
+    _StackedDemos, lambda d: ((d.states, d.actions, d.lengths), None), lambda _, xs: _StackedDemos(*xs)
+)
 
 
 def _stack_prepared(demos, horizon: int) -> _StackedDemos:

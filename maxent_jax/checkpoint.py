@@ -77,16 +77,21 @@ def _encode(node: Any, leaves: list, where: str) -> Any:
         for k in node:
             if not isinstance(k, str):
                 raise ValueError(f"{where}: dict keys must be str to be saved, got {k!r}")
-        return {"t": "dict", "k": list(node), "c": [_encode(node[k], leaves, f"{where}[{k!r}]")
-                                                    for k in node]}
+        return {"t": "dict", "k": list(node), "c": [_encode(node[k], leaves, f"{where}[{k!r}]") for k in node]}
     if _is_namedtuple(node):
         cls = type(node)
-        return {"t": "namedtuple", "m": cls.__module__, "q": cls.__qualname__,
-                "f": list(cls._fields),
-                "c": [_encode(v, leaves, f"{where}.{f}") for f, v in zip(cls._fields, node)]}
+        return {
+            "t": "namedtuple",
+            "m": cls.__module__,
+            "q": cls.__qualname__,
+            "f": list(cls._fields),
+            "c": [_encode(v, leaves, f"{where}.{f}") for f, v in zip(cls._fields, node)],
+        }
     if isinstance(node, (list, tuple)):
-        return {"t": "list" if isinstance(node, list) else "tuple",
-                "c": [_encode(v, leaves, f"{where}[{i}]") for i, v in enumerate(node)]}
+        return {
+            "t": "list" if isinstance(node, list) else "tuple",
+            "c": [_encode(v, leaves, f"{where}[{i}]") for i, v in enumerate(node)],
+        }
     if isinstance(node, jax.core.Tracer):
         raise ValueError(f"{where}: cannot save a traced value (call save_checkpoint outside jit)")
     if isinstance(node, (bool, int, float, complex, np.ndarray, np.generic, jax.Array)):
@@ -94,13 +99,18 @@ def _encode(node: Any, leaves: list, where: str) -> Any:
         if arr.dtype == object or arr.dtype.kind not in "biufc":
             raise ValueError(f"{where}: cannot save an array of dtype {arr.dtype}")
         leaves.append(arr)
-        return {"t": "leaf", "i": len(leaves) - 1, "shape": list(arr.shape),
-                "dtype": arr.dtype.str, "py": type(node).__name__
-                if isinstance(node, (bool, int, float, complex)) else None}
+        return {
+            "t": "leaf",
+            "i": len(leaves) - 1,
+            "shape": list(arr.shape),
+            "dtype": arr.dtype.str,
+            "py": type(node).__name__ if isinstance(node, (bool, int, float, complex)) else None,
+        }
     raise ValueError(
         f"{where}: cannot save a pytree node of type {type(node).__module__}."
         f"{type(node).__qualname__}; supported: dict (str keys), list, tuple, NamedTuple, None, "
-        "arrays and Python numbers")
+        "arrays and Python numbers"
+    )
 
 
 def _resolve_namedtuple(module: str, qualname: str, fields: list, where: str):
@@ -110,8 +120,9 @@ def _resolve_namedtuple(module: str, qualname: str, fields: list, where: str):
     obj = mod
     for part in qualname.split("."):
         obj = getattr(obj, part, None) if obj is not None else None
-    if obj is None or not (isinstance(obj, type) and issubclass(obj, tuple)
-                           and list(getattr(obj, "_fields", ())) == list(fields)):
+    if obj is None or not (
+        isinstance(obj, type) and issubclass(obj, tuple) and list(getattr(obj, "_fields", ())) == list(fields)
+    ):
         if module not in sys.modules:
             try:  # the class may live in a module that is simply not imported yet
                 importlib.import_module(module.split(".")[0])
@@ -130,8 +141,7 @@ def _decode(spec: Any, leaves: list, where: str) -> Any:
     if t == "leaf":
         arr = leaves[spec["i"]]
         if spec.get("py") in ("bool", "int", "float", "complex"):
-            return {"bool": bool, "int": int, "float": float, "complex": complex}[spec["py"]](
-                arr.item())
+            return {"bool": bool, "int": int, "float": float, "complex": complex}[spec["py"]](arr.item())
         return arr
     if t == "dict":
         return {k: _decode(c, leaves, f"{where}[{k!r}]") for k, c in zip(spec["k"], spec["c"])}
@@ -162,8 +172,15 @@ def _digest(leaves: list) -> str:
 # public API
 
 
-def save_checkpoint(path: PathLike, *, params: Any, opt_state: Any = None, history: Any = None,
-                    step: Optional[int] = None, metadata: Optional[dict] = None) -> pathlib.Path:
+def save_checkpoint(
+    path: PathLike,
+    *,
+    params: Any,
+    opt_state: Any = None,
+    history: Any = None,
+    step: Optional[int] = None,
+    metadata: Optional[dict] = None,
+) -> pathlib.Path:
     """Atomically write a checkpoint to ``path`` (a ``.npz`` file; the suffix is not added).
 
     Args:
@@ -200,11 +217,16 @@ def save_checkpoint(path: PathLike, *, params: Any, opt_state: Any = None, histo
         raise ValueError(f"save_checkpoint: metadata must be a dict, got {type(metadata).__name__}")
 
     leaves: list = []
-    specs = {name: _encode(part, leaves, name)
-             for name, part in zip(_PARTS, (params, opt_state, history))}
-    header = {"format": _FORMAT, "version": _VERSION, "structure": specs, "step": step,
-              "metadata": json.loads(meta_json), "num_leaves": len(leaves),
-              "sha256": _digest(leaves)}
+    specs = {name: _encode(part, leaves, name) for name, part in zip(_PARTS, (params, opt_state, history))}
+    header = {
+        "format": _FORMAT,
+        "version": _VERSION,
+        "structure": specs,
+        "step": step,
+        "metadata": json.loads(meta_json),
+        "num_leaves": len(leaves),
+        "sha256": _digest(leaves),
+    }
     arrays = {f"leaf_{i}": arr for i, arr in enumerate(leaves)}
     arrays[_HEADER_KEY] = np.frombuffer(json.dumps(header).encode("utf-8"), dtype=np.uint8)
 
@@ -290,22 +312,21 @@ def load_checkpoint(path: PathLike, *, like: Any = None) -> Checkpoint:
         with np.load(path, allow_pickle=False) as data:
             files = set(data.files)
             if _HEADER_KEY not in files:
-                raise ValueError(f"load_checkpoint: {str(path)!r} is not a maxent-jax checkpoint "
-                                 "(no header)")
+                raise ValueError(f"load_checkpoint: {str(path)!r} is not a maxent-jax checkpoint (no header)")
             header = json.loads(bytes(data[_HEADER_KEY]).decode("utf-8"))
             if header.get("format") != _FORMAT:
                 raise ValueError(f"load_checkpoint: {str(path)!r} is not a maxent-jax checkpoint")
             if header.get("version") != _VERSION:
-                raise ValueError(f"load_checkpoint: {str(path)!r} has format version "
-                                 f"{header.get('version')}, this library reads {_VERSION}")
+                raise ValueError(
+                    f"load_checkpoint: {str(path)!r} has format version "
+                    f"{header.get('version')}, this library reads {_VERSION}"
+                )
             n = int(header["num_leaves"])
             leaves = [data[f"leaf_{i}"] for i in range(n)]
     except ValueError:
         raise
-    except (zipfile.BadZipFile, OSError, KeyError, EOFError, UnicodeDecodeError,
-            json.JSONDecodeError) as e:
-        raise ValueError(f"load_checkpoint: {str(path)!r} is truncated or corrupt "
-                         f"({type(e).__name__}: {e})") from None
+    except (zipfile.BadZipFile, OSError, KeyError, EOFError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"load_checkpoint: {str(path)!r} is truncated or corrupt ({type(e).__name__}: {e})") from None
     if _digest(leaves) != header["sha256"]:
         raise ValueError(f"load_checkpoint: {str(path)!r} is corrupt (SHA-256 mismatch)")
 
@@ -316,27 +337,34 @@ def load_checkpoint(path: PathLike, *, like: Any = None) -> Checkpoint:
         template = getattr(like, name, None) if like is not None else None
         if template is not None:
             parts[name] = _restore_like(parts[name], template, name, path)
-    return Checkpoint(params=parts["params"], opt_state=parts["opt_state"],
-                      history=parts["history"], step=header.get("step"),
-                      metadata=header.get("metadata") or {})
+    return Checkpoint(
+        params=parts["params"],
+        opt_state=parts["opt_state"],
+        history=parts["history"],
+        step=header.get("step"),
+        metadata=header.get("metadata") or {},
+    )
 
 
 def _restore_like(loaded: Any, template: Any, name: str, path: pathlib.Path) -> Any:
     got, _ = jax.tree_util.tree_flatten(loaded)
     want, treedef = jax.tree_util.tree_flatten(template)
     if len(got) != len(want):
-        raise ValueError(f"load_checkpoint: {name} in {str(path)!r} has {len(got)} leaves, the "
-                         f"template has {len(want)}")
+        raise ValueError(
+            f"load_checkpoint: {name} in {str(path)!r} has {len(got)} leaves, the template has {len(want)}"
+        )
     out = []
     for i, (g, w) in enumerate(zip(got, want)):
         g = np.asarray(g)
         w_shape, w_dtype = np.shape(w), np.asarray(jax.device_get(w)).dtype
         if g.shape != w_shape:
-            raise ValueError(f"load_checkpoint: {name} leaf {i} has shape {g.shape} in "
-                             f"{str(path)!r}, the template has {w_shape}")
+            raise ValueError(
+                f"load_checkpoint: {name} leaf {i} has shape {g.shape} in {str(path)!r}, the template has {w_shape}"
+            )
         if g.dtype != w_dtype:
-            raise ValueError(f"load_checkpoint: {name} leaf {i} has dtype {g.dtype} in "
-                             f"{str(path)!r}, the template has {w_dtype}")
+            raise ValueError(
+                f"load_checkpoint: {name} leaf {i} has dtype {g.dtype} in {str(path)!r}, the template has {w_dtype}"
+            )
         out.append(g)
     return jax.tree_util.tree_unflatten(treedef, out)
 
@@ -346,13 +374,21 @@ def _concat_history(a: Any, b: Any) -> Any:
         return b
     if b is None:
         return a
-    return jax.tree_util.tree_map(lambda x, y: np.concatenate([np.asarray(x), np.asarray(y)]),
-                                  a, b)
+    return jax.tree_util.tree_map(lambda x, y: np.concatenate([np.asarray(x), np.asarray(y)]), a, b)
 
 
-def fit_with_checkpoints(mdp, demos, *, path: PathLike, steps: int, chunk_steps: int = 50,
-                         fit: Optional[Callable] = None, progress: bool = False,
-                         metadata: Optional[dict] = None, **fit_kwargs):
+def fit_with_checkpoints(
+    mdp,
+    demos,
+    *,
+    path: PathLike,
+    steps: int,
+    chunk_steps: int = 50,
+    fit: Optional[Callable] = None,
+    progress: bool = False,
+    metadata: Optional[dict] = None,
+    **fit_kwargs,
+):
     """``maxent_jax.fit`` in chunks of ``chunk_steps``, checkpointing to ``path`` after each chunk.
 
     When ``path`` already holds a checkpoint, training resumes from it (its params, optimizer state
@@ -375,15 +411,17 @@ def fit_with_checkpoints(mdp, demos, *, path: PathLike, steps: int, chunk_steps:
       The ``FitResult`` of the whole run, with ``history`` covering all ``steps`` steps.
     """
     if fit is None:
-        from maxent_jax import fit as fit  # noqa: PLW0127 - core entry point, imported lazily
+        from maxent_jax import fit as fit
     for name, v in (("steps", steps), ("chunk_steps", chunk_steps)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
             raise ValueError(f"fit_with_checkpoints: {name} must be a positive int, got {v!r}")
     if "opt_state" in fit_kwargs:
         raise ValueError("fit_with_checkpoints: opt_state comes from the checkpoint; do not pass it")
     if fit_kwargs.get("restarts") is not None:
-        raise ValueError("fit_with_checkpoints: restarts= cannot be resumed chunk by chunk; run "
-                         "fit(..., restarts=K) first, then checkpoint the best start with params=")
+        raise ValueError(
+            "fit_with_checkpoints: restarts= cannot be resumed chunk by chunk; run "
+            "fit(..., restarts=K) first, then checkpoint the best start with params="
+        )
     metadata = dict(metadata or {})
     params = fit_kwargs.pop("params", None)
     opt_state, history, done = None, None, 0
@@ -391,15 +429,16 @@ def fit_with_checkpoints(mdp, demos, *, path: PathLike, steps: int, chunk_steps:
     if path.exists():
         ck = load_checkpoint(path)
         if ck.metadata != json.loads(json.dumps(metadata)):
-            raise ValueError(f"fit_with_checkpoints: {str(path)!r} was written with metadata "
-                             f"{ck.metadata}, this run has {metadata}")
+            raise ValueError(
+                f"fit_with_checkpoints: {str(path)!r} was written with metadata {ck.metadata}, this run has {metadata}"
+            )
         params, opt_state, history, done = ck.params, ck.opt_state, ck.history, ck.step or 0
         if done > steps:
-            raise ValueError(f"fit_with_checkpoints: {str(path)!r} already has {done} steps, more "
-                             f"than steps={steps}")
+            raise ValueError(f"fit_with_checkpoints: {str(path)!r} already has {done} steps, more than steps={steps}")
     bar = None
     if progress:
         from tqdm.auto import tqdm
+
         bar = tqdm(total=steps, initial=done, desc="fit", unit="step")
     result = None
     try:
@@ -411,8 +450,7 @@ def fit_with_checkpoints(mdp, demos, *, path: PathLike, steps: int, chunk_steps:
             params, opt_state = result.params, result.opt_state
             history = _concat_history(history, jax.device_get(result.history))
             done += n
-            save_checkpoint(path, params=params, opt_state=opt_state, history=history, step=done,
-                            metadata=metadata)
+            save_checkpoint(path, params=params, opt_state=opt_state, history=history, step=done, metadata=metadata)
             if bar is not None:
                 bar.update(n)
     finally:
@@ -430,5 +468,4 @@ def _finished_result(mdp, params, opt_state, history, fit_kwargs):
         model = mj.linear_reward()
     apply = model.apply if isinstance(model, mj.RewardModel) else model
     params = jax.tree_util.tree_map(jax.numpy.asarray, params)
-    return mj.FitResult(params=params, reward=apply(params, mdp.features), history=history,
-                        opt_state=opt_state)
+    return mj.FitResult(params=params, reward=apply(params, mdp.features), history=history, opt_state=opt_state)

@@ -22,8 +22,17 @@ import math
 import sys
 from typing import Callable, Optional, Sequence
 
-__all__ = ["SUBCOMMANDS", "check_range", "discount_factor", "main", "nonnegative_float", "nonnegative_int",
-           "positive_float", "positive_int", "probability"]
+__all__ = [
+    "SUBCOMMANDS",
+    "check_range",
+    "discount_factor",
+    "main",
+    "nonnegative_float",
+    "nonnegative_int",
+    "positive_float",
+    "positive_int",
+    "probability",
+]
 
 # --------------------------------------------------------------------------------------------
 # Argument types shared by the subcommands' parsers. An ``argparse`` ``type=`` that raises
@@ -95,22 +104,29 @@ def check_range(parser: argparse.ArgumentParser, name: str, pair) -> None:
 
 # name -> (module, help line)
 SUBCOMMANDS = {
-    "gridworld": ("maxent_jax.demo",
-                  "learn a grid-world reward from simulated demonstrations (the main demo)"),
-    "routes": ("maxent_jax.experiments.routes",
-               "route-choice IRL on a road graph (goal-conditioned MaxEnt on a sparse MDP)"),
-    "intersection": ("maxent_jax.experiments.intersection",
-                     "learn to cross an intersection from demonstrations"),
-    "highway": ("maxent_jax.experiments.highway",
-                "IRL on highway-env driving demonstrations"),
-    "sweep": ("maxent_jax.experiments.sweep",
-              "fit a grid of learning rates x L2 x temperatures x seeds as one compiled vmap"),
+    "gridworld": ("maxent_jax.demo", "learn a grid-world reward from simulated demonstrations (the main demo)"),
+    "routes": (
+        "maxent_jax.experiments.routes",
+        "route-choice IRL on a road graph (goal-conditioned MaxEnt on a sparse MDP)",
+    ),
+    "intersection": ("maxent_jax.experiments.intersection", "learn to cross an intersection from demonstrations"),
+    "highway": ("maxent_jax.experiments.highway", "IRL on highway-env driving demonstrations"),
+    "sweep": (
+        "maxent_jax.experiments.sweep",
+        "fit a grid of learning rates x L2 x temperatures x seeds as one compiled vmap",
+    ),
 }
 
 
 # the optional dependency a subcommand may miss -> the extra of pyproject.toml that installs it
-_EXTRAS = {"matplotlib": "plot", "gymnasium": "envs", "highway_env": "highway", "pygame": "highway",
-           "pyrosm": "routing", "sumolib": "routing"}
+_EXTRAS = {
+    "matplotlib": "plot",
+    "gymnasium": "envs",
+    "highway_env": "highway",
+    "pygame": "highway",
+    "pyrosm": "routing",
+    "sumolib": "routing",
+}
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -123,17 +139,18 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="maxent-jax",
         description="JAX Maximum Entropy / Maximum Causal Entropy IRL experiments. Each "
-                    "subcommand runs one experiment on embedded defaults; "
-                    "'maxent-jax SUBCOMMAND --help' lists its options.",
+        "subcommand runs one experiment on embedded defaults; "
+        "'maxent-jax SUBCOMMAND --help' lists its options.",
     )
     p.add_argument("--version", action="version", version=f"maxent-jax {ver}")
     sub = p.add_subparsers(dest="command", metavar="SUBCOMMAND", title="subcommands")
     for name, (module, help_line) in SUBCOMMANDS.items():
-        sp = sub.add_parser(name, help=help_line, description=f"{help_line} ({module}.main)",
-                            add_help=False)
-        sp.add_argument("args", nargs=argparse.REMAINDER,
-                        help=f"options forwarded to {module}.main (see "
-                             f"'maxent-jax {name} --help')")
+        sp = sub.add_parser(name, help=help_line, description=f"{help_line} ({module}.main)", add_help=False)
+        sp.add_argument(
+            "args",
+            nargs=argparse.REMAINDER,
+            help=f"options forwarded to {module}.main (see 'maxent-jax {name} --help')",
+        )
     return p
 
 
@@ -144,11 +161,12 @@ def _load(name: str) -> Callable[[Optional[Sequence[str]]], Optional[int]]:
     except ImportError as e:
         missing = getattr(e, "name", None)
         if missing and (module == missing or module.startswith(missing + ".")):
-            raise SystemExit(f"maxent-jax {name}: the module {module} is not available in this "
-                             f"installation ({e}).")
+            raise SystemExit(f"maxent-jax {name}: the module {module} is not available in this installation ({e}).")
         extra = _EXTRAS.get((missing or "").split(".")[0], "all")
-        raise SystemExit(f"maxent-jax {name}: importing {module} failed: {e}. Install the "
-                         f'missing dependency: pip install "maxent-jax[{extra}]".')
+        raise SystemExit(
+            f"maxent-jax {name}: importing {module} failed: {e}. Install the "
+            f'missing dependency: pip install "maxent-jax[{extra}]".'
+        )
     fn = getattr(mod, "main", None)
     if not callable(fn):
         raise SystemExit(f"maxent-jax {name}: {module} has no main(argv) function")

@@ -36,8 +36,11 @@ def default_features(size: int) -> np.ndarray:
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(prog="maxent-jax gridworld", description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="maxent-jax gridworld",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     parser.add_argument("--size", type=positive_int, default=8, help="grid side length (S = size²), >= 2")
     parser.add_argument("--slip", type=probability, default=0.1, help="probability of moving in another direction")
     parser.add_argument("--demos", type=positive_int, default=200, help="number of demonstrations")
@@ -46,8 +49,14 @@ def main(argv=None) -> dict:
     parser.add_argument("--lr", type=positive_float, default=0.1, help="Adam learning rate")
     parser.add_argument("--method", choices=["causal", "ziebart2008"], default="causal", help="MaxEnt variant")
     parser.add_argument("--seed", type=nonnegative_int, default=0, help="PRNG seed for the demonstrations")
-    parser.add_argument("--weights", type=float, nargs=4, default=(2.0, -1.5, 0.5, 0.3),
-                        metavar=("GOAL", "PUDDLE", "ROW", "COL"), help="the hidden true reward weights")
+    parser.add_argument(
+        "--weights",
+        type=float,
+        nargs=4,
+        default=(2.0, -1.5, 0.5, 0.3),
+        metavar=("GOAL", "PUDDLE", "ROW", "COL"),
+        help="the hidden true reward weights",
+    )
     parser.add_argument("--progress", action="store_true", help="show a progress bar")
     args = parser.parse_args(argv)
     if args.size < 2:  # a 1x1 grid has no move to learn from
@@ -58,8 +67,7 @@ def main(argv=None) -> dict:
     r_true = mdp.features @ theta_true
     opts = dict(horizon=args.horizon, method=args.method)
     expert = mj.soft_value_iteration(mdp, r_true, **opts)
-    demos = mj.sample_demonstrations(jax.random.PRNGKey(args.seed), mdp, expert.policy,
-                                     num_trajectories=args.demos)
+    demos = mj.sample_demonstrations(jax.random.PRNGKey(args.seed), mdp, expert.policy, num_trajectories=args.demos)
     t0 = time.perf_counter()
     result = mj.fit(mdp, demos, steps=args.steps, learning_rate=args.lr, progress=args.progress, **opts)
     jax.block_until_ready(result.params)
@@ -72,8 +80,10 @@ def main(argv=None) -> dict:
         se_note = ""
     except ValueError as err:  # ziebart2008 on slippery grids is not concave; singular designs
         se, se_note = np.full(len(FEATURE_NAMES), np.nan), f"(no standard errors: {err})"
-    print(f"gridworld {args.size}x{args.size}, slip {args.slip}, {args.demos} demonstrations, "
-          f"T = {args.horizon}, method {args.method}; fit: {args.steps} Adam steps in {seconds:.2f} s (compilation included)")
+    print(
+        f"gridworld {args.size}x{args.size}, slip {args.slip}, {args.demos} demonstrations, "
+        f"T = {args.horizon}, method {args.method}; fit: {args.steps} Adam steps in {seconds:.2f} s (compilation included)"
+    )
     print(f"{'feature':>12} {'true':>8} {'learned':>8} {'s.e.':>7}")
     for name, t, w, e in zip(FEATURE_NAMES, np.asarray(theta_true), np.asarray(result.params), se):
         print(f"{name:>12} {t:8.3f} {w:8.3f} {e:7.3f}")
@@ -82,8 +92,14 @@ def main(argv=None) -> dict:
     print(f"mean log-likelihood of the demonstrations: true reward {ll_true:.4f}, learned {ll_fit:.4f}")
     print(f"expected value difference (true reward, hard-optimal policies): {evd:.4f}")
     print(f"final feature-expectation gap: {float(result.history.feature_gap[-1]):.4f}")
-    return dict(theta_true=np.asarray(theta_true), theta=np.asarray(result.params), se=se,
-                ll_true=ll_true, ll_fit=ll_fit, evd=evd)
+    return dict(
+        theta_true=np.asarray(theta_true),
+        theta=np.asarray(result.params),
+        se=se,
+        ll_true=ll_true,
+        ll_fit=ll_fit,
+        evd=evd,
+    )
 
 
 if __name__ == "__main__":

@@ -135,8 +135,9 @@ class Demonstrations:
         if isinstance(index, (int, np.integer)):
             index = slice(index, index + 1) if index != -1 else slice(-1, None)
         pick = lambda x: None if x is None else x[index]  # noqa: E731
-        return self.replace(states=pick(self.states), actions=pick(self.actions),
-                            lengths=pick(self.lengths), goals=pick(self.goals))
+        return self.replace(
+            states=pick(self.states), actions=pick(self.actions), lengths=pick(self.lengths), goals=pick(self.goals)
+        )
 
     @property
     def horizon(self) -> int:

@@ -95,8 +95,11 @@ def segment_length(horizon: int, checkpoint_every, mdp=None, *, batch: int = 1) 
     if checkpoint_every == "auto":
         if mdp is not None and horizon * step_elements(mdp) * batch <= AUTO_STORE_ELEMENTS:
             return None
-        if (mdp is not None and backs_up_per_action(mdp)
-                and horizon * int(mdp.num_states) * batch <= AUTO_STORE_VALUES_ELEMENTS):
+        if (
+            mdp is not None
+            and backs_up_per_action(mdp)
+            and horizon * int(mdp.num_states) * batch <= AUTO_STORE_VALUES_ELEMENTS
+        ):
             return 1
         return max(1, math.isqrt(max(horizon - 1, 0)) + 1)
     if isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, int) or checkpoint_every < 1:
@@ -104,8 +107,23 @@ def segment_length(horizon: int, checkpoint_every, mdp=None, *, batch: int = 1) 
     return checkpoint_every
 
 
-def _one_goal_log_probs(mdp, r_sa, discount, goal, states, actions, step_mask, v_T=None, *, horizon,
-                        method, boundary, receding, every, max_iterations):
+def _one_goal_log_probs(
+    mdp,
+    r_sa,
+    discount,
+    goal,
+    states,
+    actions,
+    step_mask,
+    v_T=None,
+    *,
+    horizon,
+    method,
+    boundary,
+    receding,
+    every,
+    max_iterations,
+):
     """``(Σ_t log π(a_t | s_t) [M], True)`` of M trajectories toward one goal (None: the MDP's
     terminal states). ``states`` ``[M, T + 1]``, ``actions`` / ``step_mask`` ``[M, T]``;
     ``v_T`` ``[S]``: the goal's boundary values when already computed (else computed here).
@@ -140,8 +158,9 @@ def _one_goal_log_probs(mdp, r_sa, discount, goal, states, actions, step_mask, v
             lp = log_policy_at(ops, soft_backup(ops, r_as, v_1, discount, method, v_T, inputs=inputs), s, a)
         lp = lp.reshape(states[:, :-1].shape)
         return jnp.where(step_mask, lp, 0.0).sum(-1), jnp.array(True)
-    lp = finite_log_probs_plain(mdp, r_sa, discount, v_T, states, actions, step_mask, horizon=horizon,
-                                method=method, every=every)
+    lp = finite_log_probs_plain(
+        mdp, r_sa, discount, v_T, states, actions, step_mask, horizon=horizon, method=method, every=every
+    )
     return lp, jnp.array(True)
 
 
@@ -161,8 +180,7 @@ def goal_planes(mdp, goals: Array):
     return ops
 
 
-def _finite_log_probs_goals(mdp, r_sa, discount, goals, v_T, states, actions, step_mask, *, horizon, method,
-                            every):
+def _finite_log_probs_goals(mdp, r_sa, discount, goals, v_T, states, actions, step_mask, *, horizon, method, every):
     """:func:`_one_goal_log_probs` (finite horizon, not receding) for G destinations at once:
     ``goals`` ``[G]``, ``v_T`` ``[G, S]`` their boundaries, ``states`` ``[G, M, T + 1]``,
     ``actions`` / ``step_mask`` ``[G, M, T]`` the trajectories of each; returns ``[G, M]``.
@@ -173,15 +191,27 @@ def _finite_log_probs_goals(mdp, r_sa, discount, goals, v_T, states, actions, st
     pass keeps the goal axis first and re-lays it out around every gather.
     """
     ops = goal_planes(mdp, goals)
-    xs = (jnp.transpose(states[:, :, :horizon], (2, 1, 0)), jnp.transpose(actions, (2, 1, 0)),
-          jnp.transpose(step_mask, (2, 1, 0)))
+    xs = (
+        jnp.transpose(states[:, :, :horizon], (2, 1, 0)),
+        jnp.transpose(actions, (2, 1, 0)),
+        jnp.transpose(step_mask, (2, 1, 0)),
+    )
     # Per action on a sparse MDP, each goal's trajectories are scored from V_{t+1} at their own
     # states (log_policy_from_next on per-column states); on planes, and on a dense MDP (whose
     # continuation at a few states is a row of P times V, per goal), from the step's backup.
     per_column = ops.per_action and not isinstance(mdp, TabularMDP)
     at = None if per_column else _batching.each_column(log_policy_at)
-    lp = log_probs_scan(ops, r_sa.T[..., None], _batching.innermost(v_T), discount, xs, horizon=horizon,
-                        method=method, every=every, policy_at=at)
+    lp = log_probs_scan(
+        ops,
+        r_sa.T[..., None],
+        _batching.innermost(v_T),
+        discount,
+        xs,
+        horizon=horizon,
+        method=method,
+        every=every,
+        policy_at=at,
+    )
     return lp.sum(0).T
 
 
@@ -193,7 +223,8 @@ def _map_goal_chunks(fn, xs, batch_size: int):
     n = -(-G // batch_size)
     pad = n * batch_size - G
     padded = jax.tree_util.tree_map(
-        lambda x: jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])]) if pad else x, xs)
+        lambda x: jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])]) if pad else x, xs
+    )
     chunks = jax.tree_util.tree_map(lambda x: x.reshape((n, batch_size) + x.shape[1:]), padded)
     out = fn(jax.tree_util.tree_map(lambda x: x[0], chunks)) if n == 1 else jax.lax.map(fn, chunks)
     if n == 1:
@@ -201,36 +232,64 @@ def _map_goal_chunks(fn, xs, batch_size: int):
     return jax.tree_util.tree_map(lambda y: y.reshape((n * batch_size,) + y.shape[2:])[:G], out)
 
 
-def _infinite_log_probs(mdp, r_sa, discount, goal, states, actions, step_mask, v_T=None, *, method, tol,
-                        max_iterations):
+def _infinite_log_probs(
+    mdp, r_sa, discount, goal, states, actions, step_mask, v_T=None, *, method, tol, max_iterations
+):
     del v_T  # a finite-horizon boundary
-    sv = soft_infinite(with_goal(mdp, goal)[0], r_sa, discount, method=method, tol=tol,
-                       max_iterations=max_iterations)
+    sv = soft_infinite(with_goal(mdp, goal)[0], r_sa, discount, method=method, tol=tol, max_iterations=max_iterations)
     lp = sv.log_policy[states[:, :-1], actions]
     return jnp.where(step_mask, lp, 0.0).sum(-1), sv.converged
 
 
-@functools.partial(jax.jit, static_argnames=("horizon", "method", "boundary", "receding",
-                                             "checkpoint_every", "goal_batch_size", "mesh", "tol",
-                                             "max_iterations"))
-def log_probs(mdp, r_sa, discount, demos: Demonstrations, groups, *, horizon, method, boundary,
-              receding=False, checkpoint_every="auto", goal_batch_size=1, mesh=None, tol=1e-6,
-              max_iterations=10_000) -> Array:
+@functools.partial(
+    jax.jit,
+    static_argnames=(
+        "horizon",
+        "method",
+        "boundary",
+        "receding",
+        "checkpoint_every",
+        "goal_batch_size",
+        "mesh",
+        "tol",
+        "max_iterations",
+    ),
+)
+def log_probs(
+    mdp,
+    r_sa,
+    discount,
+    demos: Demonstrations,
+    groups,
+    *,
+    horizon,
+    method,
+    boundary,
+    receding=False,
+    checkpoint_every="auto",
+    goal_batch_size=1,
+    mesh=None,
+    tol=1e-6,
+    max_iterations=10_000,
+) -> Array:
     """``([N] log-probabilities, converged)`` of prepared demonstrations (see
     :func:`trajectory_log_probs`; ``converged`` is the infinite-horizon solver's flag, True for a
     finite horizon); ``groups``: :func:`goal_groups` of ``demos`` (None without goals).
     Traceable: ``fit`` calls it inside its jitted loop."""
     if horizon is None:
-        one = functools.partial(_infinite_log_probs, method=method, tol=tol,
-                                max_iterations=max_iterations)
+        one = functools.partial(_infinite_log_probs, method=method, tol=tol, max_iterations=max_iterations)
     else:
-        one = functools.partial(_one_goal_log_probs, horizon=horizon, method=method,
-                                boundary=boundary, receding=receding,
-                                # reverse mode of the map over goals keeps the residuals of
-                                # every goal, so all G count against the budget
-                                every=segment_length(horizon, checkpoint_every, mdp,
-                                                     batch=1 if groups is None else groups.goals.shape[0]),
-                                max_iterations=max_iterations)
+        one = functools.partial(
+            _one_goal_log_probs,
+            horizon=horizon,
+            method=method,
+            boundary=boundary,
+            receding=receding,
+            # reverse mode of the map over goals keeps the residuals of
+            # every goal, so all G count against the budget
+            every=segment_length(horizon, checkpoint_every, mdp, batch=1 if groups is None else groups.goals.shape[0]),
+            max_iterations=max_iterations,
+        )
     if groups is None:
         return one(mdp, r_sa, discount, None, demos.states, demos.actions, demos.step_mask)
 
@@ -240,8 +299,9 @@ def log_probs(mdp, r_sa, discount, demos: Demonstrations, groups, *, horizon, me
         # reverse mode of a lax.scan keeps no custom_jvp / custom_root rule in its forward
         # (primal) part, so a solve inside the map made second-order reverse mode (hessian,
         # jacrev of grad) reach its while_loop. [G, S] values cost little next to the passes.
-        v_T = jax.vmap(lambda g: goal_boundary(mdp, r_sa, discount, boundary, g,
-                                               max_iterations=max_iterations)[1])(groups.goals)
+        v_T = jax.vmap(lambda g: goal_boundary(mdp, r_sa, discount, boundary, g, max_iterations=max_iterations)[1])(
+            groups.goals
+        )
 
     if horizon is not None and not receding and mesh is None and goal_batch_size != 1:
         # Several goals per pass: one batch-innermost pass per chunk of goals.
@@ -252,17 +312,35 @@ def log_probs(mdp, r_sa, discount, demos: Demonstrations, groups, *, horizon, me
 
         def chunk(x):
             goals, members, valid, v_goal = x
-            return _finite_log_probs_goals(mdp, r_sa, discount, goals, v_goal, demos.states[members],
-                                           demos.actions[members], demos.step_mask[members] & valid[..., None],
-                                           horizon=horizon, method=method, every=every)
+            return _finite_log_probs_goals(
+                mdp,
+                r_sa,
+                discount,
+                goals,
+                v_goal,
+                demos.states[members],
+                demos.actions[members],
+                demos.step_mask[members] & valid[..., None],
+                horizon=horizon,
+                method=method,
+                every=every,
+            )
 
         lp = _map_goal_chunks(chunk, (*groups, v_T), G if goal_batch_size is None else goal_batch_size)
         return _goals.scatter_to_trajectories(groups, lp, demos.num_trajectories), jnp.array(True)
 
     def per_goal(x):
         goal, members, valid, v_goal = x
-        return one(mdp, r_sa, discount, goal, demos.states[members], demos.actions[members],
-                   demos.step_mask[members] & valid[:, None], v_goal)
+        return one(
+            mdp,
+            r_sa,
+            discount,
+            goal,
+            demos.states[members],
+            demos.actions[members],
+            demos.step_mask[members] & valid[:, None],
+            v_goal,
+        )
 
     lp, converged = _goals.map_goals(per_goal, (*groups, v_T), batch_size=goal_batch_size, mesh=mesh)
     return _goals.scatter_to_trajectories(groups, lp, demos.num_trajectories), jnp.all(converged)
@@ -274,8 +352,10 @@ def goal_groups(demos: Demonstrations):
     if demos.goals is None:
         return None
     if isinstance(demos.goals, jax.core.Tracer):
-        raise ValueError("Demonstrations.goals must be concrete (not traced) to group trajectories "
-                         "by goal: call log_likelihood / fit outside jit and vmap")
+        raise ValueError(
+            "Demonstrations.goals must be concrete (not traced) to group trajectories "
+            "by goal: call log_likelihood / fit outside jit and vmap"
+        )
     return _goals.group_by_goal(demos.goals)
 
 
@@ -308,8 +388,7 @@ def trajectory_log_probs(
     mesh=None,
 ) -> Array:
     """Σ_t log π_t(a_t | s_t) for each trajectory: ``[N]`` (see :func:`log_likelihood`)."""
-    goal_batch_size = check_likelihood_options(method, boundary, horizon, discount, receding,
-                                               goal_batch_size, mdp)
+    goal_batch_size = check_likelihood_options(method, boundary, horizon, discount, receding, goal_batch_size, mdp)
     if horizon is not None:
         segment_length(horizon, checkpoint_every)
     r_sa = reward_to_sa(mdp, reward)
@@ -320,11 +399,22 @@ def trajectory_log_probs(
         raise ValueError("mesh= splits destinations over devices: it needs Demonstrations(goals=)")
     # boundary="goal" needs a goal: the MDP's terminal states, or the trajectories' own goals.
     check_goal_boundary(mdp, boundary, goal=None if groups is None else demos.goals)
-    lp, converged = log_probs(mdp, r_sa, discount, demos, groups,
-                              horizon=None if horizon is None else int(horizon), method=method,
-                              boundary=boundary, receding=receding,
-                              checkpoint_every=checkpoint_every, goal_batch_size=goal_batch_size,
-                              mesh=mesh, tol=float(tol), max_iterations=int(max_iterations))
+    lp, converged = log_probs(
+        mdp,
+        r_sa,
+        discount,
+        demos,
+        groups,
+        horizon=None if horizon is None else int(horizon),
+        method=method,
+        boundary=boundary,
+        receding=receding,
+        checkpoint_every=checkpoint_every,
+        goal_batch_size=goal_batch_size,
+        mesh=mesh,
+        tol=float(tol),
+        max_iterations=int(max_iterations),
+    )
     if horizon is None:
         warn_unconverged(converged, "trajectory_log_probs", max_iterations, discount)
     return lp
@@ -402,8 +492,20 @@ def log_likelihood(
       >>> bool(mj.log_likelihood(mdp, reward + 0.5 * grad, demos, horizon=4) > ll)
       True
     """
-    return jnp.mean(trajectory_log_probs(mdp, reward, demos, horizon=horizon, discount=discount,
-                                         method=method, boundary=boundary, receding=receding,
-                                         tol=tol, max_iterations=max_iterations,
-                                         goal_batch_size=goal_batch_size,
-                                         checkpoint_every=checkpoint_every, mesh=mesh))
+    return jnp.mean(
+        trajectory_log_probs(
+            mdp,
+            reward,
+            demos,
+            horizon=horizon,
+            discount=discount,
+            method=method,
+            boundary=boundary,
+            receding=receding,
+            tol=tol,
+            max_iterations=max_iterations,
+            goal_batch_size=goal_batch_size,
+            checkpoint_every=checkpoint_every,
+            mesh=mesh,
+        )
+    )

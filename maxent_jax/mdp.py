@@ -124,9 +124,7 @@ class _MDPBase:
         bad = mask & (np.abs(row_sums - 1.0) > _ROW_ATOL)
         if bad.any():
             s, a = V.first_bad(bad)
-            raise ValueError(
-                f"transition probabilities of state {s}, action {a} sum to {row_sums[s, a]:.8g}, not 1"
-            )
+            raise ValueError(f"transition probabilities of state {s}, action {a} sum to {row_sums[s, a]:.8g}, not 1")
 
 
 @pytree_dataclass
@@ -361,8 +359,7 @@ class SparseMDP(_MDPBase):
         a_idx = jnp.arange(A)[None, :, None]
         P = jnp.zeros((S, A, S), self.probabilities.dtype)
         P = P.at[s_idx, a_idx, self.successors].add(self.probabilities)
-        return TabularMDP(P, self.initial, features=self.features, terminal=self.terminal,
-                          action_mask=self.action_mask)
+        return TabularMDP(P, self.initial, features=self.features, terminal=self.terminal, action_mask=self.action_mask)
 
     @classmethod
     def from_edges(
@@ -433,8 +430,14 @@ class SparseMDP(_MDPBase):
             features = state_features
         if initial is None:
             initial = np.full(S, 1.0 / S)
-        mdp = cls(succ[..., None].astype(np.int32), prob[..., None], initial, action_mask=mask,
-                  features=features, terminal=terminal)
+        mdp = cls(
+            succ[..., None].astype(np.int32),
+            prob[..., None],
+            initial,
+            action_mask=mask,
+            features=features,
+            terminal=terminal,
+        )
         return (mdp, edge_index) if return_edge_index else mdp
 
 

@@ -47,5 +47,6 @@ def expected_value_difference(
     opts = dict(horizon=horizon, discount=discount, boundary=boundary)
     best = value_iteration(mdp, true_reward, **opts).policy
     learned = value_iteration(mdp, learned_reward, **opts).policy
-    return (policy_evaluation(mdp, best, true_reward, discount=discount, initial=initial)
-            - policy_evaluation(mdp, learned, true_reward, discount=discount, initial=initial))
+    return policy_evaluation(mdp, best, true_reward, discount=discount, initial=initial) - policy_evaluation(
+        mdp, learned, true_reward, discount=discount, initial=initial
+    )

@@ -63,7 +63,9 @@ def warn_unconverged(converged, what: str, max_iterations: int, discount) -> Non
             f"{what}: the infinite-horizon iteration hit max_iterations={max_iterations} before its "
             f"error bound reached tol (discount {np.asarray(discount).max():.6g}); the result is "
             "not within tol of the fixed point: raise max_iterations or tol",
-            ConvergenceWarning, stacklevel=3)
+            ConvergenceWarning,
+            stacklevel=3,
+        )
 
 
 # --------------------------------------------------------------------------------------------
@@ -102,9 +104,11 @@ def check_goal_boundary(mdp, boundary: str, goal=None) -> None:
         return
     has_goal = term is not None and np.asarray(term).reshape(-1, mdp.num_states).any(-1).all()
     if not has_goal:
-        raise ValueError(f'boundary="{boundary}" needs a goal state: the MDP has no terminal state '
-                         '(give it terminal=[S] with at least one True) and no goal was given, so '
-                         'every path would be impossible')
+        raise ValueError(
+            f'boundary="{boundary}" needs a goal state: the MDP has no terminal state '
+            "(give it terminal=[S] with at least one True) and no goal was given, so "
+            "every path would be impossible"
+        )
 
 
 def reward_to_sa(mdp, reward) -> Array:
@@ -173,8 +177,9 @@ def shortest_path_values(mdp, r_sa, discount, is_goal, *, max_iterations: int) -
     # Undiscounted, S + 1 sweeps settle every best path (see above), and S + 1 iterations solve
     # the tangent system (the greedy map is nilpotent of order <= S); discounted, the iteration
     # converges geometrically and only max_iterations bounds it.
-    cap = jnp.where(jnp.min(jnp.asarray(discount)) >= 1.0,
-                    min(int(max_iterations), int(mdp.num_states) + 1), int(max_iterations))
+    cap = jnp.where(
+        jnp.min(jnp.asarray(discount)) >= 1.0, min(int(max_iterations), int(mdp.num_states) + 1), int(max_iterations)
+    )
 
     def bellman(v):
         return _hard_backup(mdp, r_sa, v, discount, v_goal)[1]
@@ -202,8 +207,7 @@ def shortest_path_values(mdp, r_sa, discount, is_goal, *, max_iterations: int) -
 
         return jax.lax.while_loop(cond, body, (jnp.array(0), v0, jnp.array(True)))[1]
 
-    return jax.lax.custom_root(lambda v: bellman(v) - v, v_goal, solve,
-                               linear_fixed_point_solver(discount, 0.0, cap))
+    return jax.lax.custom_root(lambda v: bellman(v) - v, v_goal, solve, linear_fixed_point_solver(discount, 0.0, cap))
 
 
 def goal_boundary(mdp, r_sa, discount, boundary: str, goal, *, max_iterations: int = 10_000):
@@ -223,8 +227,7 @@ def goal_boundary(mdp, r_sa, discount, boundary: str, goal, *, max_iterations: i
 
 
 @functools.partial(jax.jit, static_argnames=("horizon", "method", "boundary", "max_iterations"))
-def _soft_finite(mdp, r_sa, discount, goal=None, *, horizon, method, boundary,
-                 max_iterations=10_000) -> SoftValues:
+def _soft_finite(mdp, r_sa, discount, goal=None, *, horizon, method, boundary, max_iterations=10_000) -> SoftValues:
     mdp, v_T = goal_boundary(mdp, r_sa, discount, boundary, goal, max_iterations=max_iterations)
     return soft_finite_plain(mdp, r_sa, discount, v_T, horizon=horizon, method=method)
 
@@ -293,13 +296,25 @@ def soft_value_iteration(
     r_sa = reward_to_sa(mdp, reward)
     discount = jnp.asarray(discount, r_sa.dtype)
     if horizon is None:
+
         def one(g):
-            return soft_infinite(with_goal(mdp, g)[0], r_sa, discount, method=method,
-                                 tol=float(tol), max_iterations=int(max_iterations))
+            return soft_infinite(
+                with_goal(mdp, g)[0], r_sa, discount, method=method, tol=float(tol), max_iterations=int(max_iterations)
+            )
     else:
+
         def one(g):
-            return _soft_finite(mdp, r_sa, discount, g, horizon=int(horizon), method=method,
-                                boundary=boundary, max_iterations=int(max_iterations))
+            return _soft_finite(
+                mdp,
+                r_sa,
+                discount,
+                g,
+                horizon=int(horizon),
+                method=method,
+                boundary=boundary,
+                max_iterations=int(max_iterations),
+            )
+
     out = _goals.for_each_goal(one, goal, mdp.num_states, mesh=mesh)
     if horizon is None:
         warn_unconverged(out.converged, "soft_value_iteration", max_iterations, discount)
@@ -331,9 +346,13 @@ def _greedy(mdp, q):
 def _hard(mdp, r_sa, discount, goal=None, *, horizon, boundary, tol, max_iterations) -> Values:
     if horizon is None:
         mdp = with_goal(mdp, goal)[0]
-        v, converged = fixed_point_iterate(lambda v: _hard_backup(mdp, r_sa, v, discount)[1],
-                                           jnp.zeros(mdp.num_states, r_sa.dtype), discount, tol,
-                                           max_iterations)
+        v, converged = fixed_point_iterate(
+            lambda v: _hard_backup(mdp, r_sa, v, discount)[1],
+            jnp.zeros(mdp.num_states, r_sa.dtype),
+            discount,
+            tol,
+            max_iterations,
+        )
         q, v = _hard_backup(mdp, r_sa, v, discount)
         return Values(_greedy(mdp, q), q, v, converged)
     mdp, v_T = goal_boundary(mdp, r_sa, discount, boundary, goal, max_iterations=max_iterations)
@@ -371,8 +390,16 @@ def value_iteration(
     discount = jnp.asarray(discount, r_sa.dtype)
 
     def one(g):
-        return _hard(mdp, r_sa, discount, g, horizon=None if horizon is None else int(horizon),
-                     boundary=boundary, tol=float(tol), max_iterations=int(max_iterations))
+        return _hard(
+            mdp,
+            r_sa,
+            discount,
+            g,
+            horizon=None if horizon is None else int(horizon),
+            boundary=boundary,
+            tol=float(tol),
+            max_iterations=int(max_iterations),
+        )
 
     out = _goals.for_each_goal(one, goal, mdp.num_states, mesh=mesh)
     if horizon is None:

@@ -66,8 +66,7 @@ def _grid_shape(shape, num_states: int, name: str) -> tuple:
     except (TypeError, ValueError):
         raise ValueError(f"{name}: shape must be (height, width), got {shape!r}") from None
     if h < 1 or w < 1 or h * w != num_states:
-        raise ValueError(f"{name}: shape {(h, w)} does not hold {num_states} states "
-                         f"(height * width must equal S)")
+        raise ValueError(f"{name}: shape {(h, w)} does not hold {num_states} states (height * width must equal S)")
     return h, w
 
 
@@ -88,9 +87,19 @@ def _heatmap(ax, grid, *, title, cmap, colorbar, label, vmin=None, vmax=None, an
     return im
 
 
-def plot_reward_grid(reward, shape, *, ax=None, title: str = "reward", cmap: str = "viridis",
-                     action_reduce: str = "max", colorbar: bool = True, annotate: bool = False,
-                     trajectories=None, figsize=(4.5, 4)):
+def plot_reward_grid(
+    reward,
+    shape,
+    *,
+    ax=None,
+    title: str = "reward",
+    cmap: str = "viridis",
+    action_reduce: str = "max",
+    colorbar: bool = True,
+    annotate: bool = False,
+    trajectories=None,
+    figsize=(4.5, 4),
+):
     """Heatmap of a grid world's reward.
 
     Args:
@@ -113,16 +122,14 @@ def plot_reward_grid(reward, shape, *, ax=None, title: str = "reward", cmap: str
         elif action_reduce == "mean":
             r = r.mean(axis=1)
         else:
-            raise ValueError(f"plot_reward_grid: action_reduce must be 'max' or 'mean', got "
-                             f"{action_reduce!r}")
+            raise ValueError(f"plot_reward_grid: action_reduce must be 'max' or 'mean', got {action_reduce!r}")
     elif r.ndim != 1:
         raise ValueError(f"plot_reward_grid: reward must be [S] or [S, A], got shape {r.shape}")
     if not np.all(np.isfinite(r)):
         raise ValueError("plot_reward_grid: reward has NaN or infinite entries")
     h, w = _grid_shape(shape, r.shape[0], "plot_reward_grid")
     ax = _new_axes(ax, figsize)
-    _heatmap(ax, r.reshape(h, w), title=title, cmap=cmap, colorbar=colorbar, label="reward",
-             annotate=annotate)
+    _heatmap(ax, r.reshape(h, w), title=title, cmap=cmap, colorbar=colorbar, label="reward", annotate=annotate)
     if trajectories is not None:
         _draw_grid_paths(ax, trajectories, w, h * w)
     return ax
@@ -144,9 +151,18 @@ def _draw_grid_paths(ax, trajectories, width, num_states):
         ax.plot(row[:1] % width, row[:1] // width, "o", color="white", ms=4)
 
 
-def plot_visitation_grid(visitation, shape, *, ax=None, title: str = "state visitation",
-                         cmap: str = "magma", time: Optional[int] = None, colorbar: bool = True,
-                         log: bool = False, figsize=(4.5, 4)):
+def plot_visitation_grid(
+    visitation,
+    shape,
+    *,
+    ax=None,
+    title: str = "state visitation",
+    cmap: str = "magma",
+    time: Optional[int] = None,
+    colorbar: bool = True,
+    log: bool = False,
+    figsize=(4.5, 4),
+):
     """Heatmap of a grid world's state visitation.
 
     Args:
@@ -163,14 +179,12 @@ def plot_visitation_grid(visitation, shape, *, ax=None, title: str = "state visi
     if d.ndim == 2:
         if time is not None:
             if not -d.shape[0] <= time < d.shape[0]:
-                raise ValueError(f"plot_visitation_grid: time {time} out of range for "
-                                 f"{d.shape[0]} rows")
+                raise ValueError(f"plot_visitation_grid: time {time} out of range for {d.shape[0]} rows")
             d = d[time]
         else:
             d = d.sum(axis=0)
     elif d.ndim != 1:
-        raise ValueError(f"plot_visitation_grid: visitation must be [T + 1, S] or [S], got shape "
-                         f"{d.shape}")
+        raise ValueError(f"plot_visitation_grid: visitation must be [T + 1, S] or [S], got shape {d.shape}")
     elif time is not None:
         raise ValueError("plot_visitation_grid: time needs a [T + 1, S] visitation")
     if not np.all(np.isfinite(d)) or np.any(d < 0):
@@ -180,17 +194,24 @@ def plot_visitation_grid(visitation, shape, *, ax=None, title: str = "state visi
     if log:
         grid = np.log10(grid + 1e-12)
     ax = _new_axes(ax, figsize)
-    _heatmap(ax, grid, title=title, cmap=cmap, colorbar=colorbar,
-             label="log10 expected visits" if log else "expected visits")
+    _heatmap(
+        ax, grid, title=title, cmap=cmap, colorbar=colorbar, label="log10 expected visits" if log else "expected visits"
+    )
     return ax
 
 
 _CURVES = ("loss", "grad_norm", "feature_gap")
 
 
-def plot_training_curves(history, *, axes=None, labels: Optional[Sequence[str]] = None,
-                         fields: Sequence[str] = _CURVES, logy: Sequence[str] = ("grad_norm",),
-                         figsize=None):
+def plot_training_curves(
+    history,
+    *,
+    axes=None,
+    labels: Optional[Sequence[str]] = None,
+    fields: Sequence[str] = _CURVES,
+    logy: Sequence[str] = ("grad_norm",),
+    figsize=None,
+):
     """Training curves of one fit or of a batch of fits (e.g. a sweep).
 
     Args:
@@ -205,6 +226,7 @@ def plot_training_curves(history, *, axes=None, labels: Optional[Sequence[str]] 
       The list of ``Axes`` (one per drawn field); each panel's ``ax.lines[i].get_ydata()`` is run
       ``i``'s curve.
     """
+
     def get(name):
         if isinstance(history, Mapping):
             return history.get(name)
@@ -219,16 +241,14 @@ def plot_training_curves(history, *, axes=None, labels: Optional[Sequence[str]] 
         if arr.ndim == 1:
             arr = arr[None]
         if arr.ndim != 2:
-            raise ValueError(f"plot_training_curves: {name} must be [steps] or [B, steps], got "
-                             f"shape {arr.shape}")
+            raise ValueError(f"plot_training_curves: {name} must be [steps] or [B, steps], got shape {arr.shape}")
         series.append((name, arr))
     if not series:
         raise ValueError(f"plot_training_curves: history has none of the fields {list(fields)}")
     batch = series[0][1].shape[0]
     for name, arr in series:
         if arr.shape[0] != batch:
-            raise ValueError(f"plot_training_curves: {name} has {arr.shape[0]} runs, "
-                             f"{series[0][0]} has {batch}")
+            raise ValueError(f"plot_training_curves: {name} has {arr.shape[0]} runs, {series[0][0]} has {batch}")
     if labels is not None and len(labels) != batch:
         raise ValueError(f"plot_training_curves: {len(labels)} labels for {batch} runs")
     if axes is None:
@@ -243,8 +263,13 @@ def plot_training_curves(history, *, axes=None, labels: Optional[Sequence[str]] 
     for ax, (name, arr) in zip(axes, series):
         steps = np.arange(arr.shape[1])
         for i in range(batch):
-            ax.plot(steps, arr[i], lw=1.2, alpha=0.9 if batch <= 8 else 0.5,
-                    label=None if labels is None else str(labels[i]))
+            ax.plot(
+                steps,
+                arr[i],
+                lw=1.2,
+                alpha=0.9 if batch <= 8 else 0.5,
+                label=None if labels is None else str(labels[i]),
+            )
         ax.set_xlabel("step")
         ax.set_title(name.replace("_", " "))
         if name in logy and np.all(arr[np.isfinite(arr)] > 0):
@@ -254,10 +279,21 @@ def plot_training_curves(history, *, axes=None, labels: Optional[Sequence[str]] 
     return axes[: len(series)]
 
 
-def plot_routes(positions, src, dst, *, ax=None, edge_values=None, routes=None,
-                route_labels: Optional[Sequence[str]] = None, cmap: str = "coolwarm",
-                title: str = "routes", colorbar: bool = True, node_size: float = 6.0,
-                figsize=(6, 5)):
+def plot_routes(
+    positions,
+    src,
+    dst,
+    *,
+    ax=None,
+    edge_values=None,
+    routes=None,
+    route_labels: Optional[Sequence[str]] = None,
+    cmap: str = "coolwarm",
+    title: str = "routes",
+    colorbar: bool = True,
+    node_size: float = 6.0,
+    figsize=(6, 5),
+):
     """A directed road graph coloured by a per-edge value, with routes drawn on top.
 
     Args:
@@ -283,8 +319,7 @@ def plot_routes(positions, src, dst, *, ax=None, edge_values=None, routes=None,
     S = pos.shape[0]
     src, dst = np.asarray(src), np.asarray(dst)
     if src.ndim != 1 or src.shape != dst.shape:
-        raise ValueError(f"plot_routes: src and dst must be [E] of one length, got {src.shape} "
-                         f"and {dst.shape}")
+        raise ValueError(f"plot_routes: src and dst must be [E] of one length, got {src.shape} and {dst.shape}")
     if src.size and (src.dtype.kind not in "iu" or dst.dtype.kind not in "iu"):
         raise ValueError("plot_routes: src and dst must be integer node indices")
     if src.size and (src.min() < 0 or dst.min() < 0 or src.max() >= S or dst.max() >= S):
@@ -312,12 +347,17 @@ def plot_routes(positions, src, dst, *, ax=None, edge_values=None, routes=None,
             raise ValueError(f"plot_routes: {len(route_labels)} labels for {len(routes)} routes")
         for i, route in enumerate(routes):
             r = np.asarray(route)
-            if r.ndim != 1 or r.dtype.kind not in "iu" or (r.size and (r.min() < 0
-                                                                        or r.max() >= S)):
-                raise ValueError(f"plot_routes: route {i} must be a 1-D sequence of node indices "
-                                 f"in [0, {S})")
-            ax.plot(pos[r, 0], pos[r, 1], "-", lw=3, alpha=0.8, zorder=3,
-                    label=None if route_labels is None else route_labels[i])
+            if r.ndim != 1 or r.dtype.kind not in "iu" or (r.size and (r.min() < 0 or r.max() >= S)):
+                raise ValueError(f"plot_routes: route {i} must be a 1-D sequence of node indices in [0, {S})")
+            ax.plot(
+                pos[r, 0],
+                pos[r, 1],
+                "-",
+                lw=3,
+                alpha=0.8,
+                zorder=3,
+                label=None if route_labels is None else route_labels[i],
+            )
         if route_labels is not None:
             ax.legend(fontsize=8)
     ax.autoscale_view()
@@ -326,8 +366,17 @@ def plot_routes(positions, src, dst, *, ax=None, edge_values=None, routes=None,
     return ax
 
 
-def plot_sweep(rows, *, x: str, y: str, hue: Optional[str] = None, ax=None, logx: bool = True,
-               figsize=(5, 3.5), title: Optional[str] = None):
+def plot_sweep(
+    rows,
+    *,
+    x: str,
+    y: str,
+    hue: Optional[str] = None,
+    ax=None,
+    logx: bool = True,
+    figsize=(5, 3.5),
+    title: Optional[str] = None,
+):
     """A sweep metric against one hyperparameter, one line per value of ``hue``.
 
     Points that share ``x`` and ``hue`` (other hyperparameters, seeds, MDPs) are averaged; the
@@ -352,14 +401,17 @@ def plot_sweep(rows, *, x: str, y: str, hue: Optional[str] = None, ax=None, logx
     ax = _new_axes(ax, figsize)
     groups: dict = {}
     for row in rows:
-        groups.setdefault(row[hue] if hue else None, {}).setdefault(float(row[x]), []).append(
-            float(row[y]))
+        groups.setdefault(row[hue] if hue else None, {}).setdefault(float(row[x]), []).append(float(row[y]))
     for key in sorted(groups, key=lambda k: (k is None, k)):
         xs = sorted(groups[key])
         vals = [np.asarray(groups[key][v]) for v in xs]
         mean = np.array([v.mean() for v in vals])
-        ax.plot(xs, mean, "o-", label=None if hue is None else f"{hue}={key:g}"
-                if isinstance(key, (int, float)) else f"{hue}={key}")
+        ax.plot(
+            xs,
+            mean,
+            "o-",
+            label=None if hue is None else f"{hue}={key:g}" if isinstance(key, (int, float)) else f"{hue}={key}",
+        )
         if any(v.size > 1 for v in vals):
             ax.fill_between(xs, [v.min() for v in vals], [v.max() for v in vals], alpha=0.2)
     if logx and all(float(r[x]) > 0 for r in rows):

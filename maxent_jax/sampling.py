@@ -65,22 +65,27 @@ def _check_goal(goal, mdp, num_trajectories):
         raise ValueError("sample_demonstrations: goal must be concrete (call it outside jit)")
     g = np.asarray(goal)
     if g.dtype.kind not in "iu" or g.ndim > 1:
-        raise ValueError(f"sample_demonstrations: goal must be an int or an int array [N], got "
-                         f"{g.dtype} of shape {g.shape}")
+        raise ValueError(
+            f"sample_demonstrations: goal must be an int or an int array [N], got {g.dtype} of shape {g.shape}"
+        )
     if g.ndim == 1 and g.shape != (num_trajectories,):
-        raise ValueError(f"sample_demonstrations: goal [N] must have N = num_trajectories = "
-                         f"{num_trajectories} entries, got shape {g.shape}")
+        raise ValueError(
+            f"sample_demonstrations: goal [N] must have N = num_trajectories = "
+            f"{num_trajectories} entries, got shape {g.shape}"
+        )
     bad = (g < 0) | (g >= mdp.num_states)
     if bad.any():
         i = int(np.argmax(np.atleast_1d(bad)))
         where = f"goal[{i}]" if g.ndim else "goal"
-        raise ValueError(f"sample_demonstrations: {where} = {np.atleast_1d(g)[i]} is out of range "
-                         f"[0, {mdp.num_states})")
+        raise ValueError(
+            f"sample_demonstrations: {where} = {np.atleast_1d(g)[i]} is out of range [0, {mdp.num_states})"
+        )
     return jnp.broadcast_to(jnp.asarray(g, jnp.int32), (num_trajectories,)), g.ndim == 1
 
 
-def sample_demonstrations(key, mdp, policy, *, num_trajectories: int, initial=None,
-                          horizon: int | None = None, goal=None) -> Demonstrations:
+def sample_demonstrations(
+    key, mdp, policy, *, num_trajectories: int, initial=None, horizon: int | None = None, goal=None
+) -> Demonstrations:
     """Sample trajectories from a time-indexed policy ``[T, S, A]`` or a stationary one ``[S, A]``.
 
     Trajectories stop when they reach a terminal state (their ``lengths`` say where), and with
@@ -126,14 +131,24 @@ def sample_demonstrations(key, mdp, policy, *, num_trajectories: int, initial=No
     per_trajectory = per_goal and getattr(policy, "ndim", None) == 4
     if per_trajectory:
         if policy.shape[0] != num_trajectories:
-            raise ValueError(f"sample_demonstrations: a per-trajectory policy [N, T, S, A] needs "
-                             f"N = num_trajectories = {num_trajectories}, got {tuple(policy.shape)}")
+            raise ValueError(
+                f"sample_demonstrations: a per-trajectory policy [N, T, S, A] needs "
+                f"N = num_trajectories = {num_trajectories}, got {tuple(policy.shape)}"
+            )
         if horizon is not None and horizon != policy.shape[1]:
             raise ValueError(f"horizon={horizon} does not match the policy's {policy.shape[1]} steps")
         V.check_policy(mdp, policy[0], 3)
         d0 = V.start_distribution(mdp, initial)
-        s, a, lengths = _rollout(key, mdp, policy, d0, goals, num_trajectories=int(num_trajectories),
-                                 horizon=int(policy.shape[1]), per_trajectory=True)
+        s, a, lengths = _rollout(
+            key,
+            mdp,
+            policy,
+            d0,
+            goals,
+            num_trajectories=int(num_trajectories),
+            horizon=int(policy.shape[1]),
+            per_trajectory=True,
+        )
         return Demonstrations(s, a, lengths, goals=goals)
     stationary = getattr(policy, "ndim", None) == 2
     if stationary:
@@ -149,6 +164,5 @@ def sample_demonstrations(key, mdp, policy, *, num_trajectories: int, initial=No
     if num_trajectories < 1:
         raise ValueError(f"num_trajectories must be positive, got {num_trajectories}")
     d0 = V.start_distribution(mdp, initial)
-    s, a, lengths = _rollout(key, mdp, policy, d0, goals, num_trajectories=int(num_trajectories),
-                             horizon=int(horizon))
+    s, a, lengths = _rollout(key, mdp, policy, d0, goals, num_trajectories=int(num_trajectories), horizon=int(horizon))
     return Demonstrations(s, a, lengths, goals=goals if per_goal else None)

@@ -101,8 +101,7 @@ def shard_batch(tree: Any, mesh: Optional[Mesh] = None, *, axis_name: str = AXIS
     n = _batch_size(tree, "shard_batch")
     k = mesh.shape[axis_name]
     if n % k:
-        raise ValueError(f"shard_batch: batch of {n} does not split over {k} devices; pad it with "
-                         "pad_batch first")
+        raise ValueError(f"shard_batch: batch of {n} does not split over {k} devices; pad it with pad_batch first")
     sharding = NamedSharding(mesh, P(axis_name))
     return jax.tree_util.tree_map(lambda x: jax.device_put(x, sharding), tree)
 
@@ -147,9 +146,14 @@ def _normalise_in_axes(in_axes, nargs: int) -> tuple:
     return in_axes
 
 
-def sharded_vmap(fn: Callable, *, in_axes: Union[int, None, Sequence[Optional[int]]] = 0,
-                 mesh: Optional[Mesh] = None, axis_name: str = AXIS,
-                 batch_size: Optional[int] = None) -> Callable:
+def sharded_vmap(
+    fn: Callable,
+    *,
+    in_axes: Union[int, None, Sequence[Optional[int]]] = 0,
+    mesh: Optional[Mesh] = None,
+    axis_name: str = AXIS,
+    batch_size: Optional[int] = None,
+) -> Callable:
     """``jax.vmap(fn, in_axes)`` with the batch split across the devices of ``mesh``.
 
     Args:
@@ -177,16 +181,17 @@ def sharded_vmap(fn: Callable, *, in_axes: Union[int, None, Sequence[Optional[in
         if batch_size is None:
             local = jax.vmap(fn, in_axes=axes)
         else:
+
             def local(*args):
                 def one(batched):
                     it = iter(batched)
                     return fn(*(next(it) if ax == 0 else a for a, ax in zip(args, axes)))
-                return jax.lax.map(one, tuple(a for a, ax in zip(args, axes) if ax == 0),
-                                   batch_size=batch_size)
+
+                return jax.lax.map(one, tuple(a for a, ax in zip(args, axes) if ax == 0), batch_size=batch_size)
+
         run_mesh, split, out_sharding = _every_process_layout(mesh_, axis_name)
         specs = tuple(P(split) if a == 0 else P() for a in axes)
-        mapped = jax.shard_map(local, mesh=run_mesh, in_specs=specs, out_specs=P(split),
-                               check_vma=False)
+        mapped = jax.shard_map(local, mesh=run_mesh, in_specs=specs, out_specs=P(split), check_vma=False)
         return jax.jit(mapped, out_shardings=out_sharding)
 
     def wrapper(*args):
@@ -194,8 +199,7 @@ def sharded_vmap(fn: Callable, *, in_axes: Union[int, None, Sequence[Optional[in
         batched = [a for a, ax in zip(args, axes) if ax == 0]
         sizes = {_batch_size(a, "sharded_vmap") for a in batched}
         if len(sizes) != 1:
-            raise ValueError(f"sharded_vmap: batched arguments have different sizes "
-                             f"{sorted(sizes)}")
+            raise ValueError(f"sharded_vmap: batched arguments have different sizes {sorted(sizes)}")
         padded = []
         for a, ax in zip(args, axes):
             padded.append(pad_batch(a, k)[0] if ax == 0 else a)

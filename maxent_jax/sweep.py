@@ -45,8 +45,16 @@ from maxent_jax.train import checked_steps, resolve_optimizer
 __all__ = ["sweep", "SweepResult", "GRID_COLUMNS", "METRIC_COLUMNS"]
 
 GRID_COLUMNS = ("mdp", "learning_rate", "l2", "temperature", "seed")
-METRIC_COLUMNS = ("final_loss", "min_loss", "final_grad_norm", "final_feature_gap", "finite",
-                  "train_log_likelihood", "eval_log_likelihood", "evd")
+METRIC_COLUMNS = (
+    "final_loss",
+    "min_loss",
+    "final_grad_norm",
+    "final_feature_gap",
+    "finite",
+    "train_log_likelihood",
+    "eval_log_likelihood",
+    "evd",
+)
 
 
 class SweepResult(NamedTuple):
@@ -101,8 +109,7 @@ class SweepResult(NamedTuple):
         pick = min if mode == "min" else max
         return pick(finite, key=lambda r: r[metric])
 
-    def plot(self, *, x: str = "learning_rate", y: str = "final_loss", hue: Optional[str] = "l2",
-             ax=None, **kwargs):
+    def plot(self, *, x: str = "learning_rate", y: str = "final_loss", hue: Optional[str] = "l2", ax=None, **kwargs):
         """``maxent_jax.plotting.plot_sweep`` of this table; returns the Axes."""
         from maxent_jax.plotting import plot_sweep
 
@@ -112,8 +119,7 @@ class SweepResult(NamedTuple):
 def _values(x, name: str, *, positive: bool = False, nonneg: bool = False) -> np.ndarray:
     arr = np.atleast_1d(np.asarray(x, dtype=np.float64))
     if arr.ndim != 1 or arr.size == 0:
-        raise ValueError(f"sweep: {name} must be a number or a non-empty 1-D sequence, got shape "
-                         f"{arr.shape}")
+        raise ValueError(f"sweep: {name} must be a number or a non-empty 1-D sequence, got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"sweep: {name} has NaN or infinite values: {arr.tolist()}")
     if positive and np.any(arr <= 0):
@@ -126,8 +132,7 @@ def _values(x, name: str, *, positive: bool = False, nonneg: bool = False) -> np
 def _seeds(seeds) -> np.ndarray:
     arr = np.atleast_1d(np.asarray(seeds))
     if arr.ndim != 1 or arr.size == 0 or arr.dtype.kind not in "iu":
-        raise ValueError(f"sweep: seeds must be an int or a non-empty 1-D sequence of ints, got "
-                         f"{seeds!r}")
+        raise ValueError(f"sweep: seeds must be an int or a non-empty 1-D sequence of ints, got {seeds!r}")
     if np.any(arr < 0) or np.any(arr >= 2**32):
         raise ValueError(f"sweep: seeds must lie in [0, 2**32), got {arr.tolist()}")
     return arr.astype(np.uint32)
@@ -140,8 +145,10 @@ def _stack(items: Sequence[Any], what: str):
     shapes = [[np.shape(x) for x in jax.tree_util.tree_leaves(t)] for t in items]
     for i, s in enumerate(shapes):
         if s != shapes[0]:
-            raise ValueError(f"sweep: {what} {i} has array shapes {s}, {what} 0 has {shapes[0]}; "
-                             f"a sweep over several {what}s needs one shape")
+            raise ValueError(
+                f"sweep: {what} {i} has array shapes {s}, {what} 0 has {shapes[0]}; "
+                f"a sweep over several {what}s needs one shape"
+            )
     return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *items)
 
 
@@ -155,8 +162,7 @@ def _model_and_params(reward_model, params, mdp):
         reward_model = mj.linear_reward()
     elif not isinstance(reward_model, mj.RewardModel):
         if not callable(reward_model):
-            raise ValueError("sweep: reward_model must be a RewardModel or a callable "
-                             "reward_fn(params, features)")
+            raise ValueError("sweep: reward_model must be a RewardModel or a callable reward_fn(params, features)")
         if params is None:
             raise ValueError("sweep: a plain reward_fn(params, features) needs initial params=")
         reward_model = mj.RewardModel(None, reward_model)
@@ -175,14 +181,29 @@ def _chunk_size(steps: int, chunk_steps: Optional[int], progress: bool) -> int:
     return chunking(steps, progress)
 
 
-def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, temperature=1.0,
-          seeds=0, steps: int = 200, method: Literal["causal", "ziebart2008"] = "causal",
-          boundary: Literal["fixed", "goal", "shortest_path"] = "fixed",
-          discount=1.0, reward_model=None, params=None,
-          optimizer: optax.GradientTransformation | Literal["adam", "lbfgs"] | None = None,
-          gradient: Literal["likelihood", "feature_matching"] = "likelihood", true_reward=None,
-          eval_demos=None, mesh=None, chunk_steps: Optional[int] = None,
-          progress: bool = False) -> SweepResult:
+def sweep(
+    mdp,
+    demos,
+    *,
+    horizon: Optional[int],
+    learning_rate=0.05,
+    l2=0.0,
+    temperature=1.0,
+    seeds=0,
+    steps: int = 200,
+    method: Literal["causal", "ziebart2008"] = "causal",
+    boundary: Literal["fixed", "goal", "shortest_path"] = "fixed",
+    discount=1.0,
+    reward_model=None,
+    params=None,
+    optimizer: optax.GradientTransformation | Literal["adam", "lbfgs"] | None = None,
+    gradient: Literal["likelihood", "feature_matching"] = "likelihood",
+    true_reward=None,
+    eval_demos=None,
+    mesh=None,
+    chunk_steps: Optional[int] = None,
+    progress: bool = False,
+) -> SweepResult:
     """Fit the full grid learning_rate x l2 x temperature x seeds (x MDPs) as one compiled vmap.
 
     Args:
@@ -238,8 +259,7 @@ def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, tem
             return None
         if many:
             if not isinstance(x, (list, tuple)) or len(x) != len(mdps):
-                raise ValueError(f"sweep: with {len(mdps)} MDPs, {name} must be a list of "
-                                 f"{len(mdps)}")
+                raise ValueError(f"sweep: with {len(mdps)} MDPs, {name} must be a list of {len(mdps)}")
             return list(x)
         if isinstance(x, (list, tuple)) and name != "true_reward":
             raise ValueError(f"sweep: {name} is a list but mdp is a single MDP")
@@ -252,8 +272,10 @@ def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, tem
     optimizer = resolve_optimizer(optimizer, "sweep")
     if optimizer is not None:
         if lrs.size > 1:
-            raise ValueError("sweep: learning_rate is Adam's, the default optimizer's: with "
-                             "optimizer= give one value (or sweep optimizers in a loop)")
+            raise ValueError(
+                "sweep: learning_rate is Adam's, the default optimizer's: with "
+                "optimizer= give one value (or sweep optimizers in a loop)"
+            )
 
     # Eager checks on concrete inputs, and demonstrations padded to one horizon, before tracing.
     def prepared(m, d, what, i):
@@ -266,9 +288,11 @@ def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, tem
     demos_l = [prepared(m, d, "demos", i) for i, (m, d) in enumerate(zip(mdps, demos_l))]
     if any(getattr(d, "goals", None) is not None for d in demos_l + list(eval_l or [])):
         # fit groups trajectories by goal on the host, which a vmapped fit cannot do
-        raise ValueError("sweep: Demonstrations(goals=) are not supported (the grid runs fit under "
-                         "vmap, and grouping trajectories by goal needs concrete goals): call fit "
-                         "once per grid point")
+        raise ValueError(
+            "sweep: Demonstrations(goals=) are not supported (the grid runs fit under "
+            "vmap, and grouping trajectories by goal needs concrete goals): call fit "
+            "once per grid point"
+        )
     if eval_l is not None:
         eval_l = [prepared(m, d, "eval_demos", i) for i, (m, d) in enumerate(zip(mdps, eval_l))]
     if true_l is not None:
@@ -285,18 +309,23 @@ def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, tem
     }
     B = len(combos)
     dtype = mj._validation.float_dtype()
-    hyper = (jnp.asarray(grid["learning_rate"], dtype), jnp.asarray(grid["l2"], dtype),
-             jnp.asarray(grid["temperature"], dtype))
+    hyper = (
+        jnp.asarray(grid["learning_rate"], dtype),
+        jnp.asarray(grid["l2"], dtype),
+        jnp.asarray(grid["temperature"], dtype),
+    )
     keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(grid["seed"], jnp.uint32))
 
     if many:
-        env = (_stack(mdps, "MDP"), _stack(demos_l, "Demonstrations"),
-               None if eval_l is None else _stack(eval_l, "Demonstrations"),
-               None if true_l is None else _stack(true_l, "true reward"))
+        env = (
+            _stack(mdps, "MDP"),
+            _stack(demos_l, "Demonstrations"),
+            None if eval_l is None else _stack(eval_l, "Demonstrations"),
+            None if true_l is None else _stack(true_l, "true reward"),
+        )
         idx = jnp.asarray(grid["mdp"], jnp.int32)
     else:
-        env = (mdps[0], demos_l[0], None if eval_l is None else eval_l[0],
-               None if true_l is None else true_l[0])
+        env = (mdps[0], demos_l[0], None if eval_l is None else eval_l[0], None if true_l is None else true_l[0])
         idx = jnp.zeros((B,), jnp.int32)
 
     # fit's own option checks, eagerly, before the (expensive) batched compile.
@@ -314,16 +343,15 @@ def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, tem
     # The discount is compiled in as a constant (a traced discount makes XLA's programs ~2x
     # slower on CPU, measured with benchmarks/sweep.py).
     # an equal optimizer built anew (optax.lbfgs() inline) finds the same compiled programs
-    init_fn, chunk_fn, eval_fn = _compiled(reward_model, many, horizon, method, boundary,
-                                           gradient, chunk, mesh, float(d),
-                                           optimizer_key(optimizer))
+    init_fn, chunk_fn, eval_fn = _compiled(
+        reward_model, many, horizon, method, boundary, gradient, chunk, mesh, float(d), optimizer_key(optimizer)
+    )
     params, opt_state = init_fn(hyper[0], keys, idx, env, params)
     histories = []
     bar = progress_bar(steps, f"sweep ({B} fits)") if progress else None
     try:
         for i in range(steps // chunk):
-            params, opt_state, hist = chunk_fn(params, opt_state, hyper[0], hyper[1], hyper[2],
-                                               idx, env)
+            params, opt_state, hist = chunk_fn(params, opt_state, hyper[0], hyper[1], hyper[2], idx, env)
             histories.append(hist)
             if bar is not None:
                 jax.block_until_ready(hist)
@@ -339,8 +367,7 @@ def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, tem
         del grid["learning_rate"]
     rows = []
     for b in range(B):
-        row = {c: (int(grid[c][b]) if c in ("mdp", "seed") else float(grid[c][b]))
-               for c in GRID_COLUMNS if c in grid}
+        row = {c: (int(grid[c][b]) if c in ("mdp", "seed") else float(grid[c][b])) for c in GRID_COLUMNS if c in grid}
         loss = np.asarray(host["history"].loss[b])
         row["final_loss"] = float(loss[-1])
         row["min_loss"] = float(np.min(loss)) if np.all(np.isfinite(loss)) else float("nan")
@@ -353,13 +380,22 @@ def sweep(mdp, demos, *, horizon: Optional[int], learning_rate=0.05, l2=0.0, tem
                 # last parameters evaluate to
                 row[k] = float(host[k][b]) if row["finite"] else float("nan")
         rows.append(row)
-    return SweepResult(rows=rows, params=params, reward=ev["reward"], history=history,
-                       opt_state=opt_state, grid=grid)
+    return SweepResult(rows=rows, params=params, reward=ev["reward"], history=history, opt_state=opt_state, grid=grid)
 
 
 @functools.lru_cache(maxsize=64)
-def _compiled(reward_model, many: bool, horizon, method: str, boundary: str, gradient: str,
-              chunk: int, mesh, discount: float, optimizer=None):
+def _compiled(
+    reward_model,
+    many: bool,
+    horizon,
+    method: str,
+    boundary: str,
+    gradient: str,
+    chunk: int,
+    mesh,
+    discount: float,
+    optimizer=None,
+):
     """The three batched programs of a sweep configuration (cached: repeated sweeps of one
     configuration and shape do not recompile)."""
     import maxent_jax as mj
@@ -384,22 +420,31 @@ def _compiled(reward_model, many: bool, horizon, method: str, boundary: str, gra
 
     def chunk_point(params, opt_state, lr, l2_, temp, i, env):
         m, d, _, _ = select(env, i)
-        res = mj.fit(m, d, reward_model=scaled(temp), params=params, opt_state=opt_state,
-                     learning_rate=lr, l2=l2_, steps=chunk, discount=discount, optimizer=optimizer,
-                     implicit=False, **fit_opts)  # one chunk of the steps, not an optimum
+        res = mj.fit(
+            m,
+            d,
+            reward_model=scaled(temp),
+            params=params,
+            opt_state=opt_state,
+            learning_rate=lr,
+            l2=l2_,
+            steps=chunk,
+            discount=discount,
+            optimizer=optimizer,
+            implicit=False,
+            **fit_opts,
+        )  # one chunk of the steps, not an optimum
         return res.params, res.opt_state, res.history
 
     def eval_point(params, temp, i, env):
         m, d, ed, tr = select(env, i)
         reward = reward_model.apply(params, m.features) / temp
         opts = dict(horizon=horizon, method=method, boundary=boundary, discount=discount)
-        out = {"reward": reward,
-               "train_log_likelihood": mj.log_likelihood(m, reward, d, **opts)}
+        out = {"reward": reward, "train_log_likelihood": mj.log_likelihood(m, reward, d, **opts)}
         if ed is not None:
             out["eval_log_likelihood"] = mj.log_likelihood(m, reward, ed, **opts)
         if tr is not None:
-            out["evd"] = mj.expected_value_difference(m, tr, reward, horizon=horizon,
-                                                      discount=discount)
+            out["evd"] = mj.expected_value_difference(m, tr, reward, horizon=horizon, discount=discount)
         # a non-finite reward scores NaN, whatever the engine makes of it
         ok = jnp.all(jnp.isfinite(reward))
         return {k: v if k == "reward" else jnp.where(ok, v, jnp.nan) for k, v in out.items()}
@@ -407,9 +452,14 @@ def _compiled(reward_model, many: bool, horizon, method: str, boundary: str, gra
     from maxent_jax import _batched_fit
     from maxent_jax.likelihood import segment_length
 
-    batched = (not many and mesh is None and horizon is not None
-               and _batched_fit.covers(kind="demos", groups=None, horizon=horizon, gradient=gradient,
-                                       optimizer=optimizer, ll_opts=()))
+    batched = (
+        not many
+        and mesh is None
+        and horizon is not None
+        and _batched_fit.covers(
+            kind="demos", groups=None, horizon=horizon, gradient=gradient, optimizer=optimizer, ll_opts=()
+        )
+    )
 
     if batched:
         # One shared MDP: the grid's fits run on the explicit-batch kernels (maxent_jax.batched),
@@ -423,12 +473,28 @@ def _compiled(reward_model, many: bool, horizon, method: str, boundary: str, gra
             d = prepare(m, d, horizon)
             g = jnp.asarray(discount, lr.dtype)
             params, opt_state, hist = _batched_fit.run(
-                params, opt_state, m, d, empirical_sa(m, d, horizon, g), lr, l2_, g, 1.0 / temp,
-                apply_fn=reward_model.apply, optimizer=opt_key, horizon=horizon, method=method, boundary=boundary,
-                num_steps=chunk, max_iterations=10_000, every=segment_length(horizon, "auto", m))
+                params,
+                opt_state,
+                m,
+                d,
+                empirical_sa(m, d, horizon, g),
+                lr,
+                l2_,
+                g,
+                1.0 / temp,
+                apply_fn=reward_model.apply,
+                optimizer=opt_key,
+                horizon=horizon,
+                method=method,
+                boundary=boundary,
+                num_steps=chunk,
+                max_iterations=10_000,
+                every=segment_length(horizon, "auto", m),
+            )
             return params, opt_state, mj.History(*hist)
 
     if mesh is None:
+
         def vm(fn, in_axes):
             return jax.jit(jax.vmap(fn, in_axes=in_axes))
     else:
@@ -437,6 +503,8 @@ def _compiled(reward_model, many: bool, horizon, method: str, boundary: str, gra
         def vm(fn, in_axes):
             return sharded_vmap(fn, in_axes=in_axes, mesh=mesh)
 
-    return (vm(init_point, (0, 0, 0, None, None)),
-            batched_chunk if batched else vm(chunk_point, (0, 0, 0, 0, 0, 0, None)),
-            vm(eval_point, (0, 0, 0, None)))
+    return (
+        vm(init_point, (0, 0, 0, None, None)),
+        batched_chunk if batched else vm(chunk_point, (0, 0, 0, 0, 0, 0, None)),
+        vm(eval_point, (0, 0, 0, None)),
+    )

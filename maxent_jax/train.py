@@ -87,12 +87,15 @@ def resolve_optimizer(optimizer, where: str = "fit") -> Optional[optax.GradientT
             return None
         if optimizer == "lbfgs":
             return optax.lbfgs()
-        raise ValueError(f"{where}: optimizer must be an optax GradientTransformation or one of "
-                         f"{OPTIMIZERS}, got {optimizer!r}")
+        raise ValueError(
+            f"{where}: optimizer must be an optax GradientTransformation or one of {OPTIMIZERS}, got {optimizer!r}"
+        )
     if not isinstance(optimizer, optax.GradientTransformation):
-        raise ValueError(f"{where}: optimizer must be an optax GradientTransformation (e.g. "
-                         f"optax.adam(0.05), optax.lbfgs()) or one of {OPTIMIZERS}, got "
-                         f"{type(optimizer).__name__}")
+        raise ValueError(
+            f"{where}: optimizer must be an optax GradientTransformation (e.g. "
+            f"optax.adam(0.05), optax.lbfgs()) or one of {OPTIMIZERS}, got "
+            f"{type(optimizer).__name__}"
+        )
     return optimizer
 
 
@@ -150,19 +153,23 @@ def _warn_if_restarts_disagree(loss) -> Optional[Array]:
     """``max - min`` of the finite final losses (NaN if none is finite); warns eagerly when they
     disagree."""
     finite = jnp.isfinite(loss)
-    spread = jnp.where(finite.any(), jnp.max(jnp.where(finite, loss, -jnp.inf))
-                       - jnp.min(jnp.where(finite, loss, jnp.inf)), jnp.nan)
+    spread = jnp.where(
+        finite.any(), jnp.max(jnp.where(finite, loss, -jnp.inf)) - jnp.min(jnp.where(finite, loss, jnp.inf)), jnp.nan
+    )
     if V.is_concrete(loss):
         lo = float(jnp.min(jnp.where(finite, loss, jnp.inf)))
         if np.isfinite(float(spread)) and float(spread) > RESTARTS_RTOL * max(1.0, abs(lo)):
             import warnings
 
             vals = ", ".join(f"{float(x):.6g}" for x in np.asarray(loss))
-            warnings.warn(f"fit: the {len(vals.split(', '))} restarts ended at different objectives "
-                          f"({vals}; spread {float(spread):.3g}): the objective has several local "
-                          "optima or the starts have not converged; the best is returned, and more "
-                          "restarts (or a larger restart_scale) may find a better one",
-                          RestartsWarning, stacklevel=4)  # fit -> _optimise -> here
+            warnings.warn(
+                f"fit: the {len(vals.split(', '))} restarts ended at different objectives "
+                f"({vals}; spread {float(spread):.3g}): the objective has several local "
+                "optima or the starts have not converged; the best is returned, and more "
+                "restarts (or a larger restart_scale) may find a better one",
+                RestartsWarning,
+                stacklevel=4,
+            )  # fit -> _optimise -> here
     return spread
 
 
@@ -182,8 +189,14 @@ class FitResult(NamedTuple):
 KINDS = ("state", "state_action")
 
 
-def demonstration_occupancy(mdp, demos: Demonstrations, *, horizon: Optional[int], discount=1.0,
-                            kind: Literal["state", "state_action"] = "state") -> Array:
+def demonstration_occupancy(
+    mdp,
+    demos: Demonstrations,
+    *,
+    horizon: Optional[int],
+    discount=1.0,
+    kind: Literal["state", "state_action"] = "state",
+) -> Array:
     """The demonstrations' (discounted) occupancy measure, per trajectory.
 
     ``kind="state"``: ``[S]``, Σ_t γ^t [s_t = s] over t = 0..T (T + 1 rows, the state reached after
@@ -206,8 +219,16 @@ def demonstration_occupancy(mdp, demos: Demonstrations, *, horizon: Optional[int
 def _expected(mdp, r_sa, d0, *, kind, horizon, discount, method, boundary, tol, max_iterations):
     """The model's discounted occupancy (``[S]`` over T + 1 rows for ``kind="state"``, ``[S, A]``
     over the T decisions otherwise) and the soft values it came from."""
-    sv = soft_value_iteration(mdp, r_sa, horizon=horizon, discount=discount, method=method,
-                              boundary=boundary, tol=tol, max_iterations=max_iterations)
+    sv = soft_value_iteration(
+        mdp,
+        r_sa,
+        horizon=horizon,
+        discount=discount,
+        method=method,
+        boundary=boundary,
+        tol=tol,
+        max_iterations=max_iterations,
+    )
     if horizon is None:
         occ = discounted_occupancy if kind == "state" else discounted_state_action_occupancy
         return occ(mdp, sv.policy, discount=discount, initial=d0), sv
@@ -236,8 +257,9 @@ def _state_form(mdp, r_s, d0, *, horizon, discount, method, boundary, tol, max_i
     if horizon is None:
         into_terminal = mdp.expected_next(jnp.where(term, r_s, 0.0))
         shaped = r_s[:, None] + discount / (1 - discount) * into_terminal
-        sv = soft_value_iteration(mdp, shaped, horizon=None, discount=discount, method=method,
-                                  tol=tol, max_iterations=max_iterations)
+        sv = soft_value_iteration(
+            mdp, shaped, horizon=None, discount=discount, method=method, tol=tol, max_iterations=max_iterations
+        )
         w0 = jnp.where(term, r_s / (1 - discount), sv.v)
         return discounted_occupancy(mdp, sv.policy, discount=discount, initial=d0), w0
     r_sa = reward_to_sa(mdp, r_s)
@@ -254,8 +276,23 @@ def _state_form(mdp, r_s, d0, *, horizon, discount, method, boundary, tol, max_i
     return (discount ** jnp.arange(horizon + 1)) @ d, w0
 
 
-def _objective(mdp, demos, discount, l2, groups=None, *, apply_fn, horizon, method, boundary,
-               gradient, kind, tol, max_iterations, ll_opts=()):
+def _objective(
+    mdp,
+    demos,
+    discount,
+    l2,
+    groups=None,
+    *,
+    apply_fn,
+    horizon,
+    method,
+    boundary,
+    gradient,
+    kind,
+    tol,
+    max_iterations,
+    ll_opts=(),
+):
     """``params -> (loss, grads, feature_gap)``: the one definition of what ``fit`` optimises.
 
     ``kind`` is ``"demos"`` (``demos`` is :class:`Demonstrations`) or a :data:`KINDS` entry
@@ -264,8 +301,9 @@ def _objective(mdp, demos, discount, l2, groups=None, *, apply_fn, horizon, meth
     (receding, goal_batch_size, checkpoint_every, mesh) as a tuple of pairs.
     """
     features = mdp.features
-    opts = dict(horizon=horizon, discount=discount, method=method, boundary=boundary, tol=tol,
-                max_iterations=max_iterations)
+    opts = dict(
+        horizon=horizon, discount=discount, method=method, boundary=boundary, tol=tol, max_iterations=max_iterations
+    )
     if kind == "demos":
         d0 = demos.initial_distribution(mdp.num_states)
         emp = empirical_sa(mdp, demos, horizon, discount)
@@ -288,9 +326,21 @@ def _objective(mdp, demos, discount, l2, groups=None, *, apply_fn, horizon, meth
     ll_opts = dict(ll_opts)
 
     def neg_ll_r(r_sa):
-        return -jnp.mean(log_probs(mdp, r_sa, discount, demos, groups, horizon=horizon,
-                                   method=method, boundary=boundary, tol=tol,
-                                   max_iterations=max_iterations, **ll_opts)[0])
+        return -jnp.mean(
+            log_probs(
+                mdp,
+                r_sa,
+                discount,
+                demos,
+                groups,
+                horizon=horizon,
+                method=method,
+                boundary=boundary,
+                tol=tol,
+                max_iterations=max_iterations,
+                **ll_opts,
+            )[0]
+        )
 
     def neg_ll(p):
         return neg_ll_r(reward_of(p))
@@ -332,16 +382,59 @@ def _objective(mdp, demos, discount, l2, groups=None, *, apply_fn, horizon, meth
 
 @functools.partial(
     jax.jit,
-    static_argnames=("apply_fn", "optimizer", "horizon", "method", "boundary", "gradient", "kind",
-                     "num_steps", "tol", "max_iterations", "ll_opts"),
+    static_argnames=(
+        "apply_fn",
+        "optimizer",
+        "horizon",
+        "method",
+        "boundary",
+        "gradient",
+        "kind",
+        "num_steps",
+        "tol",
+        "max_iterations",
+        "ll_opts",
+    ),
 )
-def _run(params, opt_state, mdp, demos, learning_rate, l2, discount, groups=None, *, apply_fn,
-         optimizer, horizon, method, boundary, gradient, kind, num_steps, tol, max_iterations,
-         ll_opts=()):
+def _run(
+    params,
+    opt_state,
+    mdp,
+    demos,
+    learning_rate,
+    l2,
+    discount,
+    groups=None,
+    *,
+    apply_fn,
+    optimizer,
+    horizon,
+    method,
+    boundary,
+    gradient,
+    kind,
+    num_steps,
+    tol,
+    max_iterations,
+    ll_opts=(),
+):
     opt = unwrap(optimizer) if optimizer is not None else optax.adam(learning_rate)
-    objective = _objective(mdp, demos, discount, l2, groups, apply_fn=apply_fn, horizon=horizon,
-                           method=method, boundary=boundary, gradient=gradient, kind=kind, tol=tol,
-                           max_iterations=max_iterations, ll_opts=ll_opts)
+    objective = _objective(
+        mdp,
+        demos,
+        discount,
+        l2,
+        groups,
+        apply_fn=apply_fn,
+        horizon=horizon,
+        method=method,
+        boundary=boundary,
+        gradient=gradient,
+        kind=kind,
+        tol=tol,
+        max_iterations=max_iterations,
+        ll_opts=ll_opts,
+    )
 
     def value_fn(p):
         return objective(p)[0]
@@ -375,20 +468,29 @@ def _all_finite(tree) -> Array:
     return jnp.all(jnp.asarray([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)]))
 
 
-_STATIC = ("apply_fn", "horizon", "method", "boundary", "gradient", "kind", "tol", "max_iterations",
-           "ll_opts")
+_STATIC = ("apply_fn", "horizon", "method", "boundary", "gradient", "kind", "tol", "max_iterations", "ll_opts")
 
 
 def _batched_options(static, mdp):
     """The keyword arguments of the explicit-batch loop (``_batched_fit``) for ``static`` on
     ``mdp``, or None where it does not cover the configuration."""
-    if not _batched_fit.covers(kind=static["kind"], groups=None, horizon=static["horizon"],
-                               gradient=static["gradient"], optimizer=unwrap(static.get("optimizer")),
-                               ll_opts=static["ll_opts"]):
+    if not _batched_fit.covers(
+        kind=static["kind"],
+        groups=None,
+        horizon=static["horizon"],
+        gradient=static["gradient"],
+        optimizer=unwrap(static.get("optimizer")),
+        ll_opts=static["ll_opts"],
+    ):
         return None
-    return dict(apply_fn=static["apply_fn"], horizon=static["horizon"], method=static["method"],
-                boundary=static["boundary"], max_iterations=static["max_iterations"],
-                every=_batched_fit.every_of(static["horizon"], static["ll_opts"], mdp))
+    return dict(
+        apply_fn=static["apply_fn"],
+        horizon=static["horizon"],
+        method=static["method"],
+        boundary=static["boundary"],
+        max_iterations=static["max_iterations"],
+        every=_batched_fit.every_of(static["horizon"], static["ll_opts"], mdp),
+    )
 
 
 @functools.partial(jax.jit, static_argnames=("optimizer", "num_steps") + _STATIC)
@@ -398,11 +500,23 @@ def _run_restarts(params, opt_state, mdp, demos, learning_rate, l2, discount, gr
     opts = _batched_options(static, mdp) if groups is None else None
     if opts is not None:
         params, opt_state, hist = _batched_fit.run(
-            params, opt_state, mdp, demos, empirical_sa(mdp, demos, static["horizon"], discount), learning_rate,
-            l2, discount, 1.0, optimizer=static["optimizer"], num_steps=static["num_steps"], **opts)
+            params,
+            opt_state,
+            mdp,
+            demos,
+            empirical_sa(mdp, demos, static["horizon"], discount),
+            learning_rate,
+            l2,
+            discount,
+            1.0,
+            optimizer=static["optimizer"],
+            num_steps=static["num_steps"],
+            **opts,
+        )
         return params, opt_state, History(*hist)
-    return jax.vmap(lambda p, s: _run(p, s, mdp, demos, learning_rate, l2, discount, groups,
-                                      **static))(params, opt_state)
+    return jax.vmap(lambda p, s: _run(p, s, mdp, demos, learning_rate, l2, discount, groups, **static))(
+        params, opt_state
+    )
 
 
 def _clear_compiled_loops() -> None:
@@ -474,14 +588,39 @@ def loss_and_grad(
     your own loop (imitation's ``MCEIRL._train_step``).
     """
     mdp, demos, kind, reward_model, params, groups, ll_opts = setup(
-        mdp, demos, horizon=horizon, method=method, boundary=boundary, discount=discount,
-        reward_model=reward_model, params=params, gradient=gradient, key=None, receding=receding,
-        goal_batch_size=goal_batch_size, checkpoint_every=checkpoint_every, mesh=mesh)
+        mdp,
+        demos,
+        horizon=horizon,
+        method=method,
+        boundary=boundary,
+        discount=discount,
+        reward_model=reward_model,
+        params=params,
+        gradient=gradient,
+        key=None,
+        receding=receding,
+        goal_batch_size=goal_batch_size,
+        checkpoint_every=checkpoint_every,
+        mesh=mesh,
+    )
     dtype = V.float_dtype()
-    return _loss_and_grad(params, mdp, demos, jnp.asarray(l2, dtype), jnp.asarray(discount, dtype),
-                          groups, apply_fn=reward_model.apply, horizon=horizon, method=method,
-                          boundary=boundary, gradient=gradient, kind=kind, tol=float(tol),
-                          max_iterations=int(max_iterations), ll_opts=ll_opts)
+    return _loss_and_grad(
+        params,
+        mdp,
+        demos,
+        jnp.asarray(l2, dtype),
+        jnp.asarray(discount, dtype),
+        groups,
+        apply_fn=reward_model.apply,
+        horizon=horizon,
+        method=method,
+        boundary=boundary,
+        gradient=gradient,
+        kind=kind,
+        tol=float(tol),
+        max_iterations=int(max_iterations),
+        ll_opts=ll_opts,
+    )
 
 
 def checked_steps(steps, where: str = "fit") -> int:
@@ -501,8 +640,9 @@ def check_learning_rate(learning_rate, where: str = "fit") -> None:
     except (TypeError, ValueError):
         raise ValueError(f"{where}: learning_rate must be a number > 0, got {learning_rate!r}") from None
     if lr.size == 0 or not np.all(np.isfinite(lr)) or np.any(lr <= 0):
-        raise ValueError(f"{where}: learning_rate must be finite and > 0, got "
-                         f"{lr.tolist() if lr.ndim else float(lr)!r}")
+        raise ValueError(
+            f"{where}: learning_rate must be finite and > 0, got {lr.tolist() if lr.ndim else float(lr)!r}"
+        )
 
 
 def _tracers_in(fn) -> bool:
@@ -555,15 +695,17 @@ def _raise_if_not_finite(history: History, offset: int, restart: Optional[int] =
     idx = V.first_bad(~ok)
     where = f"restart {idx[0]}, step {offset + idx[-1]}" if ok.ndim == 2 else f"step {offset + idx[-1]}"
     loss = np.asarray(history.loss)[idx]
-    raise ValueError(f"fit: the loss, the gradient or the parameters became non-finite at {where} "
-                     f"(loss {loss:.6g}); lower the learning rate, add l2, or rescale the features")
+    raise ValueError(
+        f"fit: the loss, the gradient or the parameters became non-finite at {where} "
+        f"(loss {loss:.6g}); lower the learning rate, add l2, or rescale the features"
+    )
 
 
 def _restart_starts(base, key, restarts: int, scale: float):
     """``[K]`` starts: ``base`` itself first, then ``base + scale · N(0, 1)`` per leaf."""
     leaves, treedef = jax.tree_util.tree_flatten(base)
     keys = jax.random.split(jax.random.fold_in(key, 1), len(leaves))
-    first = (jnp.arange(restarts) == 0)
+    first = jnp.arange(restarts) == 0
     out = []
     for k, x in zip(keys, leaves):
         noise = jax.random.normal(k, (restarts,) + x.shape, x.dtype)
@@ -703,22 +845,45 @@ def fit(
         if isinstance(restarts, bool) or not isinstance(restarts, (int, np.integer)) or restarts < 1:
             raise ValueError(f"restarts must be a positive int or None, got {restarts!r}")
         if opt_state is not None:
-            raise ValueError("restarts= starts every run afresh: resume the returned best fit with "
-                             "params= and opt_state= and no restarts")
+            raise ValueError(
+                "restarts= starts every run afresh: resume the returned best fit with "
+                "params= and opt_state= and no restarts"
+            )
         if not (np.isfinite(restart_scale) and restart_scale >= 0):
             raise ValueError(f"restart_scale must be a finite number >= 0, got {restart_scale!r}")
     key = jax.random.PRNGKey(0) if key is None else key
     mdp, demos, kind, reward_model, params, groups, ll_opts = setup(
-        mdp, demos, horizon=horizon, method=method, boundary=boundary, discount=discount,
-        reward_model=reward_model, params=params, gradient=gradient, key=key, receding=receding,
-        goal_batch_size=goal_batch_size, checkpoint_every=checkpoint_every, mesh=mesh)
+        mdp,
+        demos,
+        horizon=horizon,
+        method=method,
+        boundary=boundary,
+        discount=discount,
+        reward_model=reward_model,
+        params=params,
+        gradient=gradient,
+        key=key,
+        receding=receding,
+        goal_batch_size=goal_batch_size,
+        checkpoint_every=checkpoint_every,
+        mesh=mesh,
+    )
     opt = optimizer if optimizer is not None else optax.adam(learning_rate)
     if V.is_concrete(l2) and float(l2) < 0:
         raise ValueError(f"l2 must be >= 0, got {l2}")
     dtype = V.float_dtype()
-    static = dict(apply_fn=reward_model.apply, optimizer=optimizer_key(optimizer), horizon=horizon,
-                  method=method, boundary=boundary, gradient=gradient, kind=kind, tol=float(tol),
-                  max_iterations=int(max_iterations), ll_opts=ll_opts)
+    static = dict(
+        apply_fn=reward_model.apply,
+        optimizer=optimizer_key(optimizer),
+        horizon=horizon,
+        method=method,
+        boundary=boundary,
+        gradient=gradient,
+        kind=kind,
+        tol=float(tol),
+        max_iterations=int(max_iterations),
+        ll_opts=ll_opts,
+    )
     no_opt = {k: v for k, v in static.items() if k != "optimizer"}
     lr = jnp.asarray(learning_rate, dtype)
     l2 = jnp.asarray(l2, dtype)
@@ -731,13 +896,28 @@ def fit(
             opt_state = jax.vmap(opt.init)(params)
         elif opt_state is None:
             opt_state = opt.init(params)
-        return _optimise(params, opt_state, mdp, demos, lr, l2, discount, groups, static, no_opt,
-                         kind=kind, gradient=gradient, steps=steps, progress=progress,
-                         restarts=restarts, reward_model=reward_model)
+        return _optimise(
+            params,
+            opt_state,
+            mdp,
+            demos,
+            lr,
+            l2,
+            discount,
+            groups,
+            static,
+            no_opt,
+            kind=kind,
+            gradient=gradient,
+            steps=steps,
+            progress=progress,
+            restarts=restarts,
+            reward_model=reward_model,
+        )
 
     traced = not V.is_concrete(params, mdp, demos, lr, l2, discount, opt_state) or bool(
-        _tracers_in(reward_model.apply) or (static["optimizer"] is not None
-                                            and static["optimizer"].tracers))
+        _tracers_in(reward_model.apply) or (static["optimizer"] is not None and static["optimizer"].tracers)
+    )
     if implicit is None:
         implicit = traced and optimizer is not None and _runs_while_loop(opt, static["optimizer"])
     if not (implicit and traced):
@@ -755,25 +935,38 @@ def fit(
         aux_types[:] = [treedef, [x.dtype for x in leaves]]
         # custom_root gives its aux tangents of the aux's own dtype, which jax rejects for
         # integer and boolean leaves (opt_state's counters, History.finite): they travel as floats
-        return res.params, [x if jnp.issubdtype(x.dtype, jnp.inexact) else x.astype(dtype)
-                            for x in leaves]
+        return res.params, [x if jnp.issubdtype(x.dtype, jnp.inexact) else x.astype(dtype) for x in leaves]
 
     def tangent_solve(g, y):
         flat, unravel = ravel_pytree(y)
         hess = jax.jacfwd(lambda v: ravel_pytree(g(unravel(v)))[0])(jnp.zeros_like(flat))
         return unravel(jnp.linalg.solve(hess, flat))
 
-    params_star, leaves = jax.lax.custom_root(lambda p: objective(p)[1], x0, solve,
-                                              tangent_solve, has_aux=True)
+    params_star, leaves = jax.lax.custom_root(lambda p: objective(p)[1], x0, solve, tangent_solve, has_aux=True)
     treedef, dtypes = aux_types
-    res = jax.tree_util.tree_unflatten(treedef, [jax.lax.stop_gradient(x).astype(t)
-                                                 for x, t in zip(leaves, dtypes)])
-    return res._replace(params=params_star,
-                        reward=reward_model.apply(params_star, mdp.features))
+    res = jax.tree_util.tree_unflatten(treedef, [jax.lax.stop_gradient(x).astype(t) for x, t in zip(leaves, dtypes)])
+    return res._replace(params=params_star, reward=reward_model.apply(params_star, mdp.features))
 
 
-def _optimise(params, opt_state, mdp, demos, lr, l2, discount, groups, static, no_opt, *, kind,
-              gradient, steps, progress, restarts, reward_model) -> FitResult:
+def _optimise(
+    params,
+    opt_state,
+    mdp,
+    demos,
+    lr,
+    l2,
+    discount,
+    groups,
+    static,
+    no_opt,
+    *,
+    kind,
+    gradient,
+    steps,
+    progress,
+    restarts,
+    reward_model,
+) -> FitResult:
     """``fit``'s loop over compiled chunks from ``(params, opt_state)`` (with ``restarts``: their
     ``[K]`` starts), and the restarts' final objectives and choice of the best."""
     starts = params
@@ -783,13 +976,13 @@ def _optimise(params, opt_state, mdp, demos, lr, l2, discount, groups, static, n
     histories = []
     try:
         for i in range(steps // chunk):
-            params, opt_state, hist = run(params, opt_state, mdp, demos, lr, l2, discount, groups,
-                                          num_steps=chunk, **static)
+            params, opt_state, hist = run(
+                params, opt_state, mdp, demos, lr, l2, discount, groups, num_steps=chunk, **static
+            )
             _raise_if_not_finite(hist, i * chunk)
             histories.append(hist)
             if bar is not None:
-                loss = (f"{float(jnp.min(hist.loss[..., -1])):.4f}" if V.is_concrete(hist.loss)
-                        else None)
+                loss = f"{float(jnp.min(hist.loss[..., -1])):.4f}" if V.is_concrete(hist.loss) else None
                 chunk_done(bar, i, chunk, loss=loss)
     finally:
         if bar is not None:
@@ -801,20 +994,27 @@ def _optimise(params, opt_state, mdp, demos, lr, l2, discount, groups, static, n
     # parameters evaluate to.
     ok = history.finite.all(axis=-1)
     loss = jnp.where(ok, _final_losses(params, mdp, demos, l2, discount, groups, **no_opt), jnp.nan)
-    penalty = 0.5 * l2 * sum(jnp.sum(x.reshape(x.shape[0], -1) ** 2, axis=1)
-                             for x in jax.tree_util.tree_leaves(params))
+    penalty = 0.5 * l2 * sum(jnp.sum(x.reshape(x.shape[0], -1) ** 2, axis=1) for x in jax.tree_util.tree_leaves(params))
     if kind != "demos":
         ll = None
     elif gradient == "likelihood":
         ll = -(loss - penalty)
     else:  # the loss is the MCE dual: the likelihood is its own pass
-        ll = -(jnp.where(ok, _final_losses(params, mdp, demos, l2, discount, groups,
-                                           **{**no_opt, "gradient": "likelihood"}), jnp.nan)
-               - penalty)
+        ll = -(
+            jnp.where(
+                ok,
+                _final_losses(params, mdp, demos, l2, discount, groups, **{**no_opt, "gradient": "likelihood"}),
+                jnp.nan,
+            )
+            - penalty
+        )
     best = jnp.argmin(jnp.where(jnp.isfinite(loss), loss, jnp.inf))
     pick = functools.partial(jax.tree_util.tree_map, lambda x: x[best])
     best_params = pick(params)
-    return FitResult(best_params, reward_model.apply(best_params, mdp.features), pick(history),
-                     pick(opt_state), Restarts(starts, params,
-                                               history, loss, ll, best,
-                                               _warn_if_restarts_disagree(loss)))
+    return FitResult(
+        best_params,
+        reward_model.apply(best_params, mdp.features),
+        pick(history),
+        pick(opt_state),
+        Restarts(starts, params, history, loss, ll, best, _warn_if_restarts_disagree(loss)),
+    )

@@ -55,8 +55,7 @@ def _goal_forward(mdp, policy, initial, goal, mesh):
     pol = policy if policy.ndim == 4 else jnp.broadcast_to(policy, (G,) + policy.shape)
     if pol.shape[0] != G:
         raise ValueError(f"policy [G, T, S, A] must have G = {G} (one per goal), got {pol.shape}")
-    return _goals.map_goals(lambda x: _forward(with_goal(mdp, x[0])[0], x[1], x[2]), (g, pol, d0),
-                            mesh=mesh)
+    return _goals.map_goals(lambda x: _forward(with_goal(mdp, x[0])[0], x[1], x[2]), (g, pol, d0), mesh=mesh)
 
 
 def state_visitation(mdp, policy, *, initial=None, goal=None, mesh=None) -> Array:
@@ -110,22 +109,28 @@ def _discounted(mdp, policy, d0, discount, *, tol, max_iterations):
         return float_flag(fixed_point_iterate(lambda d: f(d) + d, x0, discount, tol, max_iterations, "one"))
 
     d, converged = jax.lax.custom_root(
-        residual, d0.astype(policy.dtype), solve,
-        linear_fixed_point_solver(discount, tol, max_iterations, "one"), has_aux=True)
+        residual,
+        d0.astype(policy.dtype),
+        solve,
+        linear_fixed_point_solver(discount, tol, max_iterations, "one"),
+        has_aux=True,
+    )
     return d, decisions(ops, d, pi_as).T, jax.lax.stop_gradient(converged) > 0
 
 
 def _discounted_checked(mdp, policy, initial, discount, tol, max_iterations, what):
     V.check_policy(mdp, policy, 2)
     discount = jnp.asarray(discount, policy.dtype)
-    out = _discounted(mdp, policy, V.start_distribution(mdp, initial), discount, tol=float(tol),
-                      max_iterations=int(max_iterations))
+    out = _discounted(
+        mdp, policy, V.start_distribution(mdp, initial), discount, tol=float(tol), max_iterations=int(max_iterations)
+    )
     warn_unconverged(out[2], what, max_iterations, discount)
     return out
 
 
-def discounted_occupancy(mdp, policy, *, discount, initial=None, tol=1e-7, max_iterations=100_000,
-                         return_converged: bool = False):
+def discounted_occupancy(
+    mdp, policy, *, discount, initial=None, tol=1e-7, max_iterations=100_000, return_converged: bool = False
+):
     """d(s) = Σ_t γ^t Pr(s_t = s) under a stationary policy ``[S, A]``; sums to 1 / (1 - γ).
 
     Solved as the fixed point d = d0 + γ P_πᵀ d (implicit differentiation for ``jax.grad``). The
@@ -134,17 +139,18 @@ def discounted_occupancy(mdp, policy, *, discount, initial=None, tol=1e-7, max_i
     noise instead (relative error about 1e-7/(1-γ)). Hitting ``max_iterations`` first warns
     (eager calls); ``return_converged=True`` returns ``(d, converged)`` for use under jit.
     """
-    d, _, converged = _discounted_checked(mdp, policy, initial, discount, tol, max_iterations,
-                                          "discounted_occupancy")
+    d, _, converged = _discounted_checked(mdp, policy, initial, discount, tol, max_iterations, "discounted_occupancy")
     return (d, converged) if return_converged else d
 
 
-def discounted_state_action_occupancy(mdp, policy, *, discount, initial=None, tol=1e-7,
-                                      max_iterations=100_000, return_converged: bool = False):
+def discounted_state_action_occupancy(
+    mdp, policy, *, discount, initial=None, tol=1e-7, max_iterations=100_000, return_converged: bool = False
+):
     """d(s, a) = Σ_t γ^t Pr(s_t = s, a_t = a), ``[S, A]`` (0 at terminal states); ``tol``,
     ``max_iterations`` and ``return_converged`` as in :func:`discounted_occupancy`."""
-    _, d_sa, converged = _discounted_checked(mdp, policy, initial, discount, tol, max_iterations,
-                                             "discounted_state_action_occupancy")
+    _, d_sa, converged = _discounted_checked(
+        mdp, policy, initial, discount, tol, max_iterations, "discounted_state_action_occupancy"
+    )
     return (d_sa, converged) if return_converged else d_sa
 
 

@@ -33,12 +33,10 @@ def _xla_accepts(flag: str) -> bool:
     import subprocess
     import sys
 
-    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + flag).strip(),
-               JAX_PLATFORMS="cpu")
+    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + flag).strip(), JAX_PLATFORMS="cpu")
     code = "import jax, jax.numpy as jnp; jax.jit(lambda x: x + 1)(jnp.ones(2)).block_until_ready()"
     try:
-        return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
-                              timeout=120).returncode == 0
+        return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, timeout=120).returncode == 0
     except subprocess.TimeoutExpired:
         return False
 
@@ -126,8 +124,18 @@ def jit_mode(request):
         yield run_eagerly
 
 
-def random_dense(rng, S, A, *, num_successors=None, num_features=3, state_action_features=False,
-                 masked=False, terminal=False, deterministic=False):
+def random_dense(
+    rng,
+    S,
+    A,
+    *,
+    num_successors=None,
+    num_features=3,
+    state_action_features=False,
+    masked=False,
+    terminal=False,
+    deterministic=False,
+):
     """A random TabularMDP as NumPy arrays (float64), with optional masks and terminal states."""
     P = np.zeros((S, A, S))
     for s in range(S):
@@ -150,8 +158,7 @@ def random_dense(rng, S, A, *, num_successors=None, num_features=3, state_action
     init = rng.dirichlet(np.ones(S))
     fshape = (S, A, num_features) if state_action_features else (S, num_features)
     feats = rng.normal(size=fshape)
-    return dict(transitions=P, initial=init, features=feats, terminal=term,
-                action_mask=mask if masked else None)
+    return dict(transitions=P, initial=init, features=feats, terminal=term, action_mask=mask if masked else None)
 
 
 def make_dense(arrays):
@@ -185,9 +192,14 @@ def pad_to_per_action(mdp):
         return None if x is None else jnp.concatenate([jnp.asarray(x), jnp.asarray(pad, jnp.asarray(x).dtype)])
 
     features = None if mdp.features is None else cat(mdp.features, np.zeros((extra,) + mdp.features.shape[1:]))
-    big = mj.SparseMDP(cat(mdp.successors, loops), cat(mdp.probabilities, prob), cat(mdp.initial, np.zeros(extra)),
-                       action_mask=cat(mdp.mask, np.ones((extra, A), bool)), features=features,
-                       terminal=None if mdp.terminal is None else cat(mdp.terminal, np.zeros(extra, bool)))
+    big = mj.SparseMDP(
+        cat(mdp.successors, loops),
+        cat(mdp.probabilities, prob),
+        cat(mdp.initial, np.zeros(extra)),
+        action_mask=cat(mdp.mask, np.ones((extra, A), bool)),
+        features=features,
+        terminal=None if mdp.terminal is None else cat(mdp.terminal, np.zeros(extra, bool)),
+    )
     assert big.planes().per_action and not mdp.planes().per_action
     return big
 
@@ -210,6 +222,5 @@ def problem():
     from maxent_jax.envs import gridworld
 
     mdp = gridworld(3)
-    demos = mj.Demonstrations([[0, 1, 2, 5, 8], [0, 3, 6, 7, 8], [4, 5, 8]],
-                              [[1, 1, 2, 2], [2, 2, 1, 1], [1, 2]])
+    demos = mj.Demonstrations([[0, 1, 2, 5, 8], [0, 3, 6, 7, 8], [4, 5, 8]], [[1, 1, 2, 2], [2, 2, 1, 1], [1, 2]])
     return mdp, demos

@@ -26,7 +26,8 @@ NEG, IMPOSSIBLE = V.NEG, V.IMPOSSIBLE
 
 needs_compiler = pytest.mark.skipif(
     shutil.which("c++") is None and shutil.which("g++") is None,
-    reason="no C++ compiler: the kernels are off and the jnp path (tested everywhere else) runs")
+    reason="no C++ compiler: the kernels are off and the jnp path (tested everywhere else) runs",
+)
 
 
 def _problem(seed, S, A, B, *, causal, per_state, dtype, G=None, terminal_per_column=False):
@@ -53,9 +54,17 @@ def _problem(seed, S, A, B, *, causal, per_state, dtype, G=None, terminal_per_co
     # no valid action and not terminal (per state: the policy kernel's [S] layout)
     dead_end = ~mask.any(0) & ~(terminal if terminal.ndim == 1 else terminal.any(1))
     f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
-    return dict(v_next=f(v_next), reward=f(reward), discount=f(discount), v_terminal=f(v_terminal),
-                succ=jnp.asarray(succ), prob=f(prob), pmask=jnp.asarray(pmask), terminal=jnp.asarray(terminal),
-                dead_end=jnp.asarray(dead_end))
+    return dict(
+        v_next=f(v_next),
+        reward=f(reward),
+        discount=f(discount),
+        v_terminal=f(v_terminal),
+        succ=jnp.asarray(succ),
+        prob=f(prob),
+        pmask=jnp.asarray(pmask),
+        terminal=jnp.asarray(terminal),
+        dead_end=jnp.asarray(dead_end),
+    )
 
 
 def _numpy_value(p, causal):
@@ -75,8 +84,11 @@ def _numpy_value(p, causal):
             d = discount[s] if discount.size == S else discount[0]
             xs = []
             for a in range(A):
-                c = (sum(prob[b, a, s] * columns[succ[b, a, s], g] for b in range(B)) if causal
-                     else columns[succ[0, a, s], g])
+                c = (
+                    sum(prob[b, a, s] * columns[succ[b, a, s], g] for b in range(B))
+                    if causal
+                    else columns[succ[0, a, s], g]
+                )
                 q = reward[a, s] + d * c
                 if pmask[a, s]:
                     xs.append(q if q > IMPOSSIBLE else NEG)
@@ -88,7 +100,7 @@ def _numpy_value(p, causal):
 def _jnp_value(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal, causal):
     """The backup in jnp on stacked planes, written apart from the library's: its reference.
     Values ``[S]`` or ``[S, G]`` (then the per-state arrays get a trailing unit axis)."""
-    col = (lambda x: x[..., None]) if v_next.ndim == 2 else (lambda x: x)  # noqa: E731
+    col = (lambda x: x[..., None]) if v_next.ndim == 2 else (lambda x: x)
     c = jnp.sum(col(prob) * v_next[succ], axis=0) if causal else v_next[succ[0]]
     q = col(reward) + col(discount) * c
     x = jnp.where(col(pmask), jnp.where(q > IMPOSSIBLE, q, NEG), -jnp.inf)
@@ -98,13 +110,15 @@ def _jnp_value(v_next, reward, discount, v_terminal, succ, prob, pmask, terminal
 
 
 def _native(p, causal):
-    return lambda v, r: _backup.soft_value(v, r, p["discount"], p["v_terminal"], p["succ"], p["prob"], p["pmask"],
-                                           p["terminal"], causal)
+    return lambda v, r: _backup.soft_value(
+        v, r, p["discount"], p["v_terminal"], p["succ"], p["prob"], p["pmask"], p["terminal"], causal
+    )
 
 
 def _reference(p, causal):
-    return lambda v, r: _jnp_value(v, r, p["discount"], p["v_terminal"], p["succ"], p["prob"], p["pmask"],
-                                   p["terminal"], causal)
+    return lambda v, r: _jnp_value(
+        v, r, p["discount"], p["v_terminal"], p["succ"], p["prob"], p["pmask"], p["terminal"], causal
+    )
 
 
 def _lowered_uses_kernel(fn, *args) -> bool:
@@ -145,8 +159,7 @@ CASES = [  # S, A, B, causal, per-state discount, columns G (None: values [S]), 
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_kernels_match_numpy_and_jnp(S, A, B, causal, per_state, G, tcol, dtype):
     with jax.enable_x64(dtype == "float64"):
-        p = _problem(S * A + B, S, A, B, causal=causal, per_state=per_state, dtype=dtype, G=G,
-                     terminal_per_column=tcol)
+        p = _problem(S * A + B, S, A, B, causal=causal, per_state=per_state, dtype=dtype, G=G, terminal_per_column=tcol)
         ct = jnp.asarray(np.random.default_rng(1).normal(size=p["v_next"].shape), dtype)
         value = lambda v, r: _native(p, causal)(v, r)  # noqa: E731
         pullback = lambda v, r, c: jax.vjp(_native(p, causal), v, r)[1](c)  # noqa: E731
@@ -168,8 +181,9 @@ def test_kernels_match_numpy_and_jnp(S, A, B, causal, per_state, G, tcol, dtype)
 
 
 @needs_compiler
-@pytest.mark.parametrize("S,A,B,G,causal", [(20_004, 2, 2, None, True), (3001, 3, 2, 11, True),
-                                             (9001, 4, 1, 8, False)])  # the last: the routing layout
+@pytest.mark.parametrize(
+    "S,A,B,G,causal", [(20_004, 2, 2, None, True), (3001, 3, 2, 11, True), (9001, 4, 1, 8, False)]
+)  # the last: the routing layout
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_likelihood_step_in_chunks_on_threads(S, A, B, G, causal, dtype, monkeypatch):
     """The likelihood's step and its reverse in chunks of states on XLA's threads against the
@@ -201,8 +215,9 @@ def _numpy_policy(p, causal):
     """(V, π, log π) of the backup, one state at a time in float64 NumPy, as soft_value_iteration
     defines them: softmax over the policy's actions; at terminal states V = the boundary and π
     uniform over the policy's actions; π = 0 and log π = NEG off them and at dead ends."""
-    v_next, reward, discount, v_terminal = (np.asarray(p[k], np.float64)
-                                            for k in ("v_next", "reward", "discount", "v_terminal"))
+    v_next, reward, discount, v_terminal = (
+        np.asarray(p[k], np.float64) for k in ("v_next", "reward", "discount", "v_terminal")
+    )
     succ, prob, pmask, terminal, dead = (np.asarray(p[k]) for k in ("succ", "prob", "pmask", "terminal", "dead_end"))
     B, A, S = succ.shape
     v, pi, log_pi = np.empty(S), np.zeros((A, S)), np.full((A, S), NEG)
@@ -226,8 +241,7 @@ def _numpy_policy(p, causal):
 
 
 def _policy_args(p):
-    return (p["reward"], p["discount"], p["v_terminal"], p["succ"], p["prob"], p["pmask"], p["terminal"],
-            p["dead_end"])
+    return (p["reward"], p["discount"], p["v_terminal"], p["succ"], p["prob"], p["pmask"], p["terminal"], p["dead_end"])
 
 
 POLICY_CASES = [c[:5] for c in CASES if c[5] is None] + [
@@ -261,8 +275,11 @@ def test_policy_kernel_matches_numpy(S, A, B, causal, per_state, dtype, monkeypa
 
 def _policy_kernel_outputs(fn, *args):
     """The shapes of the policy kernel's three outputs in ``fn``'s compiled program."""
-    calls = [line for line in jax.jit(fn).lower(*args).compile().as_text().splitlines()
-             if "custom-call(" in line and "SoftBackupPolicy" in line]
+    calls = [
+        line
+        for line in jax.jit(fn).lower(*args).compile().as_text().splitlines()
+        if "custom-call(" in line and "SoftBackupPolicy" in line
+    ]
     assert len(calls) == 1, calls
     return re.findall(r"f(?:32|64)\[([\d,]*)\]", calls[0].split("custom-call(")[0])
 
@@ -278,8 +295,12 @@ def test_policy_kernel_computes_only_the_outputs_a_program_reads(dtype):
         step = lambda v: _backup.soft_policy(v, *_policy_args(p), True)  # noqa: E731
         full = jax.jit(step)(p["v_next"])
         S, A = 37, 3
-        for pick, shapes in (((0,), ["37", "0", "0"]), ((0, 1), ["37", "3,37", "0"]),
-                             ((2,), ["37", "0", "3,37"]), ((0, 1, 2), ["37", "3,37", "3,37"])):
+        for pick, shapes in (
+            ((0,), ["37", "0", "0"]),
+            ((0, 1), ["37", "3,37", "0"]),
+            ((2,), ["37", "0", "3,37"]),
+            ((0, 1, 2), ["37", "3,37", "3,37"]),
+        ):
             part = lambda v, pick=pick: [x for i, x in enumerate(step(v)) if i in pick]  # noqa: E731
             assert _policy_kernel_outputs(part, p["v_next"]) == shapes
             for i, got in zip(pick, jax.jit(part)(p["v_next"])):
@@ -315,8 +336,13 @@ def test_soft_value_iteration_composes_through_the_policy_kernel(native, jitted,
         def f(r):
             sv = mj.soft_value_iteration(mdp, r, horizon=3)
             live = sv.log_policy > NEG / 2
-            return (jnp.sum(jnp.sin(sv.policy) * weights) + jnp.sum(jnp.where(live, sv.log_policy, 0.0) * weights)
-                    + jnp.sum(sv.v ** 2) + jnp.sum(jnp.where(sv.q > NEG / 2, jnp.cos(sv.q), 0.0)))
+            return (
+                jnp.sum(jnp.sin(sv.policy) * weights)
+                + jnp.sum(jnp.where(live, sv.log_policy, 0.0) * weights)
+                + jnp.sum(sv.v**2)
+                + jnp.sum(jnp.where(sv.q > NEG / 2, jnp.cos(sv.q), 0.0))
+            )
+
         return f
 
     lib, ref = scalar_on(sparse), scalar_on(dense)
@@ -329,6 +355,7 @@ def test_soft_value_iteration_composes_through_the_policy_kernel(native, jitted,
         def run(r, t, rs):
             first = (f(r), jax.grad(f)(r), jax.jvp(f, (r,), (t,)), jax.vmap(jax.grad(f))(rs))
             return first + ((jax.hessian(f)(r), jax.jacrev(jax.grad(f))(r)) if jitted else ())
+
         return run
 
     got, want = jit_mode(checks(lib))(r0, t, rs), jax.jit(checks(ref))(r0, t, rs)
@@ -350,8 +377,9 @@ def test_soft_value_iteration_per_action_runs_the_policy_kernel(x64):
     assert _lowered_uses_kernel(solve, padded, r_padded) == (_kernels.targets() is not None)
     got, want = jax.jit(solve)(padded, r_padded), solve(dense, jnp.asarray(r))
     for g, w in zip(got[:4], want[:4]):
-        np.testing.assert_allclose(np.asarray(g)[..., :9, :] if g.ndim == 3 else np.asarray(g)[:, :9], np.asarray(w),
-                                   rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(
+            np.asarray(g)[..., :9, :] if g.ndim == 3 else np.asarray(g)[:, :9], np.asarray(w), rtol=1e-10, atol=1e-10
+        )
 
 
 def test_threads_setting_is_checked(monkeypatch):
@@ -393,11 +421,19 @@ def _transformations(f, first_order_only=False):
     ``(x, t, rs)``: the arguments, a tangent of each, and a batch of rewards."""
 
     def run(x, t, rs):
-        out = (jax.grad(f, (0, 1, 2, 3))(*x), jax.jvp(f, x, t), jax.vmap(jax.grad(f), (0, None, None, None))(rs, *x[1:]))
+        out = (
+            jax.grad(f, (0, 1, 2, 3))(*x),
+            jax.jvp(f, x, t),
+            jax.vmap(jax.grad(f), (0, None, None, None))(rs, *x[1:]),
+        )
         if first_order_only:
             return out
-        return out + (jax.hessian(f, (0, 1))(*x), jax.jacrev(jax.grad(f))(*x), jax.jacfwd(jax.grad(f, 2), 2)(*x),
-                      jax.vmap(jax.hessian(f), (0, None, None, None))(rs[:2], *x[1:]))
+        return out + (
+            jax.hessian(f, (0, 1))(*x),
+            jax.jacrev(jax.grad(f))(*x),
+            jax.jacfwd(jax.grad(f, 2), 2)(*x),
+            jax.vmap(jax.hessian(f), (0, None, None, None))(rs[:2], *x[1:]),
+        )
 
     return run
 
@@ -481,8 +517,10 @@ def test_second_order_rules_equal_the_jnp_definitions_jvps(case, x64):
     ]
     value_cases = [  # (V', r, boundary) and their batch flags
         ((p["v_next"], p["reward"], p["v_terminal"]), ()),
-        ((stack(p["v_next"], 1.0), stack(p["reward"], 0.3), stack(p["v_terminal"], 0.0)),
-         (True, True, False, True) + rows[1:]),
+        (
+            (stack(p["v_next"], 1.0), stack(p["reward"], 0.3), stack(p["v_terminal"], 0.0)),
+            (True, True, False, True) + rows[1:],
+        ),
     ]
     tangents = [tuple(jnp.asarray(rng.normal(size=x.shape)) for x in xs) for xs, _ in vjp_cases + value_cases]
 
@@ -491,13 +529,13 @@ def test_second_order_rules_equal_the_jnp_definitions_jvps(case, x64):
         for (xs, batch), ts in zip(vjp_cases, tangents):
             kernel = functools.partial(_backup._vjp_p.bind, causal=causal, batch=batch)
             plain = functools.partial(_backup._with_batch(_backup._plain_vjp), causal=causal, batch=batch)
-            got.append(jax.jvp(lambda *a: kernel(*a, p["discount"], *rest), xs, ts))  # noqa: B023
-            want.append(jax.jvp(lambda *a: plain(*a, p["discount"], *rest), xs, ts))  # noqa: B023
-        for (xs, batch), ts in zip(value_cases, tangents[len(vjp_cases):]):
+            got.append(jax.jvp(lambda *a: kernel(*a, p["discount"], *rest), xs, ts))
+            want.append(jax.jvp(lambda *a: plain(*a, p["discount"], *rest), xs, ts))
+        for (xs, batch), ts in zip(value_cases, tangents[len(vjp_cases) :]):
             kernel = functools.partial(_backup._value_p.bind, causal=causal, batch=batch)
             plain = functools.partial(_backup._with_batch(_backup._plain_value), causal=causal, batch=batch)
-            got.append(jax.jvp(lambda v, r, vt: kernel(v, r, p["discount"], vt, *rest), xs, ts))  # noqa: B023
-            want.append(jax.jvp(lambda v, r, vt: plain(v, r, p["discount"], vt, *rest), xs, ts))  # noqa: B023
+            got.append(jax.jvp(lambda v, r, vt: kernel(v, r, p["discount"], vt, *rest), xs, ts))
+            want.append(jax.jvp(lambda v, r, vt: plain(v, r, p["discount"], vt, *rest), xs, ts))
         return got, want
 
     got, want = jax.jit(both)(tangents)
@@ -527,11 +565,21 @@ def test_likelihood_gradient_native_equals_xla(method, x64, monkeypatch):
     the one XLA computes from the jnp backup, on a padded random MDP with goals."""
     S, A, T = 8, 3, 4
     rng = np.random.default_rng(7)
-    small = make_sparse(random_dense(rng, S, A, num_successors=1 if method == "ziebart2008" else 2, masked=True,
-                                     terminal=True, deterministic=method == "ziebart2008"))
+    small = make_sparse(
+        random_dense(
+            rng,
+            S,
+            A,
+            num_successors=1 if method == "ziebart2008" else 2,
+            masked=True,
+            terminal=True,
+            deterministic=method == "ziebart2008",
+        )
+    )
     r = jnp.asarray(rng.normal(size=(S, A)))
-    d = mj.sample_demonstrations(jax.random.PRNGKey(1), small, mj.soft_value_iteration(small, r, horizon=T).policy,
-                                 num_trajectories=8)
+    d = mj.sample_demonstrations(
+        jax.random.PRNGKey(1), small, mj.soft_value_iteration(small, r, horizon=T).policy, num_trajectories=8
+    )
     states = np.asarray(d.states)
     ends = np.minimum(1 + np.arange(8) % T, np.asarray(d.lengths))
     goals = states[np.arange(8), ends]
@@ -541,8 +589,11 @@ def test_likelihood_gradient_native_equals_xla(method, x64, monkeypatch):
     theta = jnp.asarray(rng.normal(size=mdp.features.shape[-1]))
 
     def grad_fn():
-        return jax.jit(jax.value_and_grad(lambda th: mj.log_likelihood(
-            mdp, mdp.features @ th, demos, horizon=T, method=method, boundary="goal")))
+        return jax.jit(
+            jax.value_and_grad(
+                lambda th: mj.log_likelihood(mdp, mdp.features @ th, demos, horizon=T, method=method, boundary="goal")
+            )
+        )
 
     monkeypatch.setenv("MAXENT_JAX_NATIVE", "1")
     assert "custom_call" in grad_fn().lower(theta).as_text()
@@ -594,15 +645,19 @@ assert len(ours) == 1 and all(issubclass(w.category, RuntimeWarning) for w in ca
 print(ours[0])
 np.save(sys.argv[1], np.asarray(g))
 """
-    env = dict(os.environ, CXX=str(tmp_path / "no-such-compiler"), MAXENT_JAX_CACHE=str(tmp_path / "cache"),
-               PYTHONPATH=os.pathsep.join([os.path.dirname(__file__), os.environ.get("PYTHONPATH", "")]))
+    env = dict(
+        os.environ,
+        CXX=str(tmp_path / "no-such-compiler"),
+        MAXENT_JAX_CACHE=str(tmp_path / "cache"),
+        PYTHONPATH=os.pathsep.join([os.path.dirname(__file__), os.environ.get("PYTHONPATH", "")]),
+    )
     out = tmp_path / "grad.npy"
-    run = subprocess.run([sys.executable, "-c", "import sys; " + script, str(out)], env=env,
-                         capture_output=True, text=True, timeout=300)
+    run = subprocess.run(
+        [sys.executable, "-c", "import sys; " + script, str(out)], env=env, capture_output=True, text=True, timeout=300
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     assert "building the native CPU soft-backup kernels failed" in run.stdout
     with jax.enable_x64(True):
         p = _problem(0, 23, 4, 1, causal=False, per_state=False, dtype="float64")
         f = lambda r: jnp.sum(_native(p, False)(p["v_next"], r) ** 2)  # noqa: E731
-        np.testing.assert_allclose(np.load(out), np.asarray(jax.jit(jax.grad(f))(p["reward"])), rtol=1e-12,
-                                   atol=1e-12)
+        np.testing.assert_allclose(np.load(out), np.asarray(jax.jit(jax.grad(f))(p["reward"])), rtol=1e-12, atol=1e-12)

@@ -43,9 +43,13 @@ def _demos(mdp, seed, n=6):
     return mj.sample_demonstrations(jax.random.PRNGKey(seed), mdp, sv.policy, num_trajectories=n)
 
 
-CASES = [("dense", "plain", "causal", "fixed"), ("dense", "masked+terminal", "ziebart2008", "goal"),
-         ("sparse", "plain", "ziebart2008", "fixed"), ("sparse", "masked+terminal", "causal", "goal"),
-         ("sparse", "masked+terminal", "causal", "shortest_path")]
+CASES = [
+    ("dense", "plain", "causal", "fixed"),
+    ("dense", "masked+terminal", "ziebart2008", "goal"),
+    ("sparse", "plain", "ziebart2008", "fixed"),
+    ("sparse", "masked+terminal", "causal", "goal"),
+    ("sparse", "masked+terminal", "causal", "shortest_path"),
+]
 
 
 @pytest.mark.parametrize("kind,variant,method,boundary", CASES)
@@ -112,11 +116,11 @@ def test_stacked_mdps_equal_the_loop(kind, x64):
     leaf = "probabilities" if kind == "sparse" else "transitions"
 
     def total(p, r):
-        return jnp.sum(mj.batched.log_likelihood(mdp.replace(**{leaf: p}), r, _stack(demos), stacked=True,
-                                                 **opts))
+        return jnp.sum(mj.batched.log_likelihood(mdp.replace(**{leaf: p}), r, _stack(demos), stacked=True, **opts))
 
     g_p, g_r = jax.grad(total, argnums=(0, 1))(getattr(mdp, leaf), R)
     for m in range(M):
+
         def one(p, r):
             return mj.log_likelihood(mdps[m].replace(**{leaf: p}), r, demos[m], **opts)
 
@@ -141,8 +145,10 @@ def test_fallbacks_equal_the_loop(x64):
         if cut > 0:
             paths.append((s[: cut + 1], a[:cut], s[n]))
     goals = mj.Demonstrations([p[0] for p in paths], [p[1] for p in paths], goals=[p[2] for p in paths])
-    for d, opts in ((goals, dict(horizon=2, boundary="shortest_path", receding=True)),
-                    (goals, dict(horizon=T, boundary="goal"))):
+    for d, opts in (
+        (goals, dict(horizon=2, boundary="shortest_path", receding=True)),
+        (goals, dict(horizon=T, boundary="goal")),
+    ):
         ll = mj.batched.log_likelihood(mdp, R, d, **opts)
         for m in range(M):
             _close(ll[m], mj.log_likelihood(mdp, R[m], d, **opts))
@@ -218,8 +224,19 @@ def test_restarts_and_sweeps_take_the_batched_loop_and_equal_separate_fits(monke
     models = {}  # one model (a static argument of fit's compiled loop) per temperature: a
     # fresh closure per row would compile the same loop again for each learning rate
     for b, row in enumerate(out.rows):
-        model = models.setdefault(row["temperature"], mj.RewardModel(
-            mj.linear_reward().init, lambda p, f, t=row["temperature"]: mj.linear_reward().apply(p, f) / t))
-        one = mj.fit(mdp, demos, horizon=T, steps=4, learning_rate=row["learning_rate"], reward_model=model,
-                     params=mj.linear_reward().init(jax.random.PRNGKey(row["seed"]), mdp.features))
+        model = models.setdefault(
+            row["temperature"],
+            mj.RewardModel(
+                mj.linear_reward().init, lambda p, f, t=row["temperature"]: mj.linear_reward().apply(p, f) / t
+            ),
+        )
+        one = mj.fit(
+            mdp,
+            demos,
+            horizon=T,
+            steps=4,
+            learning_rate=row["learning_rate"],
+            reward_model=model,
+            params=mj.linear_reward().init(jax.random.PRNGKey(row["seed"]), mdp.features),
+        )
         _close(out.params[b], one.params)

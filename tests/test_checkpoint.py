@@ -40,8 +40,9 @@ def test_round_trip_restores_structure_dtypes_and_values(tmp_path):
     params = {"w": jnp.arange(6.0).reshape(2, 3), "layers": [jnp.ones(3), (jnp.zeros(2), None)]}
     state = _adam_state(params)
     hist = _Hist(loss=np.linspace(1, 0, 5, dtype=np.float32), grad_norm=np.ones(5, np.float32))
-    path = ck.save_checkpoint(tmp_path / "c.npz", params=params, opt_state=state, history=hist,
-                              metadata={"lr": 0.01, "tag": "x"})
+    path = ck.save_checkpoint(
+        tmp_path / "c.npz", params=params, opt_state=state, history=hist, metadata={"lr": 0.01, "tag": "x"}
+    )
     out = ck.load_checkpoint(path)
     _tree_equal(out.params, params)
     _tree_equal(out.opt_state, state)  # optax NamedTuple states come back as themselves
@@ -174,14 +175,15 @@ def _problem():
     feats = rng.normal(size=(S, K))
     mdp = mj.TabularMDP(P, np.full(S, 1.0 / S), features=feats)
     expert = mj.soft_value_iteration(mdp, feats @ np.array([1.0, -0.5, 0.3]), horizon=T)
-    demos = mj.sample_demonstrations(jax.random.PRNGKey(1), mdp, expert.policy,
-                                     num_trajectories=40)
+    demos = mj.sample_demonstrations(jax.random.PRNGKey(1), mdp, expert.policy, num_trajectories=40)
     return mdp, demos, T
 
 
 def _assert_results_close(a, b, rtol=1e-10, atol=1e-12):
-    for x, y in zip(jax.tree_util.tree_leaves((a.params, a.opt_state, a.history, a.reward)),
-                    jax.tree_util.tree_leaves((b.params, b.opt_state, b.history, b.reward))):
+    for x, y in zip(
+        jax.tree_util.tree_leaves((a.params, a.opt_state, a.history, a.reward)),
+        jax.tree_util.tree_leaves((b.params, b.opt_state, b.history, b.reward)),
+    ):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol)
 
 
@@ -190,15 +192,15 @@ def test_resume_from_saved_state_equals_uninterrupted_fit(tmp_path, x64, problem
     opts = dict(horizon=T, learning_rate=0.1, l2=0.01)
     full = mj.fit(mdp, demos, steps=8, **opts)
     first = mj.fit(mdp, demos, steps=4, **opts)
-    ck.save_checkpoint(tmp_path / "c.npz", params=first.params, opt_state=first.opt_state,
-                       history=first.history)
+    ck.save_checkpoint(tmp_path / "c.npz", params=first.params, opt_state=first.opt_state, history=first.history)
     saved = ck.load_checkpoint(tmp_path / "c.npz", like=first)  # a fresh process would do this
     assert saved.step == 4
     rest = mj.fit(mdp, demos, steps=4, params=saved.params, opt_state=saved.opt_state, **opts)
     assert rest.params.dtype == np.float64
     np.testing.assert_allclose(rest.params, full.params, rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(np.concatenate([saved.history.loss, rest.history.loss]),
-                               full.history.loss, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(
+        np.concatenate([saved.history.loss, rest.history.loss]), full.history.loss, rtol=1e-10, atol=1e-12
+    )
     # without the optimizer state, Adam restarts its moments: a different path
     cold = mj.fit(mdp, demos, steps=4, params=saved.params, **opts)
     assert not np.allclose(cold.params, full.params, rtol=1e-4, atol=1e-5)
@@ -221,17 +223,24 @@ def test_fit_with_checkpoints_survives_a_crash(tmp_path, x64, problem):
 
     path = tmp_path / "run.npz"
     with pytest.raises(KeyboardInterrupt):
-        ck.fit_with_checkpoints(mdp, demos, path=path, steps=8, chunk_steps=4, fit=dying_fit,
-                                metadata={"run": "a"}, **opts)
+        ck.fit_with_checkpoints(
+            mdp, demos, path=path, steps=8, chunk_steps=4, fit=dying_fit, metadata={"run": "a"}, **opts
+        )
     assert ck.load_checkpoint(path).step == 4
-    resumed = ck.fit_with_checkpoints(mdp, demos, path=path, steps=8, chunk_steps=4,
-                                      metadata={"run": "a"}, **opts)
+    resumed = ck.fit_with_checkpoints(mdp, demos, path=path, steps=8, chunk_steps=4, metadata={"run": "a"}, **opts)
     assert resumed.history.loss.shape == (8,)
     _assert_results_close(resumed, full)
     # a finished checkpoint returns the same result without optimising further
-    again = ck.fit_with_checkpoints(mdp, demos, path=path, steps=8, chunk_steps=4,
-                                    fit=lambda *a, **k: pytest.fail("should not fit"),
-                                    metadata={"run": "a"}, **opts)
+    again = ck.fit_with_checkpoints(
+        mdp,
+        demos,
+        path=path,
+        steps=8,
+        chunk_steps=4,
+        fit=lambda *a, **k: pytest.fail("should not fit"),
+        metadata={"run": "a"},
+        **opts,
+    )
     _assert_results_close(again, full)
     with pytest.raises(ValueError, match="metadata"):
         ck.fit_with_checkpoints(mdp, demos, path=path, steps=8, metadata={"run": "b"}, **opts)

@@ -84,8 +84,9 @@ def test_sweep_subcommand_help_explains_its_options(capsys):
 
 
 def test_module_entry_point_runs_in_a_fresh_process():
-    proc = subprocess.run([sys.executable, "-m", "maxent_jax.cli", "--help"], capture_output=True,
-                          text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "maxent_jax.cli", "--help"], capture_output=True, text=True, timeout=120
+    )
     assert proc.returncode == 0, proc.stderr
     for name in ALL:
         assert name in proc.stdout
@@ -95,9 +96,31 @@ def test_sweep_subcommand_runs_end_to_end(tmp_path, capsys):
     import csv
 
     out, table, ckpt = tmp_path / "s.png", tmp_path / "t.csv", tmp_path / "f.npz"
-    rc = cli.main(["sweep", "--size", "3", "--horizon", "4", "--demos", "10", "--steps", "3",
-                   "--learning-rates", "0.05", "0.1", "--l2", "0", "--no-progress",
-                   "--out", str(out), "--csv", str(table), "--checkpoint", str(ckpt)])
+    rc = cli.main(
+        [
+            "sweep",
+            "--size",
+            "3",
+            "--horizon",
+            "4",
+            "--demos",
+            "10",
+            "--steps",
+            "3",
+            "--learning-rates",
+            "0.05",
+            "0.1",
+            "--l2",
+            "0",
+            "--no-progress",
+            "--out",
+            str(out),
+            "--csv",
+            str(table),
+            "--checkpoint",
+            str(ckpt),
+        ]
+    )
     assert rc == 0
     text = capsys.readouterr().out
     assert "sweep: 2 fits of 3 steps" in text and "best by held-out log-likelihood" in text
@@ -156,12 +179,15 @@ def test_out_of_range_arguments_give_a_usage_error_and_exit_2(name, args, option
 
 
 def test_out_of_range_argument_in_a_fresh_process_exits_2_without_traceback():
-    proc = subprocess.run([sys.executable, "-m", "maxent_jax.cli", "gridworld", "--size", "0"],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "maxent_jax.cli", "gridworld", "--size", "0"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr
-    assert proc.stderr.strip().splitlines()[-1] == (
-        "maxent-jax gridworld: error: argument --size: must be >= 1, got 0")
+    assert proc.stderr.strip().splitlines()[-1] == ("maxent-jax gridworld: error: argument --size: must be >= 1, got 0")
 
 
 @pytest.mark.parametrize("name", ALL)

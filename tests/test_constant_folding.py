@@ -17,8 +17,9 @@ def _problem(make):
     rng = np.random.default_rng(3)
     mdp = make(random_dense(rng, 7, 3, num_successors=2, masked=True, terminal=True))
     r = jnp.asarray(rng.normal(size=(7, 3)))
-    d = mj.sample_demonstrations(jax.random.PRNGKey(0), mdp, mj.soft_value_iteration(mdp, r, horizon=4).policy,
-                                 num_trajectories=4)
+    d = mj.sample_demonstrations(
+        jax.random.PRNGKey(0), mdp, mj.soft_value_iteration(mdp, r, horizon=4).policy, num_trajectories=4
+    )
     states, lengths = np.asarray(d.states), np.asarray(d.lengths)
     goals = states[np.arange(4), lengths]
     lengths = np.array([int(np.argmax(s == g)) for s, g in zip(states, goals)])  # cut at the first visit
@@ -31,8 +32,9 @@ def test_closed_over_mdp_equals_mdp_as_argument(x64, make, goal_batch_size):
     mdp, demos, r = _problem(make)
 
     def ll(r, mdp):
-        return mj.log_likelihood(mdp, r, demos, horizon=4, method="ziebart2008", boundary="goal",
-                                 goal_batch_size=goal_batch_size)
+        return mj.log_likelihood(
+            mdp, r, demos, horizon=4, method="ziebart2008", boundary="goal", goal_batch_size=goal_batch_size
+        )
 
     closed = jax.jit(jax.value_and_grad(lambda r: ll(r, mdp)))
     argument = jax.jit(jax.value_and_grad(ll))
@@ -74,10 +76,15 @@ def _constant_reductions(jaxpr, constant_inputs, min_size):
                 elif isinstance(p, jex_core.Jaxpr):
                     subs.append(p)
         for sub in subs:
-            found += _constant_reductions(sub, ins if len(sub.invars) == len(ins) else [False] * len(sub.invars),
-                                          min_size)
-        if (name.startswith("reduce_") or name in ("argmax", "argmin")) and all(ins) and eqn.invars \
-                and np.prod(eqn.invars[0].aval.shape) >= min_size:
+            found += _constant_reductions(
+                sub, ins if len(sub.invars) == len(ins) else [False] * len(sub.invars), min_size
+            )
+        if (
+            (name.startswith("reduce_") or name in ("argmax", "argmin"))
+            and all(ins)
+            and eqn.invars
+            and np.prod(eqn.invars[0].aval.shape) >= min_size
+        ):
             found.append(f"{name} {eqn.invars[0].aval.str_short()}")
         for v in eqn.outvars:
             const[v] = name != "optimization_barrier" and all(ins)
@@ -94,8 +101,9 @@ def test_no_reduction_over_the_closed_over_mdp(goal_batch_size):
     r = jnp.concatenate([r, jnp.zeros((mdp.num_states - r.shape[0], r.shape[1]), r.dtype)])
 
     def ll(r):
-        return mj.log_likelihood(mdp, r, demos, horizon=4, method="ziebart2008", boundary="goal",
-                                 goal_batch_size=goal_batch_size)
+        return mj.log_likelihood(
+            mdp, r, demos, horizon=4, method="ziebart2008", boundary="goal", goal_batch_size=goal_batch_size
+        )
 
     closed = jax.make_jaxpr(jax.value_and_grad(ll))(r)
     assert _constant_reductions(closed.jaxpr, [False], mdp.num_states) == []

@@ -52,8 +52,7 @@ def _dense_problem():
             s = int(rng.choice(S, p=P[s, a]))
         states.append(ss + [s])
         actions.append(aa)
-    mdp = mj.TabularMDP(jnp.asarray(P), jnp.full(S, 1.0 / S), action_mask=mask,
-                        features=jnp.asarray(features))
+    mdp = mj.TabularMDP(jnp.asarray(P), jnp.full(S, 1.0 / S), action_mask=mask, features=jnp.asarray(features))
     return mdp, mj.Demonstrations(states, actions)
 
 
@@ -62,8 +61,12 @@ def _goal_problem():
     it to each trajectory's own goal."""
     rng = np.random.default_rng(8)
     succ = np.stack([(np.arange(S) + 1) % S, (np.arange(S) + 2) % S, rng.integers(0, S, S)], -1)
-    mdp = mj.SparseMDP(jnp.asarray(succ[..., None]), jnp.ones((S, A, 1)), jnp.full(S, 1.0 / S),
-                       features=jnp.asarray(-np.abs(rng.normal(size=(S, A, K))) - 0.1))
+    mdp = mj.SparseMDP(
+        jnp.asarray(succ[..., None]),
+        jnp.ones((S, A, 1)),
+        jnp.full(S, 1.0 / S),
+        features=jnp.asarray(-np.abs(rng.normal(size=(S, A, K))) - 0.1),
+    )
     states, actions, goals = [], [], []
     for start, goal in [(0, 3), (2, 6), (5, 1), (7, 9), (4, 7)]:
         s, ss, aa = start, [start], []
@@ -93,8 +96,7 @@ def compute() -> dict:
         return jnp.sum(w * mj.state_visitation(dense, policy))
 
     def ll_goals(th):
-        return mj.log_likelihood(sparse, sparse.features @ th, goal_demos, horizon=T - 2,
-                                 boundary="goal")
+        return mj.log_likelihood(sparse, sparse.features @ th, goal_demos, horizon=T - 2, boundary="goal")
 
     @jax.jit
     def everything(th):
@@ -120,13 +122,15 @@ print(json.dumps(dict(f64=f64, f32=t.compute())))
 
 def test_default_compiler_settings_give_the_suites_values(x64):
     env = dict(os.environ)
-    flags = re.sub(r"--xla_backend_optimization_level=\S+|--xla_cpu_use_fusion_emitters=\S+", "",
-                   env.get("XLA_FLAGS", ""))
+    flags = re.sub(
+        r"--xla_backend_optimization_level=\S+|--xla_cpu_use_fusion_emitters=\S+", "", env.get("XLA_FLAGS", "")
+    )
     env["XLA_FLAGS"] = " ".join(flags.split())
     env["JAX_PLATFORMS"] = env.get("JAX_PLATFORMS", "cpu")
     env.pop("JAX_DISABLE_MOST_OPTIMIZATIONS", None)  # the suite's own setting (tests/conftest.py)
-    proc = subprocess.run([sys.executable, "-c", WORKER], capture_output=True, text=True, env=env,
-                          timeout=300, cwd=TESTS.parent)
+    proc = subprocess.run(
+        [sys.executable, "-c", WORKER], capture_output=True, text=True, env=env, timeout=300, cwd=TESTS.parent
+    )
     assert proc.returncode == 0, proc.stderr[-4000:]
     there = json.loads(proc.stdout.strip().splitlines()[-1])
     here = compute()
@@ -134,12 +138,22 @@ def test_default_compiler_settings_give_the_suites_values(x64):
     for name, ref in here.items():
         ref = np.asarray(ref)
         assert np.all(np.isfinite(ref)), name
-        np.testing.assert_allclose(there["f64"][name], ref, rtol=1e-10, atol=1e-12,
-                                   err_msg=f"{name}: float64, default XLA settings vs the suite's")
+        np.testing.assert_allclose(
+            there["f64"][name],
+            ref,
+            rtol=1e-10,
+            atol=1e-12,
+            err_msg=f"{name}: float64, default XLA settings vs the suite's",
+        )
         # float32 against float64: each of the T = 8 backups rounds its logsumexp and expectations
         # at a few ulps (eps = 1.2e-7) of |V| <= ~10, the errors add over the steps and over the
         # ~50 demonstrated steps a likelihood sums, so ~1e-5 relative to each quantity's scale;
         # 1e-4 of the largest entry leaves 10x room, and a wrong kernel is off by far more.
         scale = max(1.0, float(np.max(np.abs(ref))))
-        np.testing.assert_allclose(there["f32"][name], ref, rtol=0, atol=1e-4 * scale,
-                                   err_msg=f"{name}: float32 under default XLA settings vs float64")
+        np.testing.assert_allclose(
+            there["f32"][name],
+            ref,
+            rtol=0,
+            atol=1e-4 * scale,
+            err_msg=f"{name}: float32 under default XLA settings vs float64",
+        )

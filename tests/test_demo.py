@@ -6,8 +6,7 @@ from maxent_jax import demo
 
 
 def test_demo_prints_weights_with_standard_errors(capsys):
-    out = demo.main(["--size", "3", "--demos", "60", "--horizon", "6", "--steps", "150",
-                     "--lr", "0.2"])
+    out = demo.main(["--size", "3", "--demos", "60", "--horizon", "6", "--steps", "150", "--lr", "0.2"])
     text = capsys.readouterr().out
     assert "s.e." in text.splitlines()[1]
     se = out["se"]

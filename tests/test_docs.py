@@ -34,8 +34,15 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "maxent_jax"
 # what must carry a runnable example
 MUST_HAVE_EXAMPLES = (
-    "soft_value_iteration", "state_visitation", "log_likelihood", "fit", "Demonstrations",
-    "TabularMDP", "SparseMDP", "sample_demonstrations", "linear_reward",
+    "soft_value_iteration",
+    "state_visitation",
+    "log_likelihood",
+    "fit",
+    "Demonstrations",
+    "TabularMDP",
+    "SparseMDP",
+    "sample_demonstrations",
+    "linear_reward",
 )
 
 
@@ -43,12 +50,27 @@ MUST_HAVE_EXAMPLES = (
 def site(tmp_path_factory):
     # part of the "test" extra: a missing mkdocs is an install error, not a reason to skip
     import mkdocs  # noqa: F401
+
     out = tmp_path_factory.mktemp("site")
     env = dict(os.environ, NO_MKDOCS_2_WARNING="1")
     proc = subprocess.run(
-        [sys.executable, "-m", "mkdocs", "build", "--strict",
-         "--config-file", str(ROOT / "mkdocs.yml"), "--site-dir", str(out)],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+        [
+            sys.executable,
+            "-m",
+            "mkdocs",
+            "build",
+            "--strict",
+            "--config-file",
+            str(ROOT / "mkdocs.yml"),
+            "--site-dir",
+            str(out),
+        ],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, f"mkdocs build --strict failed:\n{proc.stdout}\n{proc.stderr}"
     return out
 
@@ -74,8 +96,7 @@ def test_reference_names_every_public_object(site):
     for name, module in modules.items():
         for n in static_all(paths[name]) or []:
             obj = getattr(module, n)
-            where = {f"{name}.{n}"} | {f"{other}.{n}" for other, mod in modules.items()
-                                       if getattr(mod, n, None) is obj}
+            where = {f"{name}.{n}"} | {f"{other}.{n}" for other, mod in modules.items() if getattr(mod, n, None) is obj}
             if inspect.ismodule(obj):
                 where.add(obj.__name__)
             checked += 1
@@ -89,15 +110,22 @@ def test_docstring_cross_references_are_links(site):
     """:class:`Demonstrations` in fit's docstring (docs/_ext/sphinx_roles.py) is a link to its
     entry, not inline code."""
     html = (site / "reference" / "fit" / "index.html").read_text()
-    links = re.findall(r'<a class="autorefs autorefs-internal"[^>]*href="([^"]+)"[^>]*><code>Demonstrations</code></a>', html)
+    links = re.findall(
+        r'<a class="autorefs autorefs-internal"[^>]*href="([^"]+)"[^>]*><code>Demonstrations</code></a>', html
+    )
     assert links and all("mdp/#maxent_jax.Demonstrations" in h for h in links), links
     assert ":class:`" not in html and ":func:`" not in html
 
 
 def test_documented_parameters_exist():
     import griffe  # installed with mkdocstrings[python]
-    pkg = griffe.load("maxent_jax", search_paths=[str(ROOT)], docstring_parser="google",
-                      docstring_options={"warn_missing_types": False, "warn_unknown_params": False})
+
+    pkg = griffe.load(
+        "maxent_jax",
+        search_paths=[str(ROOT)],
+        docstring_parser="google",
+        docstring_options={"warn_missing_types": False, "warn_unknown_params": False},
+    )
     bad, checked = [], 0
 
     def walk(obj):
@@ -154,7 +182,7 @@ def test_quickstart_runs():
     for page in ("README.md", "docs/index.md"):
         text = (ROOT / page).read_text()
         start = text.index("```python\n", text.index("## Quickstart")) + len("```python\n")
-        codes.append(text[start:text.index("```", start)])
+        codes.append(text[start : text.index("```", start)])
     assert codes[0] == codes[1], "README.md and docs/index.md have different quickstarts"
     namespace: dict = {}
     with warnings.catch_warnings():  # a newcomer's first example runs without a warning

@@ -68,12 +68,10 @@ def test_fit_under_jit_reports_a_non_finite_reward_and_a_diverged_restart(proble
     feats = np.array(mdp.features, np.float32)
     feats[4, 4] = np.nan  # one feature entry
 
-    hist = jax.jit(lambda f: mj.fit(mdp.replace(features=f), demos, horizon=T,
-                                    steps=3).history)(jnp.asarray(feats))
+    hist = jax.jit(lambda f: mj.fit(mdp.replace(features=f), demos, horizon=T, steps=3).history)(jnp.asarray(feats))
     assert not np.any(np.asarray(hist.finite)) and np.all(np.isnan(np.asarray(hist.loss)))
     # restarts: a start that went non-finite has no final objective to be chosen for
-    res = jax.jit(lambda m: mj.fit(m, demos, horizon=T, steps=4, restarts=2,
-                                   optimizer=optax.sgd(1e38)).restarts)(mdp)
+    res = jax.jit(lambda m: mj.fit(m, demos, horizon=T, steps=4, restarts=2, optimizer=optax.sgd(1e38)).restarts)(mdp)
     assert not np.any(np.asarray(res.history.finite).all(axis=-1))
     assert np.all(np.isnan(np.asarray(res.loss))) and np.all(np.isnan(np.asarray(res.log_likelihood)))
 
@@ -126,8 +124,10 @@ def test_standard_errors_warn_away_from_the_optimum(x64):
 def test_from_records_names_the_segment_and_the_missing_key():
     from maxent_jax.routing.network import from_records
 
-    segs = [dict(id="a", length=100.0, speed=10.0, start=(0, 0), end=(100, 0)),
-            dict(id="b", length=100.0, speed=10.0, start=(100, 0))]
+    segs = [
+        dict(id="a", length=100.0, speed=10.0, start=(0, 0), end=(100, 0)),
+        dict(id="b", length=100.0, speed=10.0, start=(100, 0)),
+    ]
     with pytest.raises(ValueError, match=r"segment 'b' lacks 'end'"):
         from_records(segs, [{"from": "a", "to": "b"}])
     segs[1]["end"] = (200, 0)

@@ -32,8 +32,7 @@ def small():
 
 def _problem(arrays, discount):
     mdp = mj.TabularMDP(**arrays)
-    pol = mj.soft_value_iteration(mdp, mdp.features @ np.array([1.0, -0.5, 0.3]), horizon=T,
-                                  discount=discount).policy
+    pol = mj.soft_value_iteration(mdp, mdp.features @ np.array([1.0, -0.5, 0.3]), horizon=T, discount=discount).policy
     demos = mj.sample_demonstrations(jax.random.PRNGKey(0), mdp, pol, num_trajectories=30)
     return mdp, pol, demos
 
@@ -79,8 +78,7 @@ def test_lbfgs_on_feature_matching(small):
     # the expert's own decision counts [T, S, A] (a sampled occupancy may lie outside the
     # achievable set, where the dual is unbounded below): the dual's minimum is the expert's θ
     om = mj.state_action_visitation(mdp, pol)
-    res = mj.fit(mdp, om, horizon=T, gradient="feature_matching", optimizer=optax.lbfgs(),
-                 steps=15)
+    res = mj.fit(mdp, om, horizon=T, gradient="feature_matching", optimizer=optax.lbfgs(), steps=15)
     assert bool(np.all(res.history.finite))
     np.testing.assert_allclose(res.params, [1.0, -0.5, 0.3], atol=1e-3)
 
@@ -107,8 +105,7 @@ def test_loss_and_grad_is_the_gradient_of_its_loss(x64, small):
     mdp, pol, demos = _problem(small[True], discount)
     theta = jnp.asarray([0.2, 0.1, -0.4])
     eps = 1e-6
-    cases = [("trajectories", "likelihood")] + [(k, "feature_matching")
-                                                 for k in _forms(mdp, pol, demos, discount)]
+    cases = [("trajectories", "likelihood")] + [(k, "feature_matching") for k in _forms(mdp, pol, demos, discount)]
     forms = _forms(mdp, pol, demos, discount)
     for form, gradient in cases:
         kw = dict(horizon=T, discount=discount, gradient=gradient, l2=0.1)
@@ -124,8 +121,7 @@ def test_loss_and_grad_is_the_gradient_of_its_loss(x64, small):
 def test_infinite_horizon_state_occupancy_gradient(x64, small):
     discount = 0.8
     mdp = mj.TabularMDP(**small[True])
-    pi = mj.soft_value_iteration(mdp, mdp.features @ np.array([1.0, -0.5, 0.3]), horizon=None,
-                                 discount=discount).policy
+    pi = mj.soft_value_iteration(mdp, mdp.features @ np.array([1.0, -0.5, 0.3]), horizon=None, discount=discount).policy
     om = mj.discounted_occupancy(mdp, pi, discount=discount)
     kw = dict(horizon=None, discount=discount, gradient="feature_matching", tol=1e-12)
     theta = jnp.asarray([0.2, 0.1, -0.4])
@@ -183,28 +179,28 @@ def test_inert_bias_stays_at_its_start_under_adam():
     mdp = mj.TabularMDP(**arrays)  # no terminal state: a constant shift changes nothing
     om = mj.state_visitation(mdp, mj.soft_value_iteration(mdp, jnp.arange(5.0), horizon=2).policy).sum(0)
     model = mj.linear_reward(bias=True)
-    res = mj.fit(mdp, om, horizon=2, gradient="feature_matching", reward_model=model,
-                 learning_rate=1e-2, steps=1000)  # the call: the bias went to -5.56
+    res = mj.fit(
+        mdp, om, horizon=2, gradient="feature_matching", reward_model=model, learning_rate=1e-2, steps=1000
+    )  # the call: the bias went to -5.56
     assert float(res.params[1]) == 0.0
     pol = mj.soft_value_iteration(mdp, jnp.arange(5.0), horizon=2).policy
     demos = mj.sample_demonstrations(jax.random.PRNGKey(1), mdp, pol, num_trajectories=20)
     for gradient in ("likelihood", "feature_matching"):
-        res = mj.fit(mdp, demos, horizon=2, gradient=gradient, reward_model=model,
-                     learning_rate=1e-2, steps=1000)
+        res = mj.fit(mdp, demos, horizon=2, gradient=gradient, reward_model=model, learning_rate=1e-2, steps=1000)
         assert float(res.params[1]) == 0.0, gradient
-        assert float(mj.loss_and_grad(mdp, demos, res.params, horizon=2, gradient=gradient,
-                                      reward_model=model)[1][1]) == 0.0
+        assert (
+            float(mj.loss_and_grad(mdp, demos, res.params, horizon=2, gradient=gradient, reward_model=model)[1][1])
+            == 0.0
+        )
     # its L2 term is still its gradient
-    _, (_, gb) = mj.loss_and_grad(mdp, demos, (jnp.zeros(5), jnp.asarray(2.0)), horizon=2,
-                                  reward_model=model, l2=0.5)
+    _, (_, gb) = mj.loss_and_grad(mdp, demos, (jnp.zeros(5), jnp.asarray(2.0)), horizon=2, reward_model=model, l2=0.5)
     assert float(gb) == pytest.approx(1.0)
 
 
 def test_bias_that_matters_still_moves(small):
     mdp, _, demos = _problem(small[True], 1.0)  # terminal states: paths stop early
     model = mj.linear_reward(bias=True)
-    _, (_, gb) = mj.loss_and_grad(mdp, demos, model.init(None, mdp.features), horizon=T,
-                                  reward_model=model)
+    _, (_, gb) = mj.loss_and_grad(mdp, demos, model.init(None, mdp.features), horizon=T, reward_model=model)
     assert abs(float(gb)) > 1e-3
     res = mj.fit(mdp, demos, horizon=T, reward_model=model, learning_rate=0.05, steps=20)
     assert float(res.params[1]) != 0.0
@@ -218,8 +214,7 @@ def test_restarts_spread_and_warning(small):
     mdp, _, demos = _problem(small[False], 1.0)
     # not converged after 2 small steps: the starts disagree
     with pytest.warns(mj.RestartsWarning, match="different objectives"):
-        res = mj.fit(mdp, demos, horizon=T, restarts=3, restart_scale=2.0, steps=2,
-                     learning_rate=0.01)
+        res = mj.fit(mdp, demos, horizon=T, restarts=3, restart_scale=2.0, steps=2, learning_rate=0.01)
     R = res.restarts
     loss = np.asarray(R.loss)
     assert float(R.spread) == pytest.approx(loss.max() - loss.min())
@@ -227,7 +222,6 @@ def test_restarts_spread_and_warning(small):
     # starts that agree (here: the same start thrice) give spread 0 and no warning
     with warnings.catch_warnings():
         warnings.simplefilter("error", mj.RestartsWarning)
-        res = mj.fit(mdp, demos, horizon=T, restarts=3, restart_scale=0.0, steps=2,
-                     learning_rate=0.01)
+        res = mj.fit(mdp, demos, horizon=T, restarts=3, restart_scale=0.0, steps=2, learning_rate=0.01)
     assert float(res.restarts.spread) == 0.0
     assert issubclass(mj.RestartsWarning, UserWarning)

@@ -45,8 +45,7 @@ def _fit(problem, optimizer, **kw):
     return res
 
 
-@pytest.mark.parametrize("make", [lambda: optax.adam(1e-2), lambda: optax.lbfgs()],
-                         ids=["adam", "lbfgs"])
+@pytest.mark.parametrize("make", [lambda: optax.adam(1e-2), lambda: optax.lbfgs()], ids=["adam", "lbfgs"])
 def test_an_equal_inline_optimizer_compiles_nothing(problem, make):
     first = _fit(problem, make())
     with compile_events() as counts:
@@ -97,8 +96,7 @@ def test_optimizer_keys_compare_structure():
     shared = Opaque()
 
     def scaled(obj):
-        return optax.GradientTransformation(lambda p: optax.EmptyState(),
-                                            lambda g, s, p=None: ((g, obj), s))
+        return optax.GradientTransformation(lambda p: optax.EmptyState(), lambda g, s, p=None: ((g, obj), s))
 
     assert _key(scaled(shared)) == _key(scaled(shared))
     assert _key(scaled(Opaque())) != _key(scaled(Opaque()))

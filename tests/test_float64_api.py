@@ -71,8 +71,15 @@ def test_core_api_returns_float64(x64):
     out = {}
     # the sparse MDP runs the functions whose programs differ on sparse dynamics (the backups,
     # the forward pass, the native kernels' primitives)
-    sparse_too = {"soft_value_iteration", "soft_value_iteration(infinite)", "state_visitation",
-                  "log_likelihood", "fit", "batched.soft_value_iteration", "batched.log_likelihood"}
+    sparse_too = {
+        "soft_value_iteration",
+        "soft_value_iteration(infinite)",
+        "state_visitation",
+        "log_likelihood",
+        "fit",
+        "batched.soft_value_iteration",
+        "batched.log_likelihood",
+    }
     for kind in ("dense", "sparse"):
         mdp = _small(kind == "sparse")
         assert mdp.features.dtype == jnp.float64
@@ -93,8 +100,9 @@ def test_core_api_returns_float64(x64):
             "state_visitation": lambda: mj.state_visitation(mdp, sv.policy),
             "state_action_visitation": lambda: mj.state_action_visitation(mdp, sv.policy),
             "discounted_occupancy": lambda: mj.discounted_occupancy(mdp, stat.policy, discount=0.9),
-            "discounted_state_action_occupancy":
-                lambda: mj.discounted_state_action_occupancy(mdp, stat.policy, discount=0.9),
+            "discounted_state_action_occupancy": lambda: mj.discounted_state_action_occupancy(
+                mdp, stat.policy, discount=0.9
+            ),
             "feature_expectations": lambda: mj.feature_expectations(mdp, sv.policy),
             "log_likelihood": lambda: mj.log_likelihood(mdp, r, demos, horizon=T),
             "trajectory_log_probs": lambda: mj.trajectory_log_probs(mdp, r, demos, horizon=T),
@@ -103,10 +111,12 @@ def test_core_api_returns_float64(x64):
             "demonstration_occupancy": lambda: om,
             "loss_and_grad": lambda: mj.loss_and_grad(mdp, demos, theta, horizon=T),
             "fit": lambda: mj.fit(mdp, demos, horizon=T, steps=3),
-            "fit(occupancy, lbfgs)": lambda: mj.fit(mdp, om, horizon=T, gradient="feature_matching",
-                                                    optimizer=optax.lbfgs(), steps=2),
-            "fit(linear_reward(bias), restarts)": lambda: mj.fit(mdp, demos, horizon=T, steps=2, restarts=2,
-                                                                 reward_model=bias),
+            "fit(occupancy, lbfgs)": lambda: mj.fit(
+                mdp, om, horizon=T, gradient="feature_matching", optimizer=optax.lbfgs(), steps=2
+            ),
+            "fit(linear_reward(bias), restarts)": lambda: mj.fit(
+                mdp, demos, horizon=T, steps=2, restarts=2, reward_model=bias
+            ),
             "fit(mlp_reward)": lambda: mj.fit(mdp, demos, horizon=T, steps=2, reward_model=mlp),
             "standard_errors": lambda: mj.standard_errors(mdp, demos, theta, horizon=T, l2=1.0),
             "batched.soft_value_iteration": lambda: mj.batched.soft_value_iteration(mdp, rs, horizon=T),
@@ -119,8 +129,7 @@ def test_core_api_returns_float64(x64):
     check64(out)
     # the walk covers every public function (sample_demonstrations returns integers; the reward
     # models are fitted above)
-    covered = {k.split(".", 1)[1].split("(")[0] for k in out} | {"sample_demonstrations", "linear_reward",
-                                                                   "mlp_reward"}
+    covered = {k.split(".", 1)[1].split("(")[0] for k in out} | {"sample_demonstrations", "linear_reward", "mlp_reward"}
     public = {n for n in mj.__all__ if callable(getattr(mj, n)) and not isinstance(getattr(mj, n), type)}
     assert public <= covered, public - covered
     assert {f"batched.{n}" for n in mj.batched.__all__} <= covered
@@ -133,11 +142,21 @@ def test_sweep_returns_float64(x64):
     sv = mj.soft_value_iteration(mdp, mdp.features @ jnp.asarray([0.5, -0.2, 0.1]), horizon=T)
     demos = mj.sample_demonstrations(jax.random.PRNGKey(0), mdp, sv.policy, num_trajectories=4)
     res = sweep(mdp, demos, horizon=T, learning_rate=[0.05, 0.1], steps=3)
-    check64({"sweep.params": res.params, "sweep.reward": res.reward, "sweep.history": res.history,
-             "sweep.opt_state": res.opt_state})
+    check64(
+        {
+            "sweep.params": res.params,
+            "sweep.reward": res.reward,
+            "sweep.history": res.history,
+            "sweep.opt_state": res.opt_state,
+        }
+    )
     # the rows' metrics are Python floats (float64)
-    assert all(isinstance(v, float) for row in res.rows for k, v in row.items()
-               if k not in res.grid and isinstance(v, (float, np.floating)))
+    assert all(
+        isinstance(v, float)
+        for row in res.rows
+        for k, v in row.items()
+        if k not in res.grid and isinstance(v, (float, np.floating))
+    )
 
 
 def test_routing_returns_float64(x64):
@@ -168,9 +187,16 @@ def test_routing_returns_float64(x64):
         "fit_action": R.fit_action(net, feats, trips, steps=2),
         "action_route_log_probs": R.action_route_log_probs(theta, feats, net, trips),
         "candidate_log_partitions": R.candidate_log_partitions(theta, feats, candidates, horizon=H),
-        "destination_accuracy": R.destination_accuracy(theta, net, feats, trips, candidates,
-                                                       np.full(candidates.size, 1 / candidates.size),
-                                                       fractions=(0.0, 0.5), horizon=H),
+        "destination_accuracy": R.destination_accuracy(
+            theta,
+            net,
+            feats,
+            trips,
+            candidates,
+            np.full(candidates.size, 1 / candidates.size),
+            fractions=(0.0, 0.5),
+            horizon=H,
+        ),
         "costs_in_seconds": R.costs_in_seconds(theta, feats),
         "seconds_standard_errors": R.seconds_standard_errors(theta, np.eye(theta.size), feats),
     }
@@ -182,14 +208,30 @@ def test_routing_returns_float64(x64):
     out["route_match"] = R.route_match(trips.routes[0], action[0], net.length)
     out["summarize"] = R.summarize(matches, out["maxent_log_probs"])
     logz = out["candidate_log_partitions"]
-    out["destination_posterior"] = R.destination_posterior(logz, candidates, np.full(candidates.size, 0.5),
-                                                           trips.routes[0][:2])
+    out["destination_posterior"] = R.destination_posterior(
+        logz, candidates, np.full(candidates.size, 0.5), trips.routes[0][:2]
+    )
     check64(out)
     # the walk covers every public routing function that computes floats: the rest build or read
     # data (networks, trips, files) or return integers
-    data = {"city_for_size", "from_records", "load_helsinki", "load_sumo", "load_trips", "make_batch",
-            "make_city", "make_trips", "popular_destinations", "route_features", "save_trips",
-            "simulate_drivers", "simulate_trips", "trips_from_matched", "validate_trips", "choose_horizon"}
+    data = {
+        "city_for_size",
+        "from_records",
+        "load_helsinki",
+        "load_sumo",
+        "load_trips",
+        "make_batch",
+        "make_city",
+        "make_trips",
+        "popular_destinations",
+        "route_features",
+        "save_trips",
+        "simulate_drivers",
+        "simulate_trips",
+        "trips_from_matched",
+        "validate_trips",
+        "choose_horizon",
+    }
     public = {n for n in R.__all__ if callable(getattr(R, n)) and not isinstance(getattr(R, n), type)}
     covered = {k.split("(")[0] for k in out} | {"best_routes", "action_best_routes"}
     assert public - data <= covered, (public - data) - covered
@@ -200,8 +242,11 @@ def test_envs_and_experiments_return_float64(x64):
     from maxent_jax.experiments import highway as hexp, intersection as iexp
 
     out = {}
-    for name, mdp in {"gridworld": gridworld(3), "objectworld": objectworld.objectworld(4, num_objects=3).to_mdp(),
-                      "binaryworld": binaryworld.binaryworld(4).to_mdp()}.items():
+    for name, mdp in {
+        "gridworld": gridworld(3),
+        "objectworld": objectworld.objectworld(4, num_objects=3).to_mdp(),
+        "binaryworld": binaryworld.binaryworld(4).to_mdp(),
+    }.items():
         out[name] = mdp
     env = ix.intersection()
     imdp = env.to_mdp()

@@ -18,11 +18,11 @@ S, A, T = 8, 3, 4
 
 def _problem(make, deterministic, per_action=False):
     rng = np.random.default_rng(11)
-    mdp = make(random_dense(rng, S, A, num_successors=2, masked=True, terminal=True,
-                            deterministic=deterministic))
+    mdp = make(random_dense(rng, S, A, num_successors=2, masked=True, terminal=True, deterministic=deterministic))
     r = jnp.asarray(rng.normal(size=(S, A)))
-    d = mj.sample_demonstrations(jax.random.PRNGKey(1), mdp, mj.soft_value_iteration(mdp, r, horizon=T).policy,
-                                 num_trajectories=10)
+    d = mj.sample_demonstrations(
+        jax.random.PRNGKey(1), mdp, mj.soft_value_iteration(mdp, r, horizon=T).policy, num_trajectories=10
+    )
     states, lengths = np.asarray(d.states), np.asarray(d.lengths)
     ends = np.minimum(1 + np.arange(10) % T, lengths)  # various ends, so various goals
     goals = states[np.arange(10), ends]
@@ -36,24 +36,34 @@ def _problem(make, deterministic, per_action=False):
 
 # Derivatives on two configurations (they are what the second half of the cost buys); values on
 # all four.
-@pytest.mark.parametrize("make, boundary, method, deterministic, derivatives, per_action", [
-    (make_sparse, "fixed", "causal", False, False, False),
-    (make_sparse, "goal", "ziebart2008", True, True, False),
-    (make_dense, "goal", "causal", True, False, False),
-    (make_sparse, "shortest_path", "causal", True, True, False),
-    (make_sparse, "goal", "ziebart2008", True, True, True),
-    (make_sparse, "fixed", "causal", False, True, True)],
-    ids=["sparse-fixed", "sparse-goal", "dense-goal", "sparse-shortest_path", "per-action-goal",
-         "per-action-fixed-stochastic"])
-def test_goal_chunks_equal_one_goal_at_a_time(x64, make, boundary, method, deterministic, derivatives,
-                                              per_action):
+@pytest.mark.parametrize(
+    "make, boundary, method, deterministic, derivatives, per_action",
+    [
+        (make_sparse, "fixed", "causal", False, False, False),
+        (make_sparse, "goal", "ziebart2008", True, True, False),
+        (make_dense, "goal", "causal", True, False, False),
+        (make_sparse, "shortest_path", "causal", True, True, False),
+        (make_sparse, "goal", "ziebart2008", True, True, True),
+        (make_sparse, "fixed", "causal", False, True, True),
+    ],
+    ids=[
+        "sparse-fixed",
+        "sparse-goal",
+        "dense-goal",
+        "sparse-shortest_path",
+        "per-action-goal",
+        "per-action-fixed-stochastic",
+    ],
+)
+def test_goal_chunks_equal_one_goal_at_a_time(x64, make, boundary, method, deterministic, derivatives, per_action):
     mdp, demos, r = _problem(make, deterministic, per_action)
     G = np.unique(np.asarray(demos.goals)).size
     assert G >= 4  # so that chunks of 3 leave a padded last chunk
 
     def lp(r, goal_batch_size):
-        return mj.trajectory_log_probs(mdp, r, demos, horizon=T, method=method, boundary=boundary,
-                                       goal_batch_size=goal_batch_size)
+        return mj.trajectory_log_probs(
+            mdp, r, demos, horizon=T, method=method, boundary=boundary, goal_batch_size=goal_batch_size
+        )
 
     @jax.jit  # one compile for every path and transformation
     def values_jvps_grads(r, t):

@@ -29,8 +29,7 @@ R = -np.abs(RNG.normal(size=(S, A))) - 0.1
 
 
 def sparse():
-    return mj.SparseMDP(SUCC[..., None], np.ones((S, A, 1)), np.full(S, 1 / S), action_mask=MASK,
-                        terminal=TERMINAL)
+    return mj.SparseMDP(SUCC[..., None], np.ones((S, A, 1)), np.full(S, 1 / S), action_mask=MASK, terminal=TERMINAL)
 
 
 def dense():
@@ -84,12 +83,14 @@ TRAJ = [
 
 
 def demos(**kw):
-    return mj.Demonstrations([t[0] for t in TRAJ], [t[1] for t in TRAJ],
-                             goals=[t[2] for t in TRAJ], **kw)
+    return mj.Demonstrations([t[0] for t in TRAJ], [t[1] for t in TRAJ], goals=[t[2] for t in TRAJ], **kw)
 
 
-@pytest.mark.parametrize("make, boundary", [(sparse, "goal"), (sparse, "fixed"), (dense, "goal")],
-                         ids=["sparse-goal", "sparse-fixed", "dense-goal"])
+@pytest.mark.parametrize(
+    "make, boundary",
+    [(sparse, "goal"), (sparse, "fixed"), (dense, "goal")],
+    ids=["sparse-goal", "sparse-fixed", "dense-goal"],
+)
 def test_goal_log_probs_match_path_enumeration(x64, make, boundary):
     T = 5
     d = demos()
@@ -153,10 +154,8 @@ def test_dead_ends_and_non_goal_absorbing_states_get_no_mass():
 def test_goal_argument_equals_a_loop_over_goals(x64, jit_mode):
     goals = np.array([3, 1, 4])
     mdp = sparse()
-    sv = jit_mode(lambda r: mj.soft_value_iteration(mdp, r, horizon=4, boundary="goal",
-                                                    goal=goals))(jnp.asarray(R))
-    D = jit_mode(lambda p: mj.state_visitation(mdp, p, initial=np.eye(S)[[0, 2, 6]],
-                                               goal=goals))(sv.policy)
+    sv = jit_mode(lambda r: mj.soft_value_iteration(mdp, r, horizon=4, boundary="goal", goal=goals))(jnp.asarray(R))
+    D = jit_mode(lambda p: mj.state_visitation(mdp, p, initial=np.eye(S)[[0, 2, 6]], goal=goals))(sv.policy)
     vi = mj.value_iteration(mdp, R, horizon=4, boundary="shortest_path", goal=goals)
     for i, g in enumerate(goals):
         one = mj.soft_value_iteration(mdp, R, horizon=4, boundary="goal", goal=int(g))
@@ -168,8 +167,10 @@ def test_goal_argument_equals_a_loop_over_goals(x64, jit_mode):
         d1 = mj.state_visitation(mdp, one.policy, initial=np.eye(S)[[0, 2, 6][i]], goal=int(g))
         np.testing.assert_allclose(D[i], d1, rtol=1e-10, atol=1e-12)
     # goal=None keeps the MDP's own terminal states as the goals (as before goals existed)
-    np.testing.assert_allclose(mj.soft_value_iteration(mdp, R, horizon=4, boundary="goal").v,
-                               mj.soft_value_iteration(mdp, R, horizon=4, boundary="goal", goal=4).v)
+    np.testing.assert_allclose(
+        mj.soft_value_iteration(mdp, R, horizon=4, boundary="goal").v,
+        mj.soft_value_iteration(mdp, R, horizon=4, boundary="goal", goal=4).v,
+    )
 
 
 def test_looping_trajectory_is_rejected_naming_trajectory_and_step():
@@ -197,12 +198,19 @@ def test_rematerialised_equals_stored(x64):
 
     @jax.jit  # both boundaries, stored and rematerialised: one program, one compile
     def all_cases(r):
-        return [[jax.value_and_grad(lambda r: mj.log_likelihood(
-                    sparse(), r, d, horizon=7, method="ziebart2008", checkpoint_every=every, **kw))(r)
-                 # 3: 2 segments of 3 steps + a tail of 1 (receding: 2 + 0); 1: each step
-                 # checkpointed on its own (what "auto" picks for large MDPs)
-                 for every in (None, 3, 1)]
-                for kw in cases]
+        return [
+            [
+                jax.value_and_grad(
+                    lambda r: mj.log_likelihood(
+                        sparse(), r, d, horizon=7, method="ziebart2008", checkpoint_every=every, **kw
+                    )
+                )(r)
+                # 3: 2 segments of 3 steps + a tail of 1 (receding: 2 + 0); 1: each step
+                # checkpointed on its own (what "auto" picks for large MDPs)
+                for every in (None, 3, 1)
+            ]
+            for kw in cases
+        ]
 
     for (ref_v, ref_g), *remat in all_cases(jnp.asarray(R)):
         for v, g in remat:
@@ -247,8 +255,17 @@ def test_auto_checkpointing_stores_small_passes_and_segments_large_ones():
 def test_goal_gradient_matches_finite_differences(x64):
     d = demos()
     r0 = jnp.asarray(R, jnp.float64)
-    f = lambda r: mj.log_likelihood(sparse(), r, d, horizon=5, method="ziebart2008",  # noqa: E731
-                                    boundary="goal")
+
+    def f(r):
+        return mj.log_likelihood(
+            sparse(),
+            r,
+            d,
+            horizon=5,
+            method="ziebart2008",
+            boundary="goal",
+        )
+
     g = np.asarray(jax.grad(f)(r0))
     eps = 1e-6
     for s, a in itertools.product(range(S), range(A)):
@@ -262,8 +279,9 @@ def test_goal_gradient_matches_finite_differences(x64):
 def test_fit_with_goals_improves_the_goal_conditioned_likelihood():
     mdp = sparse().replace(features=jnp.asarray(RNG.normal(size=(S, A, 2))))
     d = demos()
-    res = mj.fit(mdp, d, horizon=5, method="ziebart2008", boundary="goal", steps=8,
-                 learning_rate=0.1, goal_batch_size=2)
+    res = mj.fit(
+        mdp, d, horizon=5, method="ziebart2008", boundary="goal", steps=8, learning_rate=0.1, goal_batch_size=2
+    )
     loss = np.asarray(res.history.loss)
     assert np.all(np.isfinite(loss)) and loss[-1] < loss[0]
     ll = mj.log_likelihood(mdp, res.reward, d, horizon=5, method="ziebart2008", boundary="goal")

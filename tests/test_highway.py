@@ -75,8 +75,9 @@ def test_values_equal_brute_force_over_highway_finite_mdp(discount):
         grid[:, :, 0] = 0.0
         h0, i0 = int(rng.integers(V)), int(rng.integers(L))
         mdp = hw.arrays_to_mdp(hw.ttc_arrays(grid, h0, i0, discount=discount))
-        vals = mj.value_iteration(mdp, mdp.features @ jnp.asarray(w, mdp.features.dtype),
-                                  horizon=T - 1, discount=discount)
+        vals = mj.value_iteration(
+            mdp, mdp.features @ jnp.asarray(w, mdp.features.dtype), horizon=T - 1, discount=discount
+        )
         s0 = np.ravel_multi_index((h0, i0, 0), grid.shape)
 
         def state_reward(c):
@@ -86,7 +87,7 @@ def test_values_equal_brute_force_over_highway_finite_mdp(discount):
         for seq in itertools.product(range(5), repeat=T):
             c, total = (h0, i0, 0), 0.0
             for t, a in enumerate(seq):
-                total += discount ** t * (state_reward(c) + (w[3] if a in (0, 2) else 0.0))
+                total += discount**t * (state_reward(c) + (w[3] if a in (0, 2) else 0.0))
                 if (grid[c] == 1 and c[2] > 0) or c[2] == T - 1:
                     break
                 c = _ref_successor(*c, a, V, L, T)
@@ -103,8 +104,7 @@ def test_live_mdp_matches_simulator():
     for _ in range(3):
         step = hw.ttc_mdp(env)
         np.testing.assert_array_equal(step.grid, compute_ttc_grid(u, 1.0, 10.0))
-        assert step.state == np.ravel_multi_index((u.vehicle.speed_index, u.vehicle.lane_index[2], 0),
-                                                  step.grid.shape)
+        assert step.state == np.ravel_multi_index((u.vehicle.speed_index, u.vehicle.lane_index[2], 0), step.grid.shape)
         assert step.mdp.num_states == 90 and hw.planning_horizon(step) == 9
         valid = set(np.flatnonzero(np.asarray(step.mdp.mask[step.state])).tolist())
         assert valid == set(u.action_type.get_available_actions())
@@ -121,13 +121,16 @@ def test_pad_and_stack_keep_likelihoods(x64):
     big = hw.arrays_to_mdp(hw.ttc_arrays(_random_grid(rng, 3, 4, 6), 2, 0))
     theta = jnp.asarray([-2.0, 0.5, 1.0, -0.3])
     demos = [mj.Demonstrations([[int(np.argmax(m.initial)), 0]], [[hw.IDLE]]) for m in (small, big)]
-    demos = [d.replace(states=d.states.at[0, 1].set(int(m.successors[d.states[0, 0], hw.IDLE, 0])))
-             for d, m in zip(demos, (small, big))]
+    demos = [
+        d.replace(states=d.states.at[0, 1].set(int(m.successors[d.states[0, 0], hw.IDLE, 0])))
+        for d, m in zip(demos, (small, big))
+    ]
     direct = [float(mj.log_likelihood(m, m.features @ theta, d, horizon=5)) for m, d in zip((small, big), demos)]
     padded = hw.pad_mdp(small, big.num_states)
     assert padded.num_states == big.num_states
-    np.testing.assert_allclose(float(mj.log_likelihood(padded, padded.features @ theta, demos[0], horizon=5)),
-                               direct[0], rtol=1e-10)
+    np.testing.assert_allclose(
+        float(mj.log_likelihood(padded, padded.features @ theta, demos[0], horizon=5)), direct[0], rtol=1e-10
+    )
     batch = hw.stack_mdps([small, big])
     dbatch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *demos)
     ll = float(exp.batch_log_likelihood(theta, batch, dbatch, horizon=5))
@@ -139,12 +142,15 @@ def test_pad_and_stack_keep_likelihoods(x64):
 
 def _synthetic_batch(rng, theta, n, *, discount=0.8):
     """n random TTC MDPs with one action each sampled from the soft-optimal policy of theta."""
-    arrs = [hw.ttc_arrays(_random_grid(rng), int(rng.integers(3)), int(rng.integers(3)), discount=discount)
-            for _ in range(n)]
+    arrs = [
+        hw.ttc_arrays(_random_grid(rng), int(rng.integers(3)), int(rng.integers(3)), discount=discount)
+        for _ in range(n)
+    ]
     mdps = hw.stack_mdps([hw.arrays_to_mdp(a) for a in arrs])
     theta = jnp.asarray(theta, mdps.features.dtype)
-    policy = jax.jit(jax.vmap(lambda m: mj.soft_value_iteration(m, m.features @ theta, horizon=9,
-                                                                discount=discount).policy[0]))(mdps)
+    policy = jax.jit(
+        jax.vmap(lambda m: mj.soft_value_iteration(m, m.features @ theta, horizon=9, discount=discount).policy[0])
+    )(mdps)
     policy = np.asarray(policy, dtype=np.float64)
     demos = []
     for k, arr in enumerate(arrs):
@@ -178,8 +184,9 @@ def test_fit_weights_recovers_planted_weights():
     theta = np.asarray(theta)
     assert float(losses[-1]) < float(losses[0])
     ll_fit = float(exp.batch_log_likelihood(jnp.asarray(theta), mdps, demos, horizon=9, discount=0.8))
-    ll_star = float(exp.batch_log_likelihood(jnp.asarray(theta_star, theta.dtype), mdps, demos,
-                                             horizon=9, discount=0.8))
+    ll_star = float(
+        exp.batch_log_likelihood(jnp.asarray(theta_star, theta.dtype), mdps, demos, horizon=9, discount=0.8)
+    )
     assert ll_fit >= ll_star - 1e-4  # the maximiser is at least as likely as the truth
     assert exp.cosine(theta, theta_star) > 0.95, theta
     np.testing.assert_array_equal(np.sign(theta), np.sign(theta_star))
@@ -229,8 +236,23 @@ def test_drive_records_consistent_episode():
 @pytest.mark.slow
 def test_experiment_main_end_to_end(tmp_path):
     out = tmp_path / "hw.json"
-    rc = exp.main(["--train-episodes", "2", "--eval-episodes", "2", "--duration", "5", "--steps", "60",
-                   "--policies", "expert,learned,idle", "--no-progress", "--json", str(out)])
+    rc = exp.main(
+        [
+            "--train-episodes",
+            "2",
+            "--eval-episodes",
+            "2",
+            "--duration",
+            "5",
+            "--steps",
+            "60",
+            "--policies",
+            "expert,learned,idle",
+            "--no-progress",
+            "--json",
+            str(out),
+        ]
+    )
     assert rc == 0
     res = json.loads(out.read_text())
     assert res["decisions"] >= 2 and res["num_states"] == 90 and res["horizon"] == 9

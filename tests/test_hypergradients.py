@@ -44,15 +44,21 @@ def problem():
 
         @jax.jit
         def sgd(l2, lr, p0):
-            res = mj.fit(mdp, train, horizon=T, l2=l2, optimizer=optax.sgd(lr), params=p0,
-                         steps=STEPS)
+            res = mj.fit(mdp, train, horizon=T, l2=l2, optimizer=optax.sgd(lr), params=p0, steps=STEPS)
             return heldout(res.reward)
 
         @jax.jit
         def tempered(tau):
             # sweep's temperature: the reward that plans and scores is apply(params) / tau
-            res = mj.fit(mdp, train, horizon=T, reward_model=lambda p, f: f @ p / tau,
-                         params=jnp.zeros(2), learning_rate=0.2, steps=STEPS)
+            res = mj.fit(
+                mdp,
+                train,
+                horizon=T,
+                reward_model=lambda p, f: f @ p / tau,
+                params=jnp.zeros(2),
+                learning_rate=0.2,
+                steps=STEPS,
+            )
             return heldout(mdp.features @ res.params / tau)
 
         yield dict(adam=adam, sgd=sgd, tempered=tempered)
@@ -84,8 +90,7 @@ ARGS = (0.1, 0.05, (0.3, -0.2))  # l2, learning rate, initial params
 @pytest.mark.parametrize("optimizer", ["adam", "sgd"])
 def test_grad_wrt_l2_learning_rate_and_initial_params(problem, optimizer):
     f = problem[optimizer]
-    args = (jnp.asarray(ARGS[0]), jnp.asarray(ARGS[1] if optimizer == "adam" else 0.5),
-            jnp.asarray(ARGS[2]))
+    args = (jnp.asarray(ARGS[0]), jnp.asarray(ARGS[1] if optimizer == "adam" else 0.5), jnp.asarray(ARGS[2]))
     grads = jax.grad(f, argnums=(0, 1, 2))(*args)
     for g, want in zip(grads, _fd_grad(f, args)):
         np.testing.assert_allclose(np.asarray(g), want, rtol=1e-6, atol=1e-9)

@@ -25,6 +25,7 @@ from conftest import random_dense
 T = 4
 B0 = 0.7  # a start that is not 0, so that "unchanged" is not "stayed at zero by symmetry"
 
+
 def _chain():
     """Six states in a row, the last terminal (the goal), deterministic moves: +2, +1, -1
     (clamped), so that every state reaches the goal within T = 4 moves and ``boundary="goal"``
@@ -80,8 +81,9 @@ def test_bias_stays_put_with_a_terminal_state(horizon, discount, boundary, optim
     with jax.enable_x64(dtype == "float64"):
         mdp, om = _problem(dtype, horizon, discount, boundary)
         model = mj.linear_reward(bias=True)
-        opts = dict(horizon=horizon, discount=discount, boundary=boundary, gradient="feature_matching",
-                    reward_model=model)
+        opts = dict(
+            horizon=horizon, discount=discount, boundary=boundary, gradient="feature_matching", reward_model=model
+        )
         opt = optax.lbfgs() if optimizer == "lbfgs" else optax.adam(0.05)
         res = mj.fit(mdp, om, params=_start(dtype), optimizer=opt, steps=60, **opts)
         w, b = res.params
@@ -95,8 +97,9 @@ def test_bias_stays_put_with_a_terminal_state(horizon, discount, boundary, optim
         assert float(gb) == pytest.approx(0.5 * B0, rel=1e-6)
 
 
-@pytest.mark.parametrize("gradient,optimizer,dtype", [("likelihood", "lbfgs", "float64"),
-                                                     ("feature_matching", "lbfgs", "float32")])
+@pytest.mark.parametrize(
+    "gradient,optimizer,dtype", [("likelihood", "lbfgs", "float64"), ("feature_matching", "lbfgs", "float32")]
+)
 def test_bias_stays_put_without_terminal_states(gradient, optimizer, dtype):
     """Demonstrations of full length on an MDP without terminal states, both gradient modes:
     L-BFGS and float64 as well (Adam in float32: tests/test_fit_promises.py)."""
@@ -118,8 +121,13 @@ def test_the_shift_is_inert_there():
     with jax.enable_x64(True):
         for horizon, discount, boundary in [(T, 1.0, "fixed"), (T, 0.9, "goal"), (None, 0.9, "fixed")]:
             mdp, om = _problem("float64", horizon, discount, boundary)
-            opts = dict(horizon=horizon, discount=discount, boundary=boundary, gradient="feature_matching",
-                        reward_model=mj.linear_reward(bias=True))
+            opts = dict(
+                horizon=horizon,
+                discount=discount,
+                boundary=boundary,
+                gradient="feature_matching",
+                reward_model=mj.linear_reward(bias=True),
+            )
             w = jnp.asarray([0.2, -0.1, 0.3])
             l0, _ = mj.loss_and_grad(mdp, om, (w, jnp.asarray(0.0)), **opts)
             l3, _ = mj.loss_and_grad(mdp, om, (w, jnp.asarray(3.0)), **opts)

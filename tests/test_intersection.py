@@ -121,8 +121,10 @@ def test_lookahead_matches_brute_force():
         w = rng.normal(size=3) * 5
         pol = exp.lookahead_policy(env, w)
         for s in range(env.num_states):
-            value = [sum(env.transitions[s, a, t] * float(env.features[t] @ w) for t in range(env.num_states))
-                     for a in range(2)]
+            value = [
+                sum(env.transitions[s, a, t] * float(env.features[t] @ w) for t in range(env.num_states))
+                for a in range(2)
+            ]
             if abs(value[0] - value[1]) > 1e-9:
                 assert pol[s, int(np.argmax(value))] == 1.0
 
@@ -161,8 +163,7 @@ def small_fits():
     env = ix.intersection(SMALL)
     demos, _ = exp.demonstrations(env, num=120, horizon=HORIZON, seed=3)
     with llvm_level(1):  # 250-step fits at this horizon: running, not compiling, dominates
-        fits = {m: exp.learn(env, demos, method=m, horizon=HORIZON, steps=250, learning_rate=0.1)
-                for m in exp.METHODS}
+        fits = {m: exp.learn(env, demos, method=m, horizon=HORIZON, steps=250, learning_rate=0.1) for m in exp.METHODS}
     return env, demos, fits
 
 
@@ -187,8 +188,15 @@ def test_learned_weights_signs_and_likelihood(small_fits):
     N, h = demos.num_trajectories, 1e-2
     f = lambda x: N * numpy_causal_loglik(env, x, demos, HORIZON)  # noqa: E731
     E = np.eye(2) * h
-    H = np.array([[(f(w + E[i] + E[j]) - f(w + E[i] - E[j]) - f(w - E[i] + E[j]) + f(w - E[i] - E[j]))
-                   / (4 * h * h) for j in range(2)] for i in range(2)])
+    H = np.array(
+        [
+            [
+                (f(w + E[i] + E[j]) - f(w + E[i] - E[j]) - f(w - E[i] + E[j]) + f(w - E[i] - E[j])) / (4 * h * h)
+                for j in range(2)
+            ]
+            for i in range(2)
+        ]
+    )
     se = fits["causal"]["standard_errors"]
     np.testing.assert_allclose(se, np.sqrt(np.diag(np.linalg.inv(-H))), rtol=1e-2)
 
@@ -214,11 +222,14 @@ def test_learned_agents_never_cross_on_red(small_fits, config):
 def test_red_gap_feature_and_varied_demos_make_the_agent_brake_at_once():
     env = ix.intersection(SMALL, feature_names=("red", "distance", "red_gap"))
     demos, _ = exp.demonstrations(env, num=120, horizon=HORIZON, seed=5, brake_from="several")
-    fit = exp.learn(env, demos, method="causal", horizon=HORIZON, steps=250, learning_rate=0.1,
-                    starts=[(1.0, -1.0, 0.0)])
+    fit = exp.learn(
+        env, demos, method="causal", horizon=HORIZON, steps=250, learning_rate=0.1, starts=[(1.0, -1.0, 0.0)]
+    )
     assert fit["weights"][2] > 0  # prefers being far from the light while it is red
-    for name, pol in (("lookahead", exp.lookahead_policy(env, fit["weights"])),
-                      ("planner", exp.planner_policy(env, fit["weights"], horizon=HORIZON))):
+    for name, pol in (
+        ("lookahead", exp.lookahead_policy(env, fit["weights"])),
+        ("planner", exp.planner_policy(env, fit["weights"], horizon=HORIZON)),
+    ):
         cells = ix.brake_profile(env, pol)["red_brake_cells"]
         assert cells == list(range(env.view_cell, env.stop_cell + 1)), (name, cells)
         assert ix.rollout(env, pol, num_runs=500, max_steps=600, seed=6).violations.sum() == 0
@@ -250,9 +261,34 @@ def test_cli_help_and_tiny_run(capsys, tmp_path):
     for option in ("--demos", "--horizon", "--brake-from", "--features", "--methods", "--runs", "--json"):
         assert option in out
     path = tmp_path / "r.json"
-    rc = exp.main(["--demos", "20", "--horizon", "60", "--steps", "5", "--runs", "20", "--methods", "causal",
-                   "--route-1", "30", "--light-1", "20", "--view-1", "8", "--route-2", "36", "--light-2", "24",
-                   "--view-2", "6", "--json", str(path)])
+    rc = exp.main(
+        [
+            "--demos",
+            "20",
+            "--horizon",
+            "60",
+            "--steps",
+            "5",
+            "--runs",
+            "20",
+            "--methods",
+            "causal",
+            "--route-1",
+            "30",
+            "--light-1",
+            "20",
+            "--view-1",
+            "8",
+            "--route-2",
+            "36",
+            "--light-2",
+            "24",
+            "--view-2",
+            "6",
+            "--json",
+            str(path),
+        ]
+    )
     assert rc == 0 and path.stat().st_size > 100
     out = capsys.readouterr().out
     assert "causal/lookahead" in out and "scenario 2" in out

@@ -29,7 +29,8 @@ from conftest import make_sparse, pad_to_per_action, random_dense
 
 pytestmark = pytest.mark.skipif(
     shutil.which("c++") is None and shutil.which("g++") is None,
-    reason="no C++ compiler: the kernels are off and the jnp path (tested everywhere else) runs")
+    reason="no C++ compiler: the kernels are off and the jnp path (tested everywhere else) runs",
+)
 
 MDP_KEYS = ("succ", "prob", "pmask", "terminal", "dead_end")
 
@@ -57,32 +58,75 @@ def _problem(seed, S, A, B, *, dtype, R=None, N=None, stacked=False):
     ct = rng.normal(size=lead + (S,))
     x = rng.random(lead + (A, S))
     f = lambda a: jnp.asarray(a, dtype)  # noqa: E731
-    return dict(v_next=f(v_next), reward=f(reward), discount=f(discount), v_terminal=f(v_terminal),
-                succ=jnp.asarray(succ), prob=f(prob), pmask=jnp.asarray(pmask), terminal=jnp.asarray(terminal),
-                dead_end=jnp.zeros(terminal.shape, bool), ct=f(ct), x=f(x))
+    return dict(
+        v_next=f(v_next),
+        reward=f(reward),
+        discount=f(discount),
+        v_terminal=f(v_terminal),
+        succ=jnp.asarray(succ),
+        prob=f(prob),
+        pmask=jnp.asarray(pmask),
+        terminal=jnp.asarray(terminal),
+        dead_end=jnp.zeros(terminal.shape, bool),
+        ct=f(ct),
+        x=f(x),
+    )
 
 
 def _value(p, causal=True):
-    return _backup.soft_value(p["v_next"], p["reward"], p["discount"], p["v_terminal"], p["succ"], p["prob"],
-                              p["pmask"], p["terminal"], causal)
+    return _backup.soft_value(
+        p["v_next"],
+        p["reward"],
+        p["discount"],
+        p["v_terminal"],
+        p["succ"],
+        p["prob"],
+        p["pmask"],
+        p["terminal"],
+        causal,
+    )
 
 
 def _vjp(p, causal=True):
-    return _backup._vjp_p.bind(p["ct"], p["v_next"], p["reward"], p["discount"], p["succ"], p["prob"], p["pmask"],
-                               p["terminal"], causal=causal, batch=())
+    return _backup._vjp_p.bind(
+        p["ct"],
+        p["v_next"],
+        p["reward"],
+        p["discount"],
+        p["succ"],
+        p["prob"],
+        p["pmask"],
+        p["terminal"],
+        causal=causal,
+        batch=(),
+    )
 
 
 def _policy(p, causal=True):
-    return _backup.soft_policy(p["v_next"], p["reward"], p["discount"], p["v_terminal"], p["succ"], p["prob"],
-                               p["pmask"], p["terminal"], p["dead_end"], causal)
+    return _backup.soft_policy(
+        p["v_next"],
+        p["reward"],
+        p["discount"],
+        p["v_terminal"],
+        p["succ"],
+        p["prob"],
+        p["pmask"],
+        p["terminal"],
+        p["dead_end"],
+        causal,
+    )
 
 
 def _push_rows(p):
     return _push.push_rows(p["x"], p["prob"], p["succ"], num_rows=p["v_next"].shape[-1])
 
 
-KERNELS = {"value": (_value, "MjSoftBackupValue"), "vjp": (_vjp, "MjSoftBackupVjp"),
-           "policy": (_policy, "MjSoftBackupPolicy"), "push": (_push_rows, "MjPush")}
+KERNELS = {
+    "value": (_value, "MjSoftBackupValue"),
+    "vjp": (_vjp, "MjSoftBackupVjp"),
+    "policy": (_policy, "MjSoftBackupPolicy"),
+    "push": (_push_rows, "MjPush"),
+}
 BATCHED_KEYS = ("v_next", "reward", "discount", "v_terminal", "ct", "x")
 
 
@@ -103,12 +147,17 @@ def test_vmap_runs_the_kernel_and_equals_a_loop_bit_for_bit(kind, case, dtype, x
         # outer vmap over the MDPs (and their rewards), inner over 2 rewards each (shared MDP)
         inner = {k: (jnp.stack([v, v * 0.5 + 0.1]) if k in BATCHED_KEYS else v) for k, v in p.items()}
         inner_axes = {k: (0 if k in BATCHED_KEYS else None) for k in p}
-        f = jax.jit(jax.vmap(jax.vmap(fn, in_axes=(inner_axes,)), in_axes=({k: (1 if k in BATCHED_KEYS else 0)
-                                                                            for k in p},)))
+        f = jax.jit(
+            jax.vmap(jax.vmap(fn, in_axes=(inner_axes,)), in_axes=({k: (1 if k in BATCHED_KEYS else 0) for k in p},))
+        )
         got = f(inner)
-        want = jax.tree.map(lambda *xs: jnp.stack(xs, 1),
-                            *[_loop(fn, {k: (v[j] if k in BATCHED_KEYS else v) for k, v in inner.items()}, N,
-                                    batched) for j in range(2)])
+        want = jax.tree.map(
+            lambda *xs: jnp.stack(xs, 1),
+            *[
+                _loop(fn, {k: (v[j] if k in BATCHED_KEYS else v) for k, v in inner.items()}, N, batched)
+                for j in range(2)
+            ],
+        )
         text = f.lower(inner).as_text()
     else:
         axes = ({k: (0 if k in batched else None) for k in p},)
@@ -130,9 +179,9 @@ def test_vmap_of_the_pass_gradient_and_hessian_equal_a_loop(x64):
     mdp = pad_to_per_action(small)
     S = mdp.num_states
     T = 4
-    demos = mj.sample_demonstrations(jax.random.PRNGKey(0), small,
-                                     mj.soft_value_iteration(small, jnp.zeros(6), horizon=T).policy,
-                                     num_trajectories=8)
+    demos = mj.sample_demonstrations(
+        jax.random.PRNGKey(0), small, mj.soft_value_iteration(small, jnp.zeros(6), horizon=T).policy, num_trajectories=8
+    )
     rewards = jax.random.normal(jax.random.PRNGKey(2), (3, S))
     ll = lambda r: mj.log_likelihood(mdp, r, demos, horizon=T)  # noqa: E731
 
@@ -185,7 +234,7 @@ def test_out_of_range_indices_under_jit_do_what_jnp_does(kind, dtype, x64, monke
     p = _problem(4, 29, 3, 2, dtype=dtype)
     succ = np.array(p["succ"])
     succ[0, 0, :6] = [29, 10_000, -1, -29, -30, -100_000]
-    succ[1, 2, 20:23] = [2**31 - 1, -2**31, 31]
+    succ[1, 2, 20:23] = [2**31 - 1, -(2**31), 31]
     p["succ"] = jnp.asarray(succ)
     f = jax.jit(lambda q: fn(q))
     got = f(p)

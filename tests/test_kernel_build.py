@@ -53,8 +53,9 @@ exit 0
 """
 
 # Every kernel symbol, as an XLA FFI handler (XLA_FFI_Error* (XLA_FFI_CallFrame*)) that traps.
-TRAP_SRC = "extern \"C\" {\n" + "".join(f"void* {s}(void*) {{ __builtin_trap(); }}\n"
-                                        for s in _kernels.TARGETS.values()) + "}\n"
+TRAP_SRC = (
+    'extern "C" {\n' + "".join(f"void* {s}(void*) {{ __builtin_trap(); }}\n" for s in _kernels.TARGETS.values()) + "}\n"
+)
 
 
 @pytest.fixture
@@ -147,6 +148,7 @@ def test_cache_key_is_what_the_compiler_resolves_native_to(fake, monkeypatch):
     """The flag is the one the compiler accepts (``-march=native``, else ``-mcpu=native``, else
     none: a portable build), and the library's name changes with what it resolves to for the
     CPU, the compiler's version and MAXENT_JAX_CXXFLAGS (which reach the compile and the link)."""
+
     def attempt():
         _kernels._arch_flags.cache_clear()
         _kernels._version.cache_clear()
@@ -176,10 +178,13 @@ def test_cache_key_is_what_the_compiler_resolves_native_to(fake, monkeypatch):
 
 
 def test_resolved_arch_reads_gcc_and_clang_driver_lines():
-    gcc = (' /usr/lib/gcc/x86_64-linux-gnu/12/cc1plus -quiet /dev/null "-march=znver3" -mmmx -mavx2 '
-           '-mno-avx512er --param "l2-cache-size=1024" "-mtune=znver3" -o /tmp/ccX.s\n COLLECT_GCC_OPTIONS=x')
-    assert _kernels._resolved_arch(gcc) == ("-march=znver3 -mmmx -mavx2 -mno-avx512er "
-                                            "--param l2-cache-size=1024 -mtune=znver3")
+    gcc = (
+        ' /usr/lib/gcc/x86_64-linux-gnu/12/cc1plus -quiet /dev/null "-march=znver3" -mmmx -mavx2 '
+        '-mno-avx512er --param "l2-cache-size=1024" "-mtune=znver3" -o /tmp/ccX.s\n COLLECT_GCC_OPTIONS=x'
+    )
+    assert _kernels._resolved_arch(gcc) == (
+        "-march=znver3 -mmmx -mavx2 -mno-avx512er --param l2-cache-size=1024 -mtune=znver3"
+    )
     clang = ' "/usr/bin/clang-17" "-cc1" "-target-cpu" "neoverse-n1" "-target-feature" "+neon" "-o" "/tmp/a.o"'
     assert _kernels._resolved_arch(clang) == "-target-cpu neoverse-n1 -target-feature +neon"
     assert _kernels._resolved_arch(' "cc1plus" "-march=native"') == ""  # not resolved: no use as a key
@@ -193,9 +198,17 @@ def test_a_failed_build_is_recorded_and_not_retried(fake, monkeypatch):
     assert len(fake.compiles()) == 2  # one object per dtype
     assert "boom in soft_backup.cc" in first.marker.read_text()
     message = _kernels._failure_message(first)
-    for part in ("the compiler failed", "boom in soft_backup.cc", f"Compiler: {shlex.join(_kernels._command())}",
-                 f"cache: {first.cache}", str(first.marker), "delete that file", "CXX", "MAXENT_JAX_CACHE",
-                 "MAXENT_JAX_NATIVE=0"):
+    for part in (
+        "the compiler failed",
+        "boom in soft_backup.cc",
+        f"Compiler: {shlex.join(_kernels._command())}",
+        f"cache: {first.cache}",
+        str(first.marker),
+        "delete that file",
+        "CXX",
+        "MAXENT_JAX_CACHE",
+        "MAXENT_JAX_NATIVE=0",
+    ):
         assert part in message, part
     again = _build_failure()
     assert again.kind == "recorded" and len(fake.compiles()) == 2 and again.marker == first.marker
@@ -246,8 +259,9 @@ def test_a_library_that_crashes_fails_its_smoke_test(fake, monkeypatch, capsys):
 
 def _run_python(args, env, tmp_path, timeout=600):
     env = dict(env, PYTHONPATH=os.pathsep.join([str(ROOT), str(HERE), env.get("PYTHONPATH", "")]))
-    return subprocess.run([sys.executable, *args], env=env, cwd=tmp_path, capture_output=True, text=True,
-                          timeout=timeout)
+    return subprocess.run(
+        [sys.executable, *args], env=env, cwd=tmp_path, capture_output=True, text=True, timeout=timeout
+    )
 
 
 USER_SCRIPT = """\
@@ -272,7 +286,7 @@ def test_the_fallback_warning_names_the_users_line(fake, tmp_path):
     line = 1 + USER_SCRIPT.splitlines().index(next(s for s in USER_SCRIPT.splitlines() if "the user's line" in s)) + 1
     run = _run_python([str(script), str(tmp_path / "p.npy")], os.environ, tmp_path)
     assert run.returncode == 0, run.stderr[-3000:]
-    (filename, lineno, category, message), = json.loads(run.stdout.splitlines()[-1])
+    ((filename, lineno, category, message),) = json.loads(run.stdout.splitlines()[-1])
     assert (Path(filename).resolve(), lineno, category) == (script.resolve(), line, "RuntimeWarning")
     assert "the compiler failed" in message and str(fake.path) in message
     assert "building the native CPU kernels with" in run.stderr  # the one-line note of the build
@@ -285,13 +299,15 @@ def test_warnings_as_errors_do_not_break_the_users_jit(fake, tmp_path):
     """``python -W error``: the fallback's warning would raise inside the lowering rule; it is
     printed instead, and the jitted function returns XLA's result."""
     script = tmp_path / "user.py"
-    script.write_text(textwrap.dedent("""\
+    script.write_text(
+        textwrap.dedent("""\
         import sys, numpy as np, jax, jax.numpy as jnp
         import maxent_jax as mj
         mdp = mj.SparseMDP(np.array([[[0], [1]], [[1], [0]]]), np.ones((2, 2, 1)), initial=np.array([1.0, 0.0]))
         np.save(sys.argv[1], np.asarray(jax.jit(lambda r: mj.soft_value_iteration(mdp, r, horizon=3).policy)(
             jnp.array([0.0, 1.0]))))
-        """))
+        """)
+    )
     run = _run_python(["-W", "error", str(script), str(tmp_path / "p.npy")], os.environ, tmp_path)
     assert run.returncode == 0, run.stderr[-3000:]
     assert "building the native CPU soft-backup kernels failed" in run.stderr
@@ -307,8 +323,13 @@ def test_the_smoke_test_passes_on_the_real_library_and_reaches_every_kernel():
     run that gates a new build, and that run's programs call every kernel: a kernel it did not
     reach would go untested before use."""
     library = _kernels._library()
-    run = subprocess.run([sys.executable, "-c", "from maxent_jax._kernels._smoke import main; main()"],
-                         env=_kernels._smoke_env(library), capture_output=True, text=True, timeout=600)
+    run = subprocess.run(
+        [sys.executable, "-c", "from maxent_jax._kernels._smoke import main; main()"],
+        env=_kernels._smoke_env(library),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     assert json.loads(run.stdout.splitlines()[-1]) == sorted(_kernels.TARGETS.values())
 
@@ -354,5 +375,6 @@ def test_jax_export_of_the_likelihood_and_its_gradient_runs_elsewhere(tmp_path):
     run = _run_python(["-c", EXPORT_CHILD, str(tmp_path)], os.environ, tmp_path)
     assert run.returncode == 0, run.stderr[-3000:]
     for name in ("ll", "grad"):
-        np.testing.assert_allclose(np.load(tmp_path / f"{name}_child.npy"), np.load(tmp_path / f"{name}.npy"),
-                                   rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(
+            np.load(tmp_path / f"{name}_child.npy"), np.load(tmp_path / f"{name}.npy"), rtol=1e-10, atol=1e-12
+        )

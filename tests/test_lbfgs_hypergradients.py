@@ -33,8 +33,16 @@ def heldout_ll():
 
         @jax.jit
         def f(l2, tau):
-            res = mj.fit(mdp, train, horizon=T, l2=l2, optimizer=optax.lbfgs(), steps=STEPS,
-                         reward_model=lambda p, x: x @ p / tau, params=jnp.zeros(2))
+            res = mj.fit(
+                mdp,
+                train,
+                horizon=T,
+                l2=l2,
+                optimizer=optax.lbfgs(),
+                steps=STEPS,
+                reward_model=lambda p, x: x @ p / tau,
+                params=jnp.zeros(2),
+            )
             return mj.log_likelihood(mdp, res.reward, held, horizon=T), res.history.grad_norm[-1]
 
         yield f

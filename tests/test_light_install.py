@@ -27,8 +27,14 @@ _SHIM = textwrap.dedent(f"""
 
 def _run(code: str, timeout: int = 300) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    return subprocess.run([sys.executable, "-c", _SHIM + textwrap.dedent(code)], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-c", _SHIM + textwrap.dedent(code)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 def test_the_shim_blocks_an_import():
@@ -38,13 +44,15 @@ def test_the_shim_blocks_an_import():
 
 
 def test_demo_runs_without_the_extras():
-    proc = _run("""
+    proc = _run(
+        """
         import runpy
         sys.argv = ["maxent_jax.demo", "--size", "5", "--steps", "30", "--horizon", "10"]
         runpy.run_module("maxent_jax.demo", run_name="__main__")
         blocked = [n for n in {blocked!r} if sys.modules.get(n, "absent") not in (None, "absent")]
         assert not blocked, blocked
-    """.replace("{blocked!r}", repr(BLOCKED)))
+    """.replace("{blocked!r}", repr(BLOCKED))
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "learned" in proc.stdout and "expected value difference" in proc.stdout, proc.stdout
 

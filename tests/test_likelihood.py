@@ -18,8 +18,7 @@ def _demos_from(mdp, reward, T, n, seed, method="causal", boundary="fixed"):
 @pytest.mark.parametrize("boundary", ["fixed", "goal"])
 def test_gradient_matches_finite_differences(x64, mdp_kind, method, boundary):
     rng = np.random.default_rng(0)
-    arrays = random_dense(rng, 6, 3, num_successors=3, masked=True, terminal=True,
-                          state_action_features=True)
+    arrays = random_dense(rng, 6, 3, num_successors=3, masked=True, terminal=True, state_action_features=True)
     mdp = mdp_kind(arrays)
     theta = rng.normal(size=3)
     T = 5
@@ -67,7 +66,7 @@ def test_stochastic_gradient_differs_by_a_zero_mean_dynamics_term(x64):
     demos = mj.sample_demonstrations(jax.random.PRNGKey(3), mdp, other, num_trajectories=40_000)
 
     def per_traj_grad(i):
-        one = mj.Demonstrations(demos.states[i:i + 1], demos.actions[i:i + 1])
+        one = mj.Demonstrations(demos.states[i : i + 1], demos.actions[i : i + 1])
         g = jax.grad(lambda th: mj.log_likelihood(mdp, mdp.features @ th, one, horizon=T))(theta)
         return g
 
@@ -75,7 +74,7 @@ def test_stochastic_gradient_differs_by_a_zero_mean_dynamics_term(x64):
     # per-trajectory difference on a few trajectories: clearly non-zero
     diffs = []
     for i in range(5):
-        one = mj.Demonstrations(demos.states[i:i + 1], demos.actions[i:i + 1])
+        one = mj.Demonstrations(demos.states[i : i + 1], demos.actions[i : i + 1])
         fm = one.feature_counts(mdp.features) - mj.feature_expectations(mdp, pol, initial=one.initial_distribution(6))
         diffs.append(np.asarray(per_traj_grad(i) - fm))
     assert np.max(np.abs(diffs)) > 1e-3
@@ -111,8 +110,7 @@ def test_infinite_horizon_likelihood_gradient(x64, mdp_kind):
     arrays = random_dense(rng, 5, 3, num_successors=2)
     mdp = mdp_kind(arrays)
     pol = mj.soft_value_iteration(mdp, rng.normal(size=5), horizon=None, discount=0.8).policy
-    demos = mj.sample_demonstrations(jax.random.PRNGKey(0), mdp, jnp.broadcast_to(pol, (10, 5, 3)),
-                                     num_trajectories=20)
+    demos = mj.sample_demonstrations(jax.random.PRNGKey(0), mdp, jnp.broadcast_to(pol, (10, 5, 3)), num_trajectories=20)
     f = lambda th: mj.log_likelihood(mdp, mdp.features @ th, demos, horizon=None, discount=0.8, tol=1e-13)  # noqa
     th = jnp.asarray(rng.normal(size=3))
     eps = 1e-6

@@ -95,26 +95,28 @@ def demos():
 
 def test_shortest_path_boundary_matches_bellman_ford(x64, jit_mode):
     goals = np.array([2, 5, 7])
-    vi = jit_mode(lambda r: mj.value_iteration(mdp(), r, horizon=3, boundary="shortest_path",
-                                               goal=goals))(jnp.asarray(R))
+    vi = jit_mode(lambda r: mj.value_iteration(mdp(), r, horizon=3, boundary="shortest_path", goal=goals))(
+        jnp.asarray(R)
+    )
     sv = mj.soft_value_iteration(mdp(), R, horizon=3, boundary="shortest_path", goal=goals)
     for i, g in enumerate(goals):
         ref = bellman_ford(R, g)
         reach = np.isfinite(ref)
         assert not reach[8] and not reach[9] and reach[:8].all()
         for v in (np.asarray(vi.v[i]), np.asarray(sv.v[i, -1])):
-            np.testing.assert_allclose(v[-1][reach] if v.ndim == 2 else v[reach], ref[reach],
-                                       rtol=1e-10)
+            np.testing.assert_allclose(v[-1][reach] if v.ndim == 2 else v[reach], ref[reach], rtol=1e-10)
             assert np.all((v[-1] if v.ndim == 2 else v)[~reach] < -1e20)
         # hard values are already converged: every row of the time-indexed V equals V_T
-        np.testing.assert_allclose(np.asarray(vi.v[i])[:, reach], np.broadcast_to(ref[reach], (4, reach.sum())),
-                                   rtol=1e-10)
+        np.testing.assert_allclose(
+            np.asarray(vi.v[i])[:, reach], np.broadcast_to(ref[reach], (4, reach.sum())), rtol=1e-10
+        )
 
 
 @pytest.mark.parametrize("H", [1, 2, 5])
 def test_rhip_log_probs_match_numpy_definition(x64, H):
-    lp = mj.trajectory_log_probs(mdp(), R, demos(), horizon=H, method="ziebart2008",
-                                 boundary="shortest_path", receding=True)
+    lp = mj.trajectory_log_probs(
+        mdp(), R, demos(), horizon=H, method="ziebart2008", boundary="shortest_path", receding=True
+    )
     ref = [rhip_log_prob(R, s[:-1], a, g, H) for (s, a), g in zip(ROUTES, GOALS)]
     assert max(len(a) for _, a in ROUTES) > H or H == 5  # routes longer than the horizon
     np.testing.assert_allclose(lp, ref, rtol=1e-10, atol=1e-10)
@@ -141,8 +143,18 @@ def test_maxentpp_equals_maxent_at_convergence(x64):
 def test_gradients_match_finite_differences(receding, x64):
     r0 = jnp.asarray(R, jnp.float64)
     H = 3 if receding else 12
-    f = lambda r: mj.log_likelihood(mdp(), r, demos(), horizon=H, method="ziebart2008",  # noqa: E731
-                                    boundary="shortest_path", receding=receding)
+
+    def f(r):
+        return mj.log_likelihood(
+            mdp(),
+            r,
+            demos(),
+            horizon=H,
+            method="ziebart2008",
+            boundary="shortest_path",
+            receding=receding,
+        )
+
     g = np.asarray(jax.grad(f)(r0))
     eps = 1e-6
     for s, a in itertools.product(range(8), range(A)):
@@ -158,9 +170,18 @@ def test_rhip_fit_runs_on_routes_longer_than_the_horizon():
     # costs must stay positive (no positive-reward cycle for the shortest-path boundary):
     # reward = -exp(f @ p) with p learned
     m = mdp().replace(features=jnp.asarray(RNG.normal(size=(S, A, 2))))
-    res = mj.fit(m, demos(), horizon=2, method="ziebart2008", boundary="shortest_path",
-                 receding=True, steps=10, learning_rate=0.05,
-                 reward_model=lambda p, f: -jnp.exp(f @ p), params=jnp.zeros(2))
+    res = mj.fit(
+        m,
+        demos(),
+        horizon=2,
+        method="ziebart2008",
+        boundary="shortest_path",
+        receding=True,
+        steps=10,
+        learning_rate=0.05,
+        reward_model=lambda p, f: -jnp.exp(f @ p),
+        params=jnp.zeros(2),
+    )
     loss = np.asarray(res.history.loss)
     assert np.all(np.isfinite(loss)) and loss[-1] < loss[0]
 
@@ -199,8 +220,9 @@ def test_shortest_path_sweeps_stop_after_s_plus_one_without_discount(x64):
     cycle, r = _cycle_mdp()
 
     def boundary(max_iterations, discount=1.0):
-        vi = mj.value_iteration(cycle, r, horizon=1, boundary="shortest_path", goal=2, discount=discount,
-                                max_iterations=max_iterations)
+        vi = mj.value_iteration(
+            cycle, r, horizon=1, boundary="shortest_path", goal=2, discount=discount, max_iterations=max_iterations
+        )
         return np.asarray(vi.v[-1])
 
     capped = boundary(10_000)

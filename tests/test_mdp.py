@@ -61,9 +61,15 @@ def test_from_edges_builds_a_deterministic_graph():
     src = np.array([0, 0, 1, 2, 2, 2])
     dst = np.array([1, 2, 3, 0, 1, 3])
     ef = np.arange(6.0)[:, None]
-    mdp, edge_index = mj.SparseMDP.from_edges(src, dst, num_states=4, edge_features=ef,
-                                             state_features=np.eye(4)[:, :2],
-                                             terminal=[False, False, False, True], return_edge_index=True)
+    mdp, edge_index = mj.SparseMDP.from_edges(
+        src,
+        dst,
+        num_states=4,
+        edge_features=ef,
+        state_features=np.eye(4)[:, :2],
+        terminal=[False, False, False, True],
+        return_edge_index=True,
+    )
     assert mdp.num_actions == 3 and mdp.num_successors == 1
     np.testing.assert_array_equal(edge_index, [[0, 1, -1], [2, -1, -1], [3, 4, 5], [-1, -1, -1]])
     np.testing.assert_array_equal(mdp.mask, edge_index >= 0)

@@ -149,13 +149,18 @@ def _free_port() -> int:
 def _start(role, out, args, devices):
     env = dict(os.environ)
     env.pop("JAX_ENABLE_X64", None)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "")
-                        + f" --xla_force_host_platform_device_count={devices}")
+    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devices}"
     env["JAX_PLATFORMS"] = "cpu"
     env["PYTHONPATH"] = REPO + os.pathsep + env.get("PYTHONPATH", "")
     log = open(out + ".log", "w")
-    proc = subprocess.Popen([sys.executable, "-c", WORKER, role, out, *args], stdout=log,
-                            stderr=subprocess.STDOUT, env=env, cwd=REPO, start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", WORKER, role, out, *args],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        env=env,
+        cwd=REPO,
+        start_new_session=True,
+    )
     return proc, log
 
 
@@ -181,9 +186,10 @@ def test_two_processes_equal_one_process(tmp_path):
             log.close()
     logs = {role: open(out + ".log").read() for role, (_, _, out) in runs.items()}
     for role, (proc, _, _) in runs.items():
-        assert proc.returncode == 0, (f"process {role} exited {proc.returncode} (-9: killed, "
-                                      f"after a peer failed or {TIMEOUT_S} s)\n"
-                                      + "\n".join(f"--- {r}:\n{t[-4000:]}" for r, t in logs.items()))
+        assert proc.returncode == 0, (
+            f"process {role} exited {proc.returncode} (-9: killed, "
+            f"after a peer failed or {TIMEOUT_S} s)\n" + "\n".join(f"--- {r}:\n{t[-4000:]}" for r, t in logs.items())
+        )
     one = np.load(runs["one"][2])
     for role in ("0", "1"):
         got = np.load(runs[role][2])
@@ -191,5 +197,4 @@ def test_two_processes_equal_one_process(tmp_path):
         for k in one.files:
             # float64 on both sides, the same arithmetic per element: only reduction order may
             # differ (sums of <= 20 terms of size ~10), hence 1e-12.
-            np.testing.assert_allclose(got[k], one[k], rtol=1e-12, atol=1e-12,
-                                       err_msg=f"process {role} of 2, {k}")
+            np.testing.assert_allclose(got[k], one[k], rtol=1e-12, atol=1e-12, err_msg=f"process {role} of 2, {k}")

@@ -80,8 +80,9 @@ def _with(mdp, features, dynamics):
 def _program(mdp, demos, names=None):
     """``(theta, features, r_extra, dynamics) -> {name: (value, d value / d theta)}`` over the
     public API (``names``: only those), jitted fresh."""
-    goal_demos = demos.replace(goals=jnp.asarray(np.where(np.asarray(demos.lengths) > 0,
-                                                          np.asarray(demos.states)[:, -1], 0)))
+    goal_demos = demos.replace(
+        goals=jnp.asarray(np.where(np.asarray(demos.lengths) > 0, np.asarray(demos.states)[:, -1], 0))
+    )
     n_states = mdp.num_states
     w = jnp.linspace(0.5, 1.5, n_states)  # a fixed weighting of [S] outputs
 
@@ -96,14 +97,16 @@ def _program(mdp, demos, names=None):
 
         fns = {
             "log_likelihood": lambda th: mj.log_likelihood(m, reward(th), demos, horizon=T),
-            "log_likelihood/ziebart2008": lambda th: mj.log_likelihood(m, reward(th), demos, horizon=T,
-                                                                       method="ziebart2008"),
-            "log_likelihood/shortest_path": lambda th: mj.log_likelihood(m, reward(th), demos, horizon=T,
-                                                                         boundary="shortest_path"),
-            "log_likelihood/goals": lambda th: mj.log_likelihood(m, reward(th), goal_demos, horizon=T,
-                                                                 boundary="goal", method="ziebart2008"),
-            "log_likelihood/infinite": lambda th: mj.log_likelihood(m, reward(th), demos, horizon=None,
-                                                                    discount=GAMMA),
+            "log_likelihood/ziebart2008": lambda th: mj.log_likelihood(
+                m, reward(th), demos, horizon=T, method="ziebart2008"
+            ),
+            "log_likelihood/shortest_path": lambda th: mj.log_likelihood(
+                m, reward(th), demos, horizon=T, boundary="shortest_path"
+            ),
+            "log_likelihood/goals": lambda th: mj.log_likelihood(
+                m, reward(th), goal_demos, horizon=T, boundary="goal", method="ziebart2008"
+            ),
+            "log_likelihood/infinite": lambda th: mj.log_likelihood(m, reward(th), demos, horizon=None, discount=GAMMA),
             "trajectory_log_probs": lambda th: mj.trajectory_log_probs(m, reward(th), demos, horizon=T).sum(),
             "soft_value_iteration": lambda th: m.initial @ svi(th, horizon=T).v[0],
             "soft_value_iteration/policy": lambda th: jnp.sum(svi(th, horizon=T).policy[0] * w[:, None]),
@@ -111,27 +114,37 @@ def _program(mdp, demos, names=None):
             "value_iteration": lambda th: m.initial @ mj.value_iteration(m, reward(th), horizon=T).v[0],
             "state_visitation": lambda th: mj.state_visitation(m, svi(th, horizon=T).policy)[T] @ w,
             "state_action_visitation": lambda th: jnp.sum(
-                mj.state_action_visitation(m, svi(th, horizon=T).policy).sum(0) * w[:, None]),
-            "discounted_occupancy": lambda th: mj.discounted_occupancy(
-                m, svi(th, horizon=None, discount=GAMMA).policy, discount=GAMMA) @ w,
-            "discounted_state_action_occupancy": lambda th: jnp.sum(mj.discounted_state_action_occupancy(
-                m, svi(th, horizon=None, discount=GAMMA).policy, discount=GAMMA) * w[:, None]),
+                mj.state_action_visitation(m, svi(th, horizon=T).policy).sum(0) * w[:, None]
+            ),
+            "discounted_occupancy": lambda th: (
+                mj.discounted_occupancy(m, svi(th, horizon=None, discount=GAMMA).policy, discount=GAMMA) @ w
+            ),
+            "discounted_state_action_occupancy": lambda th: jnp.sum(
+                mj.discounted_state_action_occupancy(m, svi(th, horizon=None, discount=GAMMA).policy, discount=GAMMA)
+                * w[:, None]
+            ),
             "feature_expectations": lambda th: jnp.sum(mj.feature_expectations(m, svi(th, horizon=T).policy)),
             "policy_evaluation": lambda th: mj.policy_evaluation(m, svi(th, horizon=T).policy, reward(th)),
             "expected_value_difference": lambda th: mj.expected_value_difference(
-                m, reward(th), reward(jax.lax.stop_gradient(th)) + 0.1, horizon=T),
+                m, reward(th), reward(jax.lax.stop_gradient(th)) + 0.1, horizon=T
+            ),
             "loss_and_grad": lambda th: mj.loss_and_grad(m, demos, th, horizon=T)[0],
             "batched.soft_value_iteration": lambda th: jnp.sum(
                 mj.batched.soft_value_iteration(m, jnp.stack([reward(th), 2 * reward(th)]), horizon=T).v[:, 0]
-                @ m.initial),
-            "batched.state_visitation": lambda th: jnp.sum(mj.batched.state_visitation(
-                m, jnp.stack([svi(th, horizon=T).policy] * 2))[:, T] @ w),
-            "batched.state_action_visitation": lambda th: jnp.sum(mj.batched.state_action_visitation(
-                m, jnp.stack([svi(th, horizon=T).policy] * 2)).sum(1) * w[:, None]),
-            "batched.trajectory_log_probs": lambda th: jnp.sum(mj.batched.trajectory_log_probs(
-                m, jnp.stack([reward(th), 2 * reward(th)]), demos, horizon=T)),
-            "batched.log_likelihood": lambda th: jnp.sum(mj.batched.log_likelihood(
-                m, jnp.stack([reward(th), 2 * reward(th)]), demos, horizon=T)),
+                @ m.initial
+            ),
+            "batched.state_visitation": lambda th: jnp.sum(
+                mj.batched.state_visitation(m, jnp.stack([svi(th, horizon=T).policy] * 2))[:, T] @ w
+            ),
+            "batched.state_action_visitation": lambda th: jnp.sum(
+                mj.batched.state_action_visitation(m, jnp.stack([svi(th, horizon=T).policy] * 2)).sum(1) * w[:, None]
+            ),
+            "batched.trajectory_log_probs": lambda th: jnp.sum(
+                mj.batched.trajectory_log_probs(m, jnp.stack([reward(th), 2 * reward(th)]), demos, horizon=T)
+            ),
+            "batched.log_likelihood": lambda th: jnp.sum(
+                mj.batched.log_likelihood(m, jnp.stack([reward(th), 2 * reward(th)]), demos, horizon=T)
+            ),
         }
         return {name: jax.value_and_grad(f)(theta) for name, f in fns.items() if names is None or name in names}
 
@@ -157,18 +170,35 @@ def _bad_inputs(mdp, theta, demos, bad):
 # run those whose programs differ on sparse dynamics and with the kernels (a sparse MDP's soft
 # value iteration runs the policy kernel, the visitation the push kernel; the per-action MDP's
 # likelihood runs the value kernels, with goals on [S, G] columns).
-SPARSE = ("log_likelihood", "log_likelihood/ziebart2008", "log_likelihood/infinite", "soft_value_iteration",
-          "soft_value_iteration/policy", "state_visitation", "batched.state_visitation",
-          "batched.log_likelihood")
-PER_ACTION = ("log_likelihood", "log_likelihood/goals", "trajectory_log_probs", "soft_value_iteration",
-              "state_visitation")
+SPARSE = (
+    "log_likelihood",
+    "log_likelihood/ziebart2008",
+    "log_likelihood/infinite",
+    "soft_value_iteration",
+    "soft_value_iteration/policy",
+    "state_visitation",
+    "batched.state_visitation",
+    "batched.log_likelihood",
+)
+PER_ACTION = (
+    "log_likelihood",
+    "log_likelihood/goals",
+    "trajectory_log_probs",
+    "soft_value_iteration",
+    "state_visitation",
+)
 
 
-@pytest.mark.parametrize("kind,native", [
-    ("dense", "on"),
-    ("sparse", "on"), ("sparse", "off"),
-    ("sparse_per_action", "on"), ("sparse_per_action", "off"),
-])
+@pytest.mark.parametrize(
+    "kind,native",
+    [
+        ("dense", "on"),
+        ("sparse", "on"),
+        ("sparse", "off"),
+        ("sparse_per_action", "on"),
+        ("sparse_per_action", "off"),
+    ],
+)
 def test_nan_and_inf_propagate_under_jit(kind, native, monkeypatch):
     monkeypatch.setenv("MAXENT_JAX_NATIVE", "1" if native == "on" else "0")
     mdp, theta, demos = _problem(kind)

@@ -53,7 +53,8 @@ def test_objectworld_reward_and_features_match_brute_force():
     for y, x in itertools.product(range(n), range(n)):
         s = y * n + x
         dist = lambda colour, col: min(  # noqa: E731
-            [math.hypot(x - ox, y - oy) for ox, oy, o, i in objects if (o, i)[col] == colour] or [math.sqrt(2) * n])
+            [math.hypot(x - ox, y - oy) for ox, oy, o, i in objects if (o, i)[col] == colour] or [math.sqrt(2) * n]
+        )
         d_out = [dist(c, 0) for c in range(2)]
         d_in = [dist(c, 1) for c in range(2)]
         expect = 1.0 if (d_out[0] < 3 and d_out[1] < 2) else (-1.0 if d_out[0] < 3 else 0.0)
@@ -91,8 +92,11 @@ def test_binaryworld_matches_brute_force():
     env = binaryworld_from_grid(blue)
     for y, x in itertools.product(range(n), range(n)):
         s = y * n + x
-        window = [bool(blue[y + dy, x + dx]) if (0 <= y + dy < n and 0 <= x + dx < n) else False
-                  for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
+        window = [
+            bool(blue[y + dy, x + dx]) if (0 <= y + dy < n and 0 <= x + dx < n) else False
+            for dy in (-1, 0, 1)
+            for dx in (-1, 0, 1)
+        ]
         np.testing.assert_array_equal(env.features[s], np.asarray(window, float))
         k = sum(window)
         assert env.reward[s] == (1.0 if k == 4 else -1.0 if k == 5 else 0.0)
@@ -139,8 +143,9 @@ def test_evd_matches_brute_force_and_learning_reduces_it(x64):
         assert evd >= -1e-9
     # Learning from demonstrations of the optimal policy lowers the EVD of the zero reward.
     expert = mj.value_iteration(mdp, true_r, horizon=None, discount=0.9).policy
-    demos = mj.sample_demonstrations(jax.random.PRNGKey(0), mdp, jnp.broadcast_to(expert, (10,) + expert.shape),
-                                     num_trajectories=128)
+    demos = mj.sample_demonstrations(
+        jax.random.PRNGKey(0), mdp, jnp.broadcast_to(expert, (10,) + expert.shape), num_trajectories=128
+    )
     res = mj.fit(mdp, demos, horizon=None, discount=0.9, learning_rate=0.05, steps=100, l2=1e-3)
     zero = float(mj.expected_value_difference(mdp, true_r, jnp.zeros_like(true_r), horizon=None, discount=0.9))
     learned = float(mj.expected_value_difference(mdp, true_r, res.reward, horizon=None, discount=0.9))
@@ -155,7 +160,23 @@ def test_benchmark_script_tiny(tmp_path):
     finally:
         sys.path.pop(0)
     out = tmp_path / "img"
-    rc = irl_benchmarks.main(["--worlds-kind", "binaryworld", "--size", "4", "--worlds", "1", "--demos", "3",
-                              "--steps", "3", "--out", str(out), "--json", str(tmp_path / "rows.json")])
+    rc = irl_benchmarks.main(
+        [
+            "--worlds-kind",
+            "binaryworld",
+            "--size",
+            "4",
+            "--worlds",
+            "1",
+            "--demos",
+            "3",
+            "--steps",
+            "3",
+            "--out",
+            str(out),
+            "--json",
+            str(tmp_path / "rows.json"),
+        ]
+    )
     assert rc == 0
     assert (out / "irl_benchmarks_binaryworld.png").stat().st_size > 1000

@@ -28,9 +28,16 @@ def test_matches_numpy_reference_on_stochastic_mdps(x64, mdp_kind, method, bound
     mdp = mdp_kind(arrays)
     T = 5
     out = mj.soft_value_iteration(mdp, reward, horizon=T, method=method, boundary=boundary, discount=discount)
-    Q, V, pi = ref.soft_values(arrays["transitions"], _r_sa(arrays, reward), T, method=method,
-                               discount=discount, mask=arrays["action_mask"], terminal=arrays["terminal"],
-                               boundary=boundary)
+    Q, V, pi = ref.soft_values(
+        arrays["transitions"],
+        _r_sa(arrays, reward),
+        T,
+        method=method,
+        discount=discount,
+        mask=arrays["action_mask"],
+        terminal=arrays["terminal"],
+        boundary=boundary,
+    )
     finite = np.isfinite(V)
     np.testing.assert_allclose(np.asarray(out.v)[finite], V[finite], rtol=0, atol=1e-8)
     assert np.all(np.asarray(out.v)[~finite] < -1e29)  # unreachable goal: large finite negative
@@ -51,8 +58,15 @@ def test_deterministic_ziebart2008_equals_path_enumeration(x64, mdp_kind, bounda
     mdp = mdp_kind(arrays)
     theta = rng.normal(size=3)
     reward = arrays["features"] @ theta
-    paths = ref.enumerate_paths(arrays["transitions"], _r_sa(arrays, reward), arrays["initial"], T,
-                                mask=arrays["action_mask"], terminal=arrays["terminal"], boundary=boundary)
+    paths = ref.enumerate_paths(
+        arrays["transitions"],
+        _r_sa(arrays, reward),
+        arrays["initial"],
+        T,
+        mask=arrays["action_mask"],
+        terminal=arrays["terminal"],
+        boundary=boundary,
+    )
     D_brute = np.zeros((T + 1, S))
     for states, actions, p, _ in paths:
         for t in range(T + 1):
@@ -142,8 +156,10 @@ def test_infinite_horizon_fixed_point_and_implicit_gradient(x64, mdp_kind, metho
     np.testing.assert_allclose(g, fd, atol=1e-6)
     # and the discount is differentiable too
     gd = jax.grad(lambda d: mj.soft_value_iteration(mdp, reward, horizon=None, discount=d, tol=1e-13).v.sum())(gamma)
-    fdd = (mj.soft_value_iteration(mdp, reward, horizon=None, discount=gamma + eps, tol=1e-13).v.sum()
-           - mj.soft_value_iteration(mdp, reward, horizon=None, discount=gamma - eps, tol=1e-13).v.sum()) / (2 * eps)
+    fdd = (
+        mj.soft_value_iteration(mdp, reward, horizon=None, discount=gamma + eps, tol=1e-13).v.sum()
+        - mj.soft_value_iteration(mdp, reward, horizon=None, discount=gamma - eps, tol=1e-13).v.sum()
+    ) / (2 * eps)
     np.testing.assert_allclose(gd, fdd, rtol=1e-6)
 
 
@@ -153,8 +169,12 @@ def test_stability_float32_large_rewards_long_horizon_masks():
     S, A, T = 40, 4, 1000
     arrays = random_dense(rng, S, A, num_successors=3, masked=True, terminal=True)
     reward = jnp.asarray(rng.normal(size=(S, A)) * 1e3, jnp.float32)
-    configs = [(kind, method, boundary) for kind in ("dense", "sparse")
-               for method in ("causal", "ziebart2008") for boundary in ("fixed", "goal")]
+    configs = [
+        (kind, method, boundary)
+        for kind in ("dense", "sparse")
+        for method in ("causal", "ziebart2008")
+        for boundary in ("fixed", "goal")
+    ]
 
     @jax.jit  # all eight configurations in one program: one compile, not sixteen
     def run(mdps, reward):
@@ -175,8 +195,9 @@ def test_stability_float32_large_rewards_long_horizon_masks():
         if boundary == "fixed":
             np.testing.assert_allclose(D.sum(-1), 1.0, atol=1e-4)
     mdp = make_sparse(arrays)
-    demos = mj.sample_demonstrations(jax.random.PRNGKey(0), mdp,
-                                     mj.soft_value_iteration(mdp, reward, horizon=T).policy, num_trajectories=8)
+    demos = mj.sample_demonstrations(
+        jax.random.PRNGKey(0), mdp, mj.soft_value_iteration(mdp, reward, horizon=T).policy, num_trajectories=8
+    )
     loss, grad = jax.value_and_grad(lambda r: mj.log_likelihood(mdp, r, demos, horizon=T))(reward)
     assert np.isfinite(loss) and np.all(np.isfinite(grad))
 
@@ -188,6 +209,7 @@ def test_masked_actions_have_finite_gradients(mdp_kind):
     mdp = mdp_kind(arrays)
     for method in ("causal", "ziebart2008"):
         for boundary in ("fixed", "goal"):
+
             def f(r):
                 sv = mj.soft_value_iteration(mdp, r, horizon=5, method=method, boundary=boundary)
                 return jnp.sum(sv.policy * jnp.arange(3.0)) + jnp.sum(jnp.where(sv.v > -1e29, sv.v, 0.0))
@@ -259,8 +281,9 @@ def _backup_case(successors):
     """7 states, 3 actions: masked actions, terminal states, a dead end (state 3: no valid
     action, not terminal), one successor per action (deterministic) or up to three."""
     rng = np.random.default_rng(12 + successors)
-    arrays = random_dense(rng, 7, 3, num_successors=successors, masked=True, terminal=True,
-                          deterministic=successors == 1)
+    arrays = random_dense(
+        rng, 7, 3, num_successors=successors, masked=True, terminal=True, deterministic=successors == 1
+    )
     arrays["action_mask"][3] = False
     arrays["transitions"][3] = 0.0
     arrays["terminal"][3] = False
@@ -331,10 +354,15 @@ def test_per_action_continuations_equal_the_planes(x64, mdp_kind, method, succes
         for ops, v in ((mdp.planes(), v_next), (_batching.batch_planes(mdp), vs)):
             offsets = ops.continuation_offsets(method)
             has_offsets.append(offsets is not None)
-            out.append(dict(planes=ops.expected_next(v) if method == "causal" else ops.log_expected_next(v),
-                            offsets=offsets, conts=ops.continuations(v, method),
-                            stacked=ops.continuation_planes(v, method),
-                            at=[ops.continuation_at(v, s, jnp.full(s.shape, a), method) for a in range(3)]))
+            out.append(
+                dict(
+                    planes=ops.expected_next(v) if method == "causal" else ops.log_expected_next(v),
+                    offsets=offsets,
+                    conts=ops.continuations(v, method),
+                    stacked=ops.continuation_planes(v, method),
+                    at=[ops.continuation_at(v, s, jnp.full(s.shape, a), method) for a in range(3)],
+                )
+            )
         cols = _batching.batch_planes(mdp)
         return out, cols.continuation_planes(vs, method), cols.continuation_at(vs, s_cols, a_cols, method)
 
@@ -346,8 +374,9 @@ def test_per_action_continuations_equal_the_planes(x64, mdp_kind, method, succes
             c = r["conts"][a] if r["offsets"] is None else r["conts"][a] + r["offsets"][a]
             np.testing.assert_allclose(np.asarray(c), np.asarray(r["planes"][a]), rtol=1e-12, atol=1e-12)
             np.testing.assert_array_equal(np.asarray(r["stacked"][a]), np.asarray(r["conts"][a]))
-            np.testing.assert_allclose(np.asarray(r["at"][a]), np.asarray(r["conts"][a])[np.asarray(s)],
-                                       rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(
+                np.asarray(r["at"][a]), np.asarray(r["conts"][a])[np.asarray(s)], rtol=1e-12, atol=1e-12
+            )
     st = np.asarray(stacked_cols)
     ref = [[st[a_cols[n, m], s_cols[n, m], m] for m in range(3)] for n in range(5)]
     np.testing.assert_allclose(np.asarray(at_cols), np.asarray(ref), rtol=1e-12, atol=1e-12)
@@ -391,8 +420,7 @@ def test_gradients_through_the_default_tol_solve_match_the_dense_derivative(x64)
     P, gamma = arrays["transitions"], 0.99
     mdp = mj.TabularMDP(**arrays)
     w = np.random.default_rng(0).normal(size=8)
-    g = jax.grad(lambda r: mj.soft_value_iteration(mdp, r, horizon=None, discount=gamma).v @ w)(
-        jnp.asarray(reward))
+    g = jax.grad(lambda r: mj.soft_value_iteration(mdp, r, horizon=None, discount=gamma).v @ w)(jnp.asarray(reward))
     pi = np.asarray(mj.soft_value_iteration(mdp, reward, horizon=None, discount=gamma).policy)
     # dV*(s)/dr(s', a') = [(I - γ P_π)^-1]_{s s'} π(a'|s')
     M = np.linalg.inv(np.eye(8) - gamma * np.einsum("sa,san->sn", pi, P))
@@ -409,8 +437,7 @@ def test_float32_gets_within_rounding_of_the_fixed_point_without_a_warning():
     arrays, reward = _solver_case(5)
     gamma = 0.99
     with jax.enable_x64(True):
-        exact = mj.soft_value_iteration(mj.TabularMDP(**arrays), reward, horizon=None, discount=gamma,
-                                        tol=1e-12)
+        exact = mj.soft_value_iteration(mj.TabularMDP(**arrays), reward, horizon=None, discount=gamma, tol=1e-12)
         v_star = np.asarray(exact.v)
     with warnings.catch_warnings():
         warnings.simplefilter("error", mj.ConvergenceWarning)
@@ -434,9 +461,12 @@ def test_max_iterations_without_tol_is_reported():
     with pytest.warns(mj.ConvergenceWarning):
         mj.discounted_occupancy(mdp, pi, discount=0.99, max_iterations=5)
     # under jit nothing can warn: the flag travels in the result
-    flags = jax.jit(lambda r: (mj.soft_value_iteration(mdp, r, **kw).converged,
-                               mj.soft_value_iteration(mdp, r, horizon=None, discount=0.99).converged,
-                               mj.discounted_state_action_occupancy(
-                                   mdp, pi, discount=0.99, max_iterations=5, return_converged=True)[1]))
+    flags = jax.jit(
+        lambda r: (
+            mj.soft_value_iteration(mdp, r, **kw).converged,
+            mj.soft_value_iteration(mdp, r, horizon=None, discount=0.99).converged,
+            mj.discounted_state_action_occupancy(mdp, pi, discount=0.99, max_iterations=5, return_converged=True)[1],
+        )
+    )
     assert [bool(f) for f in flags(jnp.asarray(reward, jnp.float32))] == [False, True, False]
     assert bool(mj.soft_value_iteration(mdp, reward, horizon=4).converged)  # finite: always

@@ -81,15 +81,13 @@ def test_visitation_grid_sums_over_time_or_picks_a_row():
 
 
 def test_training_curves_one_and_many_runs():
-    hist = {"loss": np.linspace(2, 1, 7), "grad_norm": np.geomspace(1, 1e-3, 7),
-            "feature_gap": None}
+    hist = {"loss": np.linspace(2, 1, 7), "grad_norm": np.geomspace(1, 1e-3, 7), "feature_gap": None}
     axes = plotting.plot_training_curves(hist)
     assert len(axes) == 2  # feature_gap None is skipped
     np.testing.assert_allclose(axes[0].lines[0].get_ydata(), hist["loss"])
     assert axes[1].get_yscale() == "log"
 
-    batched = {"loss": np.arange(12.0).reshape(3, 4), "grad_norm": np.ones((3, 4)),
-               "feature_gap": np.zeros((3, 4))}
+    batched = {"loss": np.arange(12.0).reshape(3, 4), "grad_norm": np.ones((3, 4)), "feature_gap": np.zeros((3, 4))}
     axes = plotting.plot_training_curves(batched, labels=["a", "b", "c"])
     assert len(axes) == 3 and len(axes[0].lines) == 3
     np.testing.assert_allclose(axes[0].lines[2].get_ydata(), [8, 9, 10, 11])
@@ -107,8 +105,7 @@ def test_routes_colours_edges_and_draws_routes():
     src = np.array([0, 1, 2, 3, 0])
     dst = np.array([1, 2, 3, 0, 2])
     values = np.array([0.1, 0.2, 0.3, 0.4, 0.5])
-    ax = plotting.plot_routes(pos, src, dst, edge_values=values, routes=[[0, 1, 2], [0, 2]],
-                              route_labels=["a", "b"])
+    ax = plotting.plot_routes(pos, src, dst, edge_values=values, routes=[[0, 1, 2], [0, 2]], route_labels=["a", "b"])
     lc = ax.collections[0]
     np.testing.assert_allclose(lc.get_array(), values)
     segs = lc.get_segments()
@@ -128,7 +125,9 @@ def test_routes_colours_edges_and_draws_routes():
 def test_sweep_plot_averages_groups():
     rows = [
         {"learning_rate": lr, "l2": l2, "seed": seed, "final_loss": lr * 10 + l2 + seed}
-        for lr in (0.01, 0.1) for l2 in (0.0, 1.0) for seed in (0, 1)
+        for lr in (0.01, 0.1)
+        for l2 in (0.0, 1.0)
+        for seed in (0, 1)
     ]
     ax = plotting.plot_sweep(rows, x="learning_rate", y="final_loss", hue="l2")
     assert len(ax.lines) == 2

@@ -19,8 +19,12 @@ import maxent_jax as mj
 import reference as ref
 from conftest import random_dense
 
-SETTINGS = settings(max_examples=10, deadline=None, derandomize=True,
-                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+SETTINGS = settings(
+    max_examples=10,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 T = 3
 
 
@@ -50,8 +54,7 @@ def mdp_cases(draw, *, allow_terminal=True, allow_sparse=True):
 
 def _walk(rng, arrays, n=6):
     """Valid demonstrations drawn in NumPy: uniform valid actions, stop at terminal states."""
-    P, mask, term, init = (np.asarray(arrays[k]) for k in ("transitions", "action_mask",
-                                                             "terminal", "initial"))
+    P, mask, term, init = (np.asarray(arrays[k]) for k in ("transitions", "action_mask", "terminal", "initial"))
     S = P.shape[0]
     states = np.zeros((n, T + 1), int)
     actions = np.zeros((n, T), int)
@@ -66,7 +69,7 @@ def _walk(rng, arrays, n=6):
             a = rng.choice(np.flatnonzero(mask[s]))
             s = rng.choice(S, p=P[s, a] / P[s, a].sum())
             actions[i, t] = a
-            states[i, t + 1:] = s
+            states[i, t + 1 :] = s
     return states, actions, lengths
 
 
@@ -77,8 +80,7 @@ def _valid(mdp):
 
 
 @SETTINGS
-@given(case=mdp_cases(), method=st.sampled_from(["causal", "ziebart2008"]),
-       boundary=st.sampled_from(["fixed", "goal"]))
+@given(case=mdp_cases(), method=st.sampled_from(["causal", "ziebart2008"]), boundary=st.sampled_from(["fixed", "goal"]))
 def test_policy_and_visitation_are_distributions(case, method, boundary):
     mdp, reward, _ = case
     if boundary == "goal" and not np.asarray(mdp.terminal_mask).any():
@@ -117,8 +119,12 @@ def test_infinite_horizon_policy_rows_sum_to_one(case, discount):
     np.testing.assert_allclose(occ.sum(), 1.0 / (1.0 - discount), rtol=1e-4)
 
 
-@settings(max_examples=12, deadline=None, derandomize=True,
-          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@settings(
+    max_examples=12,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 @given(case=mdp_cases(), discount=st.floats(0.5, 0.995), tol=st.sampled_from([1e-6, 1e-9]))
 def test_infinite_horizon_error_is_within_tol(case, discount, tol):
     """|V - V*|∞ <= tol (float64) against a dense linear solve at the converged policy, for soft and
@@ -146,14 +152,13 @@ def test_infinite_horizon_error_is_within_tol(case, discount, tol):
 
 
 @SETTINGS
-@given(case=mdp_cases(), seed=st.integers(0, 1000), method=st.sampled_from(["causal",
-                                                                           "ziebart2008"]))
+@given(case=mdp_cases(), seed=st.integers(0, 1000), method=st.sampled_from(["causal", "ziebart2008"]))
 def test_log_likelihood_is_nonpositive_and_its_gradient_finite(case, seed, method):
     mdp, reward, arrays = case
     demos = mj.Demonstrations(*_walk(np.random.default_rng(seed), arrays))
-    ll, grad = jax.value_and_grad(
-        lambda r: mj.log_likelihood(mdp, r, demos, horizon=T, method=method))(
-        jnp.asarray(reward, jnp.float32))
+    ll, grad = jax.value_and_grad(lambda r: mj.log_likelihood(mdp, r, demos, horizon=T, method=method))(
+        jnp.asarray(reward, jnp.float32)
+    )
     assert np.isfinite(float(ll)) and float(ll) <= 1e-6
     assert np.all(np.isfinite(np.asarray(grad)))
     per = np.asarray(mj.trajectory_log_probs(mdp, reward, demos, horizon=T, method=method))
@@ -164,8 +169,7 @@ def test_log_likelihood_is_nonpositive_and_its_gradient_finite(case, seed, metho
 # float32 against float64
 
 
-@settings(max_examples=6, deadline=None, derandomize=True,
-          suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=6, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(case=mdp_cases(allow_sparse=False), method=st.sampled_from(["causal", "ziebart2008"]))
 def test_float32_agrees_with_float64(case, method):
     _, reward, arrays = case
@@ -177,8 +181,7 @@ def test_float32_agrees_with_float64(case, method):
         mdp = mj.TabularMDP(**arrays)
         sv = mj.soft_value_iteration(mdp, reward, horizon=T, method=method)
         d = mj.state_visitation(mdp, sv.policy)
-        ll = mj.log_likelihood(mdp, reward, mj.Demonstrations(*demo_arrays), horizon=T,
-                               method=method)
+        ll = mj.log_likelihood(mdp, reward, mj.Demonstrations(*demo_arrays), horizon=T, method=method)
         return sv.policy, sv.v, d, ll
 
     p32, v32, d32, ll32 = compute()
@@ -198,10 +201,8 @@ def test_float32_agrees_with_float64(case, method):
         eps = float(np.finfo(np.float32).eps)
         dv = 4 * T * (A + S + 2) * eps * max(1.0, float(np.abs(np.asarray(v64)[finite]).max()))
         np.testing.assert_allclose(np.asarray(p32), np.asarray(p64), rtol=0, atol=2 * dv)
-        np.testing.assert_allclose(np.asarray(d32), np.asarray(d64), rtol=0,
-                                   atol=T * (A * 2 * dv + (S + A) * eps))
-        np.testing.assert_allclose(np.asarray(v32)[finite], np.asarray(v64)[finite], rtol=0,
-                                   atol=dv)
+        np.testing.assert_allclose(np.asarray(d32), np.asarray(d64), rtol=0, atol=T * (A * 2 * dv + (S + A) * eps))
+        np.testing.assert_allclose(np.asarray(v32)[finite], np.asarray(v64)[finite], rtol=0, atol=dv)
         np.testing.assert_allclose(float(ll32), float(ll64), rtol=0, atol=T * 2 * dv)
 
 
@@ -209,9 +210,20 @@ def test_float32_agrees_with_float64(case, method):
 # fuzz of the input validation
 
 MDP_CORRUPTIONS = [
-    "nan_transition", "negative_transition", "row_sum", "inf_transition", "initial_shape",
-    "initial_sum", "initial_negative", "features_nan", "features_rows", "features_rank",
-    "terminal_shape", "mask_shape", "transitions_rank", "transitions_square",
+    "nan_transition",
+    "negative_transition",
+    "row_sum",
+    "inf_transition",
+    "initial_shape",
+    "initial_sum",
+    "initial_negative",
+    "features_nan",
+    "features_rows",
+    "features_rank",
+    "terminal_shape",
+    "mask_shape",
+    "transitions_rank",
+    "transitions_square",
     "ragged",
 ]
 
@@ -262,10 +274,13 @@ def _corrupt_mdp(arrays, kind, rng):
     return a
 
 
-@settings(max_examples=40, deadline=None, derandomize=True,
-          suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
-@given(case=mdp_cases(), kind=st.sampled_from(MDP_CORRUPTIONS), seed=st.integers(0, 10**6),
-       sparse=st.booleans())
+@settings(
+    max_examples=40,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
+)
+@given(case=mdp_cases(), kind=st.sampled_from(MDP_CORRUPTIONS), seed=st.integers(0, 10**6), sparse=st.booleans())
 def test_malformed_mdps_raise_value_error(case, kind, seed, sparse):
     _, _, arrays = case
     bad = _corrupt_mdp(arrays, kind, np.random.default_rng(seed))
@@ -275,13 +290,27 @@ def test_malformed_mdps_raise_value_error(case, kind, seed, sparse):
             mj.SparseMDP.from_dense(mdp)
 
 
-DEMO_CORRUPTIONS = ["state_range", "negative_state", "action_range", "length_negative",
-                    "length_beyond_T", "impossible_step", "masked_action", "shape_mismatch",
-                    "after_terminal", "float_states", "empty"]
+DEMO_CORRUPTIONS = [
+    "state_range",
+    "negative_state",
+    "action_range",
+    "length_negative",
+    "length_beyond_T",
+    "impossible_step",
+    "masked_action",
+    "shape_mismatch",
+    "after_terminal",
+    "float_states",
+    "empty",
+]
 
 
-@settings(max_examples=30, deadline=None, derandomize=True,
-          suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@settings(
+    max_examples=30,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
+)
 @given(case=mdp_cases(), kind=st.sampled_from(DEMO_CORRUPTIONS), seed=st.integers(0, 10**6))
 def test_malformed_demonstrations_raise_value_error(case, kind, seed):
     mdp, reward, arrays = case
@@ -293,8 +322,7 @@ def test_malformed_demonstrations_raise_value_error(case, kind, seed):
     live = np.flatnonzero(lengths > 0)
     P = np.asarray(mdp.to_dense().transitions if hasattr(mdp, "to_dense") else mdp.transitions)
     mask, term = _valid(mdp)
-    if kind in ("state_range", "negative_state", "action_range", "impossible_step",
-                "masked_action"):
+    if kind in ("state_range", "negative_state", "action_range", "impossible_step", "masked_action"):
         assume(live.size > 0)
         i = live[rng.integers(live.size)]
     if kind == "state_range":
@@ -334,13 +362,26 @@ def test_malformed_demonstrations_raise_value_error(case, kind, seed):
         mj.log_likelihood(mdp, reward, mj.Demonstrations(states, actions, lengths), horizon=T)
 
 
-@settings(max_examples=25, deadline=None, derandomize=True,
-          suppress_health_check=[HealthCheck.too_slow])
-@given(case=mdp_cases(), which=st.sampled_from(["reward_shape", "reward_nan", "horizon_zero",
-                                                "horizon_bool", "horizon_float", "discount_big",
-                                                "discount_nan", "method", "boundary",
-                                                "infinite_undiscounted", "goal_infinite",
-                                                "policy_shape"]))
+@settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    case=mdp_cases(),
+    which=st.sampled_from(
+        [
+            "reward_shape",
+            "reward_nan",
+            "horizon_zero",
+            "horizon_bool",
+            "horizon_float",
+            "discount_big",
+            "discount_nan",
+            "method",
+            "boundary",
+            "infinite_undiscounted",
+            "goal_infinite",
+            "policy_shape",
+        ]
+    ),
+)
 def test_malformed_call_arguments_raise_value_error(case, which):
     mdp, reward, _ = case
     S, A = mdp.num_states, mdp.num_actions
@@ -383,10 +424,8 @@ def test_malformed_call_arguments_raise_value_error(case, which):
 POLICY_CORRUPTIONS = ("scale", "negative", "masked", "nan", "zero_row")
 
 
-@settings(max_examples=30, deadline=None, derandomize=True,
-          suppress_health_check=[HealthCheck.too_slow])
-@given(case=mdp_cases(), kind=st.sampled_from(POLICY_CORRUPTIONS), seed=st.integers(0, 10**6),
-       stationary=st.booleans())
+@settings(max_examples=30, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@given(case=mdp_cases(), kind=st.sampled_from(POLICY_CORRUPTIONS), seed=st.integers(0, 10**6), stationary=st.booleans())
 def test_malformed_policies_raise_value_error(case, kind, seed, stationary):
     """A corrupted row at a random non-terminal state raises ValueError in every visitation
     function; the uncorrupted policy is accepted."""
@@ -416,8 +455,10 @@ def test_malformed_policies_raise_value_error(case, kind, seed, stationary):
     else:
         bad[row] = 0.0
     if stationary:
-        calls = [lambda p: mj.discounted_occupancy(mdp, p, discount=0.9),
-                 lambda p: mj.discounted_state_action_occupancy(mdp, p, discount=0.9)]
+        calls = [
+            lambda p: mj.discounted_occupancy(mdp, p, discount=0.9),
+            lambda p: mj.discounted_state_action_occupancy(mdp, p, discount=0.9),
+        ]
     else:
         calls = [lambda p: mj.state_visitation(mdp, p), lambda p: mj.state_action_visitation(mdp, p)]
     for call in calls:
@@ -426,11 +467,12 @@ def test_malformed_policies_raise_value_error(case, kind, seed, stationary):
             call(jnp.asarray(bad))
 
 
-@settings(max_examples=20, deadline=None, derandomize=True,
-          suppress_health_check=[HealthCheck.too_slow])
-@given(case=mdp_cases(allow_sparse=False), which=st.sampled_from(
-    ["feature_nan", "feature_inf", "param_nan", "param_inf", "param_shape", "param_rank"]),
-    seed=st.integers(0, 10**6))
+@settings(max_examples=20, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    case=mdp_cases(allow_sparse=False),
+    which=st.sampled_from(["feature_nan", "feature_inf", "param_nan", "param_inf", "param_shape", "param_rank"]),
+    seed=st.integers(0, 10**6),
+)
 def test_malformed_features_and_params_raise_value_error_in_fit(case, which, seed):
     """fit raises ValueError naming the features or params, before compiling anything."""
     mdp, _, arrays = case

@@ -50,8 +50,15 @@ def static_all(path: pathlib.Path):
 
 def test_public_modules_are_found():
     mods = public_modules()
-    for name in ("maxent_jax", "maxent_jax.batched", "maxent_jax.checkpoint", "maxent_jax.sweep",
-                 "maxent_jax.envs.gridworlds", "maxent_jax.envs.highway", "maxent_jax.routing.plot"):
+    for name in (
+        "maxent_jax",
+        "maxent_jax.batched",
+        "maxent_jax.checkpoint",
+        "maxent_jax.sweep",
+        "maxent_jax.envs.gridworlds",
+        "maxent_jax.envs.highway",
+        "maxent_jax.routing.plot",
+    ):
         assert name in mods
     assert not any(m.startswith("maxent_jax._") for m in mods)
 
@@ -94,26 +101,44 @@ def private_imports(paths: dict[str, pathlib.Path]) -> set[tuple[str, str, str]]
                 for a in node.names:
                     if a.name in paths and a.asname:
                         aliases[a.asname] = a.name
+                    elif not a.asname and a.name.split(".")[0] in paths:  # `import maxent_jax.x` binds maxent_jax
+                        aliases[a.name.split(".")[0]] = a.name.split(".")[0]
             elif isinstance(node, ast.ImportFrom):
                 target = _target(importer, path, node)
                 for a in node.names:
                     sub = f"{target}.{a.name}"
                     if sub in paths:
                         aliases[a.asname or a.name] = sub
-                    elif (target in paths and target != importer and is_public(target)
-                          and a.name.startswith("_") and not a.name.startswith("__")):
+                    elif (
+                        target in paths
+                        and target != importer
+                        and is_public(target)
+                        and a.name.startswith("_")
+                        and not a.name.startswith("__")
+                    ):
                         found.add((importer, target, a.name))
+
+        def module_of(expr):
+            """The package module an expression names (``alias`` or ``alias.sub.module``), or None."""
+            if isinstance(expr, ast.Name):
+                return aliases.get(expr.id)
+            if isinstance(expr, ast.Attribute):
+                base = module_of(expr.value)
+                if base and f"{base}.{expr.attr}" in paths:
+                    return f"{base}.{expr.attr}"
+            return None
+
         for node in ast.walk(tree):
-            if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name)
-                    and node.attr.startswith("_") and not node.attr.startswith("__")):
-                target = aliases.get(node.value.id)
-                if (target and target != importer and is_public(target)
-                        and f"{target}.{node.attr}" not in paths):  # a private submodule
+            if isinstance(node, ast.Attribute) and node.attr.startswith("_") and not node.attr.startswith("__"):
+                target = module_of(node.value)
+                if (
+                    target and target != importer and is_public(target) and f"{target}.{node.attr}" not in paths
+                ):  # a private submodule
                     found.add((importer, target, node.attr))
     return found
 
 
-def test_the_private_import_finder_finds_both_forms(tmp_path):
+def test_the_private_import_finder_finds_every_form(tmp_path):
     pkg = tmp_path / "maxent_jax"
     pkg.mkdir()
     (pkg / "__init__.py").write_text("")
@@ -122,16 +147,27 @@ def test_the_private_import_finder_finds_both_forms(tmp_path):
     (pkg / "a.py").write_text("from maxent_jax.planning import _helper\n")
     (pkg / "b.py").write_text("from maxent_jax import planning\nplanning._helper()\n")
     (pkg / "c.py").write_text("from . import _engine\n_engine._inner()\nfrom maxent_jax._engine import _inner\n")
-    paths = {"maxent_jax": pkg / "__init__.py", **{f"maxent_jax.{p.stem}": p for p in pkg.glob("[!_]*.py")},
-             "maxent_jax._engine": pkg / "_engine.py"}
-    assert private_imports(paths) == {("maxent_jax.a", "maxent_jax.planning", "_helper"),
-                                      ("maxent_jax.b", "maxent_jax.planning", "_helper")}
+    (pkg / "d.py").write_text("import maxent_jax as mj\nimport maxent_jax.planning\nmj.planning._helper()\n")
+    (pkg / "e.py").write_text("import maxent_jax.planning\nmaxent_jax.planning._helper()\n")
+    paths = {
+        "maxent_jax": pkg / "__init__.py",
+        **{f"maxent_jax.{p.stem}": p for p in pkg.glob("[!_]*.py")},
+        "maxent_jax._engine": pkg / "_engine.py",
+    }
+    assert private_imports(paths) == {
+        ("maxent_jax.a", "maxent_jax.planning", "_helper"),
+        ("maxent_jax.b", "maxent_jax.planning", "_helper"),
+        ("maxent_jax.d", "maxent_jax.planning", "_helper"),
+        ("maxent_jax.e", "maxent_jax.planning", "_helper"),
+    }
 
 
 def test_no_module_imports_another_public_modules_private_names():
     found = private_imports(module_paths())
-    assert not found, ("imports of another public module's underscore names (move the name to a "
-                       f"private module, or make it public): {sorted(found)}")
+    assert not found, (
+        "imports of another public module's underscore names (move the name to a "
+        f"private module, or make it public): {sorted(found)}"
+    )
 
 
 def test_import_paths_in_use_keep_working():

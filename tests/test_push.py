@@ -38,8 +38,8 @@ def _pair(v, x, prob, use_primitives):
     take = P.take_rows if use_primitives else P.plain_take
     push = P.push_rows if use_primitives else _loop_push
     add = P.add_rows if use_primitives else (lambda a, i, n: P.plain_add(a, i, num_rows=n))
-    g = take(v, SUCC[0])                         # [A, S]
-    d = push(x * jnp.tanh(g), prob, SUCC)        # [S]
+    g = take(v, SUCC[0])  # [A, S]
+    d = push(x * jnp.tanh(g), prob, SUCC)  # [S]
     e = add(jnp.sin(x) * d[SUCC[1]], SUCC[1], S)  # [S]
     return jnp.sum(jnp.cos(d) * e) + jnp.sum(v * d)
 
@@ -59,24 +59,32 @@ def test_primitives_equal_the_plain_operations_under_every_transformation(x64):
         V_, X, PROB = args
         f = lambda *a: _pair(*a, use_primitives)  # noqa: E731
         out = dict(
-            value=f(*args), grad=jax.grad(f, argnums=(0, 1, 2))(*args), jvp=jax.jvp(f, args, t),
+            value=f(*args),
+            grad=jax.grad(f, argnums=(0, 1, 2))(*args),
+            jvp=jax.jvp(f, args, t),
             hessian=jax.hessian(f, argnums=(0, 1, 2))(*args),
             jacrev_grad=jax.jacrev(jax.grad(f, argnums=1), argnums=2)(*args),
             # vmap of a Hessian with shared indices (the batch-last rules under second order)
             vmap_hessian=jax.vmap(jax.hessian(f, argnums=1), in_axes=(0, 0, None))(vs, xs, PROB),
             # grad of a vmapped sum (vmap inside, transposition of the batch-last forms)
-            grad_of_vmap=jax.grad(lambda v, x: jnp.sum(jax.vmap(f, in_axes=(0, 0, None))(v, x, PROB)),
-                                  argnums=(0, 1))(vs, xs))
+            grad_of_vmap=jax.grad(lambda v, x: jnp.sum(jax.vmap(f, in_axes=(0, 0, None))(v, x, PROB)), argnums=(0, 1))(
+                vs, xs
+            ),
+        )
         # vmap over the arrays (the batch-last rules), over the MDP's probabilities (the
         # fallback), and grad under vmap; the plain side is a loop of single calls
-        for in_axes, batch in (((0, 0, None), (vs, xs, PROB)), ((None, None, 0), (V_, X, ps)),
-                               ((0, 0, 0), (vs, xs, ps))):
+        for in_axes, batch in (
+            ((0, 0, None), (vs, xs, PROB)),
+            ((None, None, 0), (V_, X, ps)),
+            ((0, 0, 0), (vs, xs, ps)),
+        ):
             key = "".join("b" if ax == 0 else "s" for ax in in_axes)
             if use_primitives:
                 out["vmap_" + key] = jax.vmap(f, in_axes=in_axes)(*batch)
             else:
-                out["vmap_" + key] = jnp.stack([f(*(b[i] if ax == 0 else b for b, ax in zip(batch, in_axes)))
-                                                for i in range(M)])
+                out["vmap_" + key] = jnp.stack(
+                    [f(*(b[i] if ax == 0 else b for b, ax in zip(batch, in_axes))) for i in range(M)]
+                )
             out["vmap_grad_" + key] = jax.vmap(jax.grad(f, argnums=(0, 1)), in_axes=in_axes)(*batch)
         return out
 

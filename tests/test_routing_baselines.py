@@ -31,8 +31,14 @@ def test_loss_augmented_planning_is_brute_force_argmin(tiny):
     loss_per_km = 3.0
     mdp = M.route_mdp(f)
     grad, hinge = B._mmp_subgradient(
-        jnp.asarray(theta), mdp, demos, B._route_counts(demos, mdp.features),
-        jnp.asarray(net.length / 1e3, jnp.float32), jnp.float32(loss_per_km), horizon=T)
+        jnp.asarray(theta),
+        mdp,
+        demos,
+        B._route_counts(demos, mdp.features),
+        jnp.asarray(net.length / 1e3, jnp.float32),
+        jnp.float32(loss_per_km),
+        horizon=T,
+    )
     on = set(demo[0])
 
     def aug(pa):
@@ -43,8 +49,7 @@ def test_loss_augmented_planning_is_brute_force_argmin(tiny):
     best = min(paths, key=aug)
     demo_cost = _path_counts(f, *demo) @ theta
     assert float(hinge) == pytest.approx(demo_cost - aug(best), rel=1e-4)
-    np.testing.assert_allclose(grad, _path_counts(f, *demo) - _path_counts(f, *best),
-                               rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(grad, _path_counts(f, *demo) - _path_counts(f, *best), rtol=1e-4, atol=1e-5)
 
 
 def test_action_model_matches_bellman_ford_values_and_finite_differences(tiny):
@@ -61,19 +66,28 @@ def test_action_model_matches_bellman_ford_values_and_finite_differences(tiny):
         ref = 0.0
         for s, nxt in zip(r[:-1], r[1:]):
             # moves into segments that cannot reach the destination are excluded
-            acts = [int(f.successors[s, a]) for a in range(f.successors.shape[1])
-                    if f.mask[s, a] and int(f.successors[s, a]) in v]
-            q = np.array([-(cost[s, a] + v[int(f.successors[s, a])])
-                          for a in range(f.successors.shape[1])
-                          if f.mask[s, a] and int(f.successors[s, a]) in v])
+            acts = [
+                int(f.successors[s, a])
+                for a in range(f.successors.shape[1])
+                if f.mask[s, a] and int(f.successors[s, a]) in v
+            ]
+            q = np.array(
+                [
+                    -(cost[s, a] + v[int(f.successors[s, a])])
+                    for a in range(f.successors.shape[1])
+                    if f.mask[s, a] and int(f.successors[s, a]) in v
+                ]
+            )
             ref += q[acts.index(int(nxt))] - np.log(np.exp(q - q.max()).sum()) - q.max()
         assert lp[i] == pytest.approx(ref, rel=1e-4, abs=1e-4)
     grad = jax.grad(lambda x: B.action_log_probs(x, *args, horizon=T).sum())(jnp.asarray(theta))
     for k in (0, f.num_features - 1):
         e = np.zeros_like(theta)
         e[k] = 1e-3
-        fd = (B.action_log_probs(jnp.asarray(theta + e), *args, horizon=T).sum()
-              - B.action_log_probs(jnp.asarray(theta - e), *args, horizon=T).sum()) / 2e-3
+        fd = (
+            B.action_log_probs(jnp.asarray(theta + e), *args, horizon=T).sum()
+            - B.action_log_probs(jnp.asarray(theta - e), *args, horizon=T).sum()
+        ) / 2e-3
         assert float(grad[k]) == pytest.approx(float(fd), rel=2e-2, abs=2e-3)
 
 
@@ -96,8 +110,13 @@ def test_fits_improve_their_objectives():
     mmp = B.fit_mmp(net, f, trips, steps=30, learning_rate=0.5)
     demos, T = M.make_batch(trips, net, f)
     mdp = M.route_mdp(f)
-    args = (mdp, demos, B._route_counts(demos, mdp.features),
-            jnp.asarray(net.length / 1e3, jnp.float32), jnp.float32(5.0))
+    args = (
+        mdp,
+        demos,
+        B._route_counts(demos, mdp.features),
+        jnp.asarray(net.length / 1e3, jnp.float32),
+        jnp.float32(5.0),
+    )
 
     def objective(th):  # the regularised structured hinge loss MMP minimises
         _, hinge = B._mmp_subgradient(jnp.asarray(th, jnp.float32), *args, horizon=T)

@@ -24,9 +24,11 @@ def test_posterior_matches_path_enumeration():
         ref = []
         for g, pg in zip(cands, prior):
             paths = enumerate_paths(f, o, int(g), T)
+
             def w(pa):
                 p, acts = pa
                 return np.exp(sum(reward[s, a] for s, a in zip(p[:-1], acts)))
+
             z = sum(w(pa) for pa in paths)
             through = sum(w(pa) for pa in paths if pa[0][: m + 1] == tuple(prefix))
             ref.append(pg * through / z)
@@ -39,12 +41,10 @@ def test_accuracy_improves_with_observed_fraction():
     f = F.route_features(net)
     dr = D.simulate_drivers(f, num_drivers=2, temperature=(2.0, 3.0), seed=0)
     cands, prior = D.popular_destinations(net, 5, seed=1)
-    trips = D.simulate_trips(net, f, dr, num_trips=25, destinations=cands,
-                             destination_prior=prior, seed=3, min_steps=6)
+    trips = D.simulate_trips(net, f, dr, num_trips=25, destinations=cands, destination_prior=prior, seed=3, min_steps=6)
     theta = dr.weights.mean(0) / 2.5
     res = DST.destination_accuracy(theta, net, f, trips, cands, prior, fractions=(0.0, 0.9))
     assert res["maxent"][1] > res["maxent"][0]
     assert res["mean_true_probability"][1] > 0.8
     with pytest.raises(ValueError, match="trip 0 ends at segment .*not a candidate"):
-        DST.destination_accuracy(theta, net, f, trips, cands[trips.destinations[0] != cands],
-                                 prior[:4])
+        DST.destination_accuracy(theta, net, f, trips, cands[trips.destinations[0] != cands], prior[:4])

@@ -21,8 +21,11 @@ def test_disconnected_trip_names_trip_and_segments(small):
     far = next(x for x in range(net.num_segments) if x not in f.successors[s][f.mask[s]])
     good = D.shortest_routes(net, np.ones(net.num_transitions), [0], [7])[0]
     trips = D.make_trips([good, [s, far]])
-    with pytest.raises(ValueError, match=rf"trip 1: segments {net.segment_ids[s]} -> "
-                                         rf"{net.segment_ids[far]} \(step 0\) are not connected"):
+    with pytest.raises(
+        ValueError,
+        match=rf"trip 1: segments {net.segment_ids[s]} -> "
+        rf"{net.segment_ids[far]} \(step 0\) are not connected",
+    ):
         D.validate_trips(trips, net, f)
     with pytest.raises(ValueError, match="trip 0: step 1 names segment index 9999"):
         D.validate_trips(D.make_trips([[0, 9999]]), net, f)
@@ -31,8 +34,7 @@ def test_disconnected_trip_names_trip_and_segments(small):
 def test_unreachable_destination_names_trip_and_segment():
     segs = [dict(id=k, length=50.0, speed=10.0, start=(k, 0), end=(k + 1, 0)) for k in range(3)]
     net = N.from_records(segs, [{"from": 0, "to": 1}, {"from": 1, "to": 2}])
-    with pytest.raises(ValueError, match="trip 1: destination segment 0 is unreachable from "
-                                         "origin segment 2"):
+    with pytest.raises(ValueError, match="trip 1: destination segment 0 is unreachable from origin segment 2"):
         D.check_reachable(net, [0, 2], [2, 0])
 
 
@@ -42,8 +44,7 @@ def test_noise_free_driver_takes_the_cheapest_route(small):
     trips = D.simulate_trips(net, f, dr, num_trips=15, model="perturbed", seed=3)
     cost = np.einsum("sak,k->sa", f.features.astype(float), dr.weights[0])
     for r in trips.routes:
-        assert route_cost(f, cost, r) == pytest.approx(
-            cost_to_goal(f, cost, int(r[-1]))[r[0]], rel=1e-6)
+        assert route_cost(f, cost, r) == pytest.approx(cost_to_goal(f, cost, int(r[-1]))[r[0]], rel=1e-6)
     D.validate_trips(trips, net, f)
 
 
@@ -99,7 +100,7 @@ def test_simulation_bad_input(small):
     with pytest.raises(ValueError, match="model must be"):
         D.simulate_trips(net, f, dr, num_trips=2, model="psychic")
     with pytest.raises(ValueError, match="destination 0 is segment index"):
-        D.simulate_trips(net, f, dr, num_trips=2, destinations=[10 ** 6])
+        D.simulate_trips(net, f, dr, num_trips=2, destinations=[10**6])
     with pytest.raises(ValueError, match="num_drivers"):
         D.simulate_drivers(f, num_drivers=0)
 
@@ -118,8 +119,11 @@ def test_route_going_on_after_its_destination_is_rejected(small, tmp_path):
     loop, first = _looping_route(net, f)
     t = first.size - 1
     trips = D.make_trips([first, loop])
-    with pytest.raises(ValueError, match=rf"trip 1: the route reaches its destination "
-                                         rf"{net.segment_ids[7]} at step {t} and goes on"):
+    with pytest.raises(
+        ValueError,
+        match=rf"trip 1: the route reaches its destination "
+        rf"{net.segment_ids[7]} at step {t} and goes on",
+    ):
         D.validate_trips(trips, net, f)
     path = tmp_path / "loop.txt"
     D.save_trips(str(path), trips, net)
@@ -135,16 +139,18 @@ def test_trips_from_matched_cleans_and_reports(small):
     noisy = np.concatenate([[loop[0]], loop[:3], [loop[2]], loop[3:], other])  # 2 repeats
     ids = [net.segment_ids[s] for s in noisy]
     out = D.trips_from_matched([ids, [net.segment_ids[s] for s in other], ids[:1]], net, f)
-    assert [r.tolist() for r in out.trips.routes] == [first.tolist(), other.tolist(),
-                                                      other.tolist()]
+    assert [r.tolist() for r in out.trips.routes] == [first.tolist(), other.tolist(), other.tolist()]
     assert out.source.tolist() == [0, 0, 1]
     assert out.changed.tolist() == [True, False, True]
-    assert out.report[0].startswith("sequence 0: dropped 2 consecutive duplicate(s); split at "
-                                    f"1 gap(s) (not connected: {net.segment_ids[loop[-1]]} -> "
-                                    f"{net.segment_ids[other[0]]})")
-    assert f"piece 0: cut at the first arrival at its destination {net.segment_ids[7]} " \
-           f"(step {first.size - 1}; dropped {loop.size - first.size} later move(s))" \
-        in out.report[0]
+    assert out.report[0].startswith(
+        "sequence 0: dropped 2 consecutive duplicate(s); split at "
+        f"1 gap(s) (not connected: {net.segment_ids[loop[-1]]} -> "
+        f"{net.segment_ids[other[0]]})"
+    )
+    assert (
+        f"piece 0: cut at the first arrival at its destination {net.segment_ids[7]} "
+        f"(step {first.size - 1}; dropped {loop.size - first.size} later move(s))" in out.report[0]
+    )
     assert out.report[0].endswith("-> 2 trip(s)")
     assert out.report[1] == "sequence 1: unchanged"
     assert "the route: dropped (0 move(s), fewer than 1)" in out.report[2]

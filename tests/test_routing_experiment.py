@@ -21,15 +21,34 @@ def test_every_option_has_help():
 @pytest.mark.slow
 def test_pipeline_on_small_city(tmp_path):
     out = tmp_path / "res.json"
-    res = routes.main(["--map", "city", "--city-size", "8", "--trips", "50",
-                       "--destinations", "5", "--steps", "12", "--mmp-steps", "8",
-                       "--fractions", "0", "0.5", "--quiet", "--img-dir", str(tmp_path),
-                       "--json", str(out)])
+    res = routes.main(
+        [
+            "--map",
+            "city",
+            "--city-size",
+            "8",
+            "--trips",
+            "50",
+            "--destinations",
+            "5",
+            "--steps",
+            "12",
+            "--mmp-steps",
+            "8",
+            "--fractions",
+            "0",
+            "0.5",
+            "--quiet",
+            "--img-dir",
+            str(tmp_path),
+            "--json",
+            str(out),
+        ]
+    )
     table = res["table"]
     assert list(table) == list(routes.ROWS)
     for name, row in table.items():
-        assert 0.0 <= row["match"] <= 100.0 and 0.0 <= row["above90"] <= row["match"] + 1e-9 \
-            or row["above90"] <= 100.0
+        assert 0.0 <= row["match"] <= 100.0 and 0.0 <= row["above90"] <= row["match"] + 1e-9 or row["above90"] <= 100.0
         has_lp = name in ("Action", "MaxEnt")
         assert (row["log_prob"] is not None) == has_lp
         if has_lp:
@@ -58,13 +77,32 @@ def test_trips_file_is_validated_before_fitting(tmp_path):
 
 def test_rhip_sweep_rows_on_a_tiny_city(tmp_path):
     out = tmp_path / "rhip.json"
-    res = routes.main(["--map", "city", "--city-size", "4", "--trips", "12", "--destinations",
-                       "3", "--steps", "3", "--rhip-horizons", "2", "--rhip-only",
-                       "--quiet", "--json", str(out)])
+    res = routes.main(
+        [
+            "--map",
+            "city",
+            "--city-size",
+            "4",
+            "--trips",
+            "12",
+            "--destinations",
+            "3",
+            "--steps",
+            "3",
+            "--rhip-horizons",
+            "2",
+            "--rhip-only",
+            "--quiet",
+            "--json",
+            str(out),
+        ]
+    )
     assert "table" not in res  # --rhip-only skips the baselines
     rows = res["rhip"]
     assert [(r["model"], r["H"], r["boundary"], r["receding"]) for r in rows] == [
-        ("MaxEnt", None, "goal", False), ("RHIP H=2", 2, "shortest_path", True)]
+        ("MaxEnt", None, "goal", False),
+        ("RHIP H=2", 2, "shortest_path", True),
+    ]
     for r in rows:
         assert 0.0 <= r["above90"] <= r["match"] <= 100.0
         assert math.isfinite(r["log_prob"]) and r["log_prob"] <= 1e-6

@@ -23,16 +23,14 @@ def test_feature_values_match_network(net):
         assert f.features[s, a, left] == float(net.turn[e] == N.LEFT)
         assert f.features[s, a, sig] == float(net.signal[e])
         cls = net.road_classes[net.road_class[nxt]]
-        assert f.features[s, a, f.index(f"road:{cls}")] == pytest.approx(net.length[nxt] / 1e3,
-                                                                          1e-5)
+        assert f.features[s, a, f.index(f"road:{cls}")] == pytest.approx(net.length[nxt] / 1e3, 1e-5)
 
 
 def test_edge_features_in_transition_order(net):
     f = F.route_features(net)
     ef = f.edge_features()
     assert ef.shape == (net.num_transitions, len(f.names))
-    np.testing.assert_allclose(ef[:, f.index("time")],
-                               net.length[net.dst] / net.speed[net.dst] / 60, rtol=1e-5)
+    np.testing.assert_allclose(ef[:, f.index("time")], net.length[net.dst] / net.speed[net.dst] / 60, rtol=1e-5)
 
 
 def test_costs_in_seconds_roundtrip(net):
@@ -75,8 +73,10 @@ def test_seconds_standard_errors_are_the_delta_method(net):
 
 def test_identical_columns_warn_where_costs_are_reported():
     # every left turn and only left turns have a light: the two costs are not identifiable
-    segs = [dict(id=i, length=100.0 + 10 * i, speed=10.0, start=s, end=e) for i, (s, e) in
-            enumerate([((0, 0), (1, 0)), ((1, 0), (2, 0)), ((1, 0), (1, 1)), ((1, 0), (1, -1))])]
+    segs = [
+        dict(id=i, length=100.0 + 10 * i, speed=10.0, start=s, end=e)
+        for i, (s, e) in enumerate([((0, 0), (1, 0)), ((1, 0), (2, 0)), ((1, 0), (1, 1)), ((1, 0), (1, -1))])
+    ]
     trans = [{"from": 0, "to": 1}, {"from": 0, "to": 2, "signal": True}, {"from": 0, "to": 3}]
     f = F.route_features(N.from_records(segs, trans))
     assert f.identical_columns() == [("turn:left", "signal")]

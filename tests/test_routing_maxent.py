@@ -92,8 +92,9 @@ def test_log_partition_is_logsumexp_over_enumerated_paths(tiny):
     T = 5
     mdp = M.route_mdp(f)
     for o, g in [(0, 11), (3, 17), (5, 5)]:
-        sv = soft_value_iteration(mdp, jnp.asarray(reward, jnp.float32), horizon=T,
-                                  method="ziebart2008", boundary="goal", goal=g)
+        sv = soft_value_iteration(
+            mdp, jnp.asarray(reward, jnp.float32), horizon=T, method="ziebart2008", boundary="goal", goal=g
+        )
         paths = enumerate_paths(f, o, g, T) if o != g else [((o,), ())]
         ref = np.log(sum(np.exp(_path_reward(reward, p, acts)) for p, acts in paths))
         assert float(sv.v[0, o]) == pytest.approx(ref, rel=1e-5, abs=1e-5)
@@ -171,8 +172,7 @@ def test_best_routes_are_shortest_paths(small):
     routes = M.best_routes(f, cost, trips.origins, trips.destinations, horizon=T)
     for r, o, d in zip(routes, trips.origins, trips.destinations):
         assert r[0] == o and r[-1] == d
-        assert route_cost(f, cost, r) == pytest.approx(cost_to_goal(f, cost, int(d))[o],
-                                                       rel=1e-5)
+        assert route_cost(f, cost, r) == pytest.approx(cost_to_goal(f, cost, int(d))[o], rel=1e-5)
 
 
 def test_fit_reaches_the_maximum_likelihood(small):
@@ -194,8 +194,11 @@ def test_looping_route_cannot_reach_the_fit(small):
     nxt = int(f.successors[r[-1]][f.mask[r[-1]]][0])
     back = D.shortest_routes(net, np.ones(net.num_transitions), [nxt], [int(r[-1])])[0]
     bad = D.make_trips(list(trips.routes) + [np.concatenate([r, back])])
-    with pytest.raises(ValueError, match=rf"trip {len(trips)}: the route reaches its "
-                                         rf"destination .* at step {r.size - 1} and goes on"):
+    with pytest.raises(
+        ValueError,
+        match=rf"trip {len(trips)}: the route reaches its "
+        rf"destination .* at step {r.size - 1} and goes on",
+    ):
         M.fit_maxent(net, f, bad, steps=2)
 
 
@@ -220,8 +223,9 @@ def test_rhip_one_step_matches_numpy_reference(tiny):
     theta = M.initial_costs(f) + np.linspace(0.0, 0.6, f.num_features).astype(np.float32)
     cost = np.einsum("sak,k->sa", f.features.astype(np.float64), theta)
     routes = [enumerate_paths(f, 0, 11, 6)[-1][0], enumerate_paths(f, 3, 17, 5)[0][0]]
-    lp = M.maxent_log_probs(theta, f, net, D.make_trips(routes), horizon=1,
-                            boundary="shortest_path", receding=True, **FAST)
+    lp = M.maxent_log_probs(
+        theta, f, net, D.make_trips(routes), horizon=1, boundary="shortest_path", receding=True, **FAST
+    )
     for r, got in zip(routes, lp):
         v = -cost_to_goal(f, cost, int(r[-1]))
         ref = 0.0

@@ -8,10 +8,12 @@ from maxent_jax.routing import network as N
 
 
 def _records():
-    segs = [dict(id=i, length=100.0, speed=10.0, lanes=1, highway="residential",
-                 start=s, end=e) for i, (s, e) in enumerate(
-        [((0, 0), (1, 0)), ((1, 0), (2, 0)), ((1, 0), (1, 1)), ((1, 0), (1, -1)),
-         ((1, 0), (0, 0))])]
+    segs = [
+        dict(id=i, length=100.0, speed=10.0, lanes=1, highway="residential", start=s, end=e)
+        for i, (s, e) in enumerate(
+            [((0, 0), (1, 0)), ((1, 0), (2, 0)), ((1, 0), (1, 1)), ((1, 0), (1, -1)), ((1, 0), (0, 0))]
+        )
+    ]
     trans = [{"from": 0, "to": k} for k in (1, 2, 3, 4)]
     return segs, trans
 
@@ -110,8 +112,11 @@ def test_largest_strongly_connected_drops_dead_end():
 def test_from_records_unknown_road_class_lists_accepted_names():
     segs, trans = _records()
     segs[2]["highway"] = "resdential"
-    with pytest.raises(ValueError, match=r"segment '2': unknown road class 'resdential'; "
-                                         r"accepted names: .*\bresidential\b.*\btertiary\b"):
+    with pytest.raises(
+        ValueError,
+        match=r"segment '2': unknown road class 'resdential'; "
+        r"accepted names: .*\bresidential\b.*\btertiary\b",
+    ):
         N.from_records(segs, trans)
     segs[2]["highway"] = "trunk_link"  # an OSM type maps onto its class
     segs[3]["highway"] = "highway.secondary"
@@ -122,8 +127,11 @@ def test_from_records_unknown_road_class_lists_accepted_names():
 def test_from_records_unknown_turn_lists_accepted_names():
     segs, trans = _records()
     trans[1]["turn"] = "lft"
-    with pytest.raises(ValueError, match=r"transition 1 \(0 -> 2\): unknown turn 'lft'; "
-                                         r"accepted names: straight, left, right, U-turn"):
+    with pytest.raises(
+        ValueError,
+        match=r"transition 1 \(0 -> 2\): unknown turn 'lft'; "
+        r"accepted names: straight, left, right, U-turn",
+    ):
         N.from_records(segs, trans)
     trans[1]["turn"] = 7
     with pytest.raises(ValueError, match=r"transition 1 .*turn 7 must be 0..3"):

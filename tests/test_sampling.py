@@ -54,11 +54,9 @@ def test_goal_stops_trajectories_and_matches_the_route_law():
     rng = np.random.default_rng(0)
     r = rng.normal(size=(S, A))
     goal = 2
-    sv = mj.soft_value_iteration(mdp, jnp.asarray(r), horizon=T, method="ziebart2008",
-                                 boundary="goal", goal=goal)
+    sv = mj.soft_value_iteration(mdp, jnp.asarray(r), horizon=T, method="ziebart2008", boundary="goal", goal=goal)
     N = 4000
-    demos = mj.sample_demonstrations(jax.random.PRNGKey(0), mdp, sv.policy, num_trajectories=N,
-                                     goal=goal)
+    demos = mj.sample_demonstrations(jax.random.PRNGKey(0), mdp, sv.policy, num_trajectories=N, goal=goal)
     assert demos.goals is None  # an int goal: the MDP with that goal terminal scores them
     states, lengths = np.asarray(demos.states), np.asarray(demos.lengths)
     # each trajectory stops where it first reaches the goal, and then stays there
@@ -74,7 +72,8 @@ def test_goal_stops_trajectories_and_matches_the_route_law():
         assert abs(counts.get(path, 0) / N - p) < 4 * se + 1e-3, path
     # the same demonstrations are valid on the MDP whose terminal state is the goal
     mj.Demonstrations(demos.states, demos.actions, demos.lengths).validate(
-        mdp.replace(terminal=jnp.arange(S) == goal), horizon=T)
+        mdp.replace(terminal=jnp.arange(S) == goal), horizon=T
+    )
     # without goal= the uniform policy at the goal runs past it
     past = mj.sample_demonstrations(jax.random.PRNGKey(0), mdp, sv.policy, num_trajectories=200)
     assert np.all(np.asarray(past.lengths) == T)
@@ -86,8 +85,7 @@ def test_per_trajectory_goals_carry_goals_and_policies():
     goals = np.array([1, 3, 2, 3, 1, 2])
     sv = mj.soft_value_iteration(mdp, r, horizon=T, boundary="goal", goal=jnp.asarray(goals))
     assert sv.policy.shape == (6, T, S, A)
-    demos = mj.sample_demonstrations(jax.random.PRNGKey(2), mdp, sv.policy, num_trajectories=6,
-                                     goal=goals)
+    demos = mj.sample_demonstrations(jax.random.PRNGKey(2), mdp, sv.policy, num_trajectories=6, goal=goals)
     np.testing.assert_array_equal(demos.goals, goals)
     for s, L, g in zip(np.asarray(demos.states), np.asarray(demos.lengths), goals):
         assert s[L] == g and g not in s[:L].tolist()
@@ -95,8 +93,7 @@ def test_per_trajectory_goals_carry_goals_and_policies():
     ll = mj.log_likelihood(mdp, r, demos, horizon=T, boundary="goal")
     assert np.isfinite(float(ll))
     # a shared policy with per-trajectory goals
-    shared = mj.sample_demonstrations(jax.random.PRNGKey(3), mdp, sv.policy[0], num_trajectories=6,
-                                      goal=goals)
+    shared = mj.sample_demonstrations(jax.random.PRNGKey(3), mdp, sv.policy[0], num_trajectories=6, goal=goals)
     for s, L, g in zip(np.asarray(shared.states), np.asarray(shared.lengths), goals):
         assert g not in s[:L].tolist() and (L == T or s[L] == g)
 
@@ -114,5 +111,4 @@ def test_goal_bad_input():
     with pytest.raises(ValueError, match="int or an int array"):
         mj.sample_demonstrations(jax.random.PRNGKey(0), mdp, pol, goal=1.5, **kw)
     with pytest.raises(ValueError, match=r"per-trajectory policy \[N, T, S, A\]"):
-        mj.sample_demonstrations(jax.random.PRNGKey(0), mdp, jnp.stack([pol] * 2),
-                                 goal=np.array([0, 1, 2]), **kw)
+        mj.sample_demonstrations(jax.random.PRNGKey(0), mdp, jnp.stack([pol] * 2), goal=np.array([0, 1, 2]), **kw)

@@ -140,11 +140,12 @@ EIGHT_DEVICES = textwrap.dedent(
 @pytest.mark.slow
 def test_eight_devices_equal_one_device():
     env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8")
+    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8"
     env["JAX_PLATFORMS"] = "cpu"
     env["PYTHONPATH"] = REPO + os.pathsep + env.get("PYTHONPATH", "")
-    proc = subprocess.run([sys.executable, "-c", EIGHT_DEVICES], capture_output=True, text=True,
-                          env=env, cwd=REPO, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-c", EIGHT_DEVICES], capture_output=True, text=True, env=env, cwd=REPO, timeout=600
+    )
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-6000:]
     assert "ALL OK" in proc.stdout
 
@@ -192,13 +193,16 @@ def test_spatial_order_groups_nearby_states():
 def test_permute_states_relabels_consistently():
     rng = np.random.default_rng(2)
     S, A = 6, 2
-    mdp = mj.SparseMDP(rng.integers(S, size=(S, A, 2)), rng.dirichlet(np.ones(2), size=(S, A)),
-                       rng.dirichlet(np.ones(S)), features=rng.normal(size=(S, 2)))
+    mdp = mj.SparseMDP(
+        rng.integers(S, size=(S, A, 2)),
+        rng.dirichlet(np.ones(2), size=(S, A)),
+        rng.dirichlet(np.ones(S)),
+        features=rng.normal(size=(S, 2)),
+    )
     order = rng.permutation(S)
     new, inverse = sharding.permute_states(mdp, order)
     dense, dense_new = mdp.to_dense(), new.to_dense()
-    np.testing.assert_allclose(dense_new.transitions,
-                               np.asarray(dense.transitions)[order][:, :, order], atol=1e-7)
+    np.testing.assert_allclose(dense_new.transitions, np.asarray(dense.transitions)[order][:, :, order], atol=1e-7)
     np.testing.assert_allclose(new.initial, np.asarray(mdp.initial)[order])
     np.testing.assert_array_equal(inverse[order], np.arange(S))
 

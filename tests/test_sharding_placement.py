@@ -175,8 +175,9 @@ def _run(script):
     env["JAX_PLATFORMS"] = "cpu"
     env.pop("MAXENT_JAX_NATIVE", None)
     env["PYTHONPATH"] = REPO + os.pathsep + env.get("PYTHONPATH", "")
-    return subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env,
-                          cwd=REPO, timeout=600, check=False)
+    return subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, env=env, cwd=REPO, timeout=600, check=False
+    )
 
 
 def test_state_sharded_kernels_run_on_each_devices_rows():
@@ -191,14 +192,18 @@ def test_state_sharded_kernels_run_on_each_devices_rows():
 
 def test_placement_check_fails_on_replicated_kernels():
     # The check itself: a kernel call on all S rows, or an all-gather of the successors, fails it.
-    replicated = ('  %c = f64[1024]{0} custom-call(%a, %b), custom_call_target="MjSoftBackupValueF64", '
-                  'operand_layout_constraints={f64[1024]{0}, f64[4,1024]{1,0}}, api_version=4\n'
-                  '  %g = f64[1024]{0} all-gather(%x), dimensions={0}\n')
+    replicated = (
+        '  %c = f64[1024]{0} custom-call(%a, %b), custom_call_target="MjSoftBackupValueF64", '
+        "operand_layout_constraints={f64[1024]{0}, f64[4,1024]{1,0}}, api_version=4\n"
+        "  %g = f64[1024]{0} all-gather(%x), dimensions={0}\n"
+    )
     with pytest.raises(AssertionError):
         check_placement(replicated, 1024, 8, ("SoftBackupValue",), "f64")
-    gathered = ('  %c = f64[128]{0} custom-call(%a, %b), custom_call_target="MjSoftBackupValueF64", '
-                'operand_layout_constraints={f64[1024]{0}, f64[4,128]{1,0}}, api_version=4\n'
-                '  %g = s32[4,4,1024]{2,1,0} all-gather(%x), dimensions={2}\n')
+    gathered = (
+        '  %c = f64[128]{0} custom-call(%a, %b), custom_call_target="MjSoftBackupValueF64", '
+        "operand_layout_constraints={f64[1024]{0}, f64[4,128]{1,0}}, api_version=4\n"
+        "  %g = s32[4,4,1024]{2,1,0} all-gather(%x), dimensions={2}\n"
+    )
     with pytest.raises(AssertionError):
         check_placement(gathered, 1024, 8, ("SoftBackupValue",), "f64")
     split = gathered.replace("s32[4,4,1024]{2,1,0}", "f64[1024]{0}")

@@ -43,8 +43,9 @@ def _fd_hessian(f, x, h=1e-4):
     E = np.eye(P) * h
     for i in range(P):
         for j in range(i, P):
-            H[i, j] = H[j, i] = (f(x + E[i] + E[j]) - f(x + E[i] - E[j]) - f(x - E[i] + E[j])
-                                 + f(x - E[i] - E[j])) / (4 * h * h)
+            H[i, j] = H[j, i] = (f(x + E[i] + E[j]) - f(x + E[i] - E[j]) - f(x - E[i] + E[j]) + f(x - E[i] - E[j])) / (
+                4 * h * h
+            )
     return H
 
 
@@ -57,8 +58,9 @@ def _dense_case():
 
 def _sparse_case():
     rng = np.random.default_rng(1)
-    mdp = mj.SparseMDP.from_dense(mj.TabularMDP(**random_dense(rng, 6, 3, num_successors=2,
-                                                               num_features=3, masked=True)))
+    mdp = mj.SparseMDP.from_dense(
+        mj.TabularMDP(**random_dense(rng, 6, 3, num_successors=2, num_features=3, masked=True))
+    )
     theta = jnp.array([-0.4, 0.9, 0.2])
     return mdp, _sampled(mdp, theta, 40, 2), theta, dict(discount=0.9, checkpoint_every=None)
 
@@ -71,11 +73,20 @@ def _goal_case():
     succ = rng.integers(0, S, size=(S, A))
     succ[:, 0] = (np.arange(S) + 1) % S
     feats = -np.abs(rng.normal(size=(S, A, 3))) - 0.1
-    mdp = mj.SparseMDP(jnp.asarray(succ[..., None]), jnp.ones((S, A, 1)), jnp.full(S, 1 / S),
-                       features=jnp.asarray(feats))
+    mdp = mj.SparseMDP(
+        jnp.asarray(succ[..., None]), jnp.ones((S, A, 1)), jnp.full(S, 1 / S), features=jnp.asarray(feats)
+    )
     paths, goals = [], []
-    for s0, goal, acts in [(0, 3, [0, 0, 0]), (1, 3, [0, 0]), (4, 0, [0, 0]), (5, 1, [0, 0]),
-                           (2, 3, [0]), (0, 2, [0, 0]), (3, 5, [0, 0]), (2, 5, [0, 0, 0])]:
+    for s0, goal, acts in [
+        (0, 3, [0, 0, 0]),
+        (1, 3, [0, 0]),
+        (4, 0, [0, 0]),
+        (5, 1, [0, 0]),
+        (2, 3, [0]),
+        (0, 2, [0, 0]),
+        (3, 5, [0, 0]),
+        (2, 5, [0, 0, 0]),
+    ]:
         states = [s0]
         for a in acts:
             states.append(int(succ[states[-1], a]))
@@ -97,8 +108,7 @@ def _goal_case():
 CASES = {"dense": _dense_case, "sparse": _sparse_case, "goals": _goal_case}
 
 
-@pytest.mark.parametrize("name,l2", [("dense", 0.0), ("dense", 0.05), ("sparse", 0.0),
-                                     ("goals", 0.0)])
+@pytest.mark.parametrize("name,l2", [("dense", 0.0), ("dense", 0.05), ("sparse", 0.0), ("goals", 0.0)])
 def test_matches_finite_difference_hessian(name, l2, x64):
     mdp, demos, theta, opts = CASES[name]()
     N = demos.num_trajectories
@@ -132,8 +142,7 @@ def test_pytree_params_with_bias_match_finite_differences(x64):
 
     H = _fd_hessian(total, np.array([0.6, -0.9, 0.4]))
     se_fd = np.sqrt(np.diag(np.linalg.inv(-H)))
-    se = mj.standard_errors(mdp, demos, (w, b), horizon=T, reward_model=model,
-                            checkpoint_every=None)
+    se = mj.standard_errors(mdp, demos, (w, b), horizon=T, reward_model=model, checkpoint_every=None)
     assert isinstance(se, tuple) and se[0].shape == (2,) and se[1].shape == ()
     np.testing.assert_allclose(np.asarray(ravel_pytree(se)[0]), se_fd, rtol=1e-4)
 
@@ -141,9 +150,15 @@ def test_pytree_params_with_bias_match_finite_differences(x64):
 # ---------------------------------------------------------------------- coverage
 S_COV, A_COV, N_COV, M_COV = 4, 3, 100, 400
 THETA_COV = np.array([1.0, -0.8])
-_COV_STATIC = dict(apply_fn=mj._linear.linear_apply, horizon=T, method="causal",
-                   boundary="fixed", tol=1e-6, max_iterations=10_000,
-                   ll_opts=(("checkpoint_every", None),))
+_COV_STATIC = dict(
+    apply_fn=mj._linear.linear_apply,
+    horizon=T,
+    method="causal",
+    boundary="fixed",
+    tol=1e-6,
+    max_iterations=10_000,
+    ll_opts=(("checkpoint_every", None),),
+)
 
 
 @jax.jit
@@ -177,9 +192,9 @@ def test_wald_intervals_cover_the_true_weights(x64):
     # the public function on a few data sets gives the same numbers
     for m in range(3):
         d = jax.tree_util.tree_map(lambda x: x[m], sets)
-        np.testing.assert_allclose(np.asarray(mj.standard_errors(mdp, d, theta[m], horizon=T,
-                                                                 checkpoint_every=None)),
-                                   se[m], rtol=1e-10)
+        np.testing.assert_allclose(
+            np.asarray(mj.standard_errors(mdp, d, theta[m], horizon=T, checkpoint_every=None)), se[m], rtol=1e-10
+        )
     covered = np.abs(theta - THETA_COV) <= 1.96 * se
     rate = covered.mean(axis=0)
     assert np.all((rate >= 0.91) & (rate <= 0.985)), rate
@@ -196,18 +211,21 @@ def _with_columns(extra):
     return mdp, _sampled(mdp, jnp.array([0.8, -0.5, 0.3, 0.0]), 50, 8)
 
 
-@pytest.mark.parametrize("extra,names,cols", [
-    (lambda f: f[:, 1:2], r"params\[1\], params\[3\]", "feature columns 1, 3 "),
-    (lambda f: np.ones((f.shape[0], 1)), r"params\[3\] ", "feature column 3 "),
-], ids=["identical columns", "constant column"])
+@pytest.mark.parametrize(
+    "extra,names,cols",
+    [
+        (lambda f: f[:, 1:2], r"params\[1\], params\[3\]", "feature columns 1, 3 "),
+        (lambda f: np.ones((f.shape[0], 1)), r"params\[3\] ", "feature column 3 "),
+    ],
+    ids=["identical columns", "constant column"],
+)
 def test_singular_information_names_the_columns(extra, names, cols, x64):
     mdp, demos = _with_columns(extra)
     theta = jnp.array([0.8, -0.5, 0.3, 0.0])
     with pytest.raises(ValueError, match=f"singular.*do not determine {names}.*{cols}of mdp.features"):
         mj.standard_errors(mdp, demos, theta, horizon=T, checkpoint_every=None)
     # the penalty's N·l2·I makes it invertible: the Laplace standard errors are finite
-    se = np.asarray(mj.standard_errors(mdp, demos, theta, horizon=T, l2=0.1,
-                                       checkpoint_every=None))
+    se = np.asarray(mj.standard_errors(mdp, demos, theta, horizon=T, l2=0.1, checkpoint_every=None))
     assert np.all(np.isfinite(se)) and np.all(se > 0)
 
 
@@ -215,8 +233,14 @@ def test_singular_bias_is_named(x64):
     """Without terminal states a constant shift of the reward changes no policy: the bias."""
     mdp, demos, theta, _ = _dense_case()
     with pytest.raises(ValueError, match=r"do not determine params\[1\] \(the bias\)"):
-        mj.standard_errors(mdp, demos, (theta, jnp.array(0.0)), horizon=T,
-                           reward_model=mj.linear_reward(bias=True), checkpoint_every=None)
+        mj.standard_errors(
+            mdp,
+            demos,
+            (theta, jnp.array(0.0)),
+            horizon=T,
+            reward_model=mj.linear_reward(bias=True),
+            checkpoint_every=None,
+        )
 
 
 def test_not_a_maximum_is_an_error(x64):
@@ -226,24 +250,28 @@ def test_not_a_maximum_is_an_error(x64):
     g = jax.grad(lambda t: mj.log_likelihood(mdp, mdp.features @ t, demos, horizon=T))(jnp.zeros(3))
     c = jnp.sign(g)
     with pytest.raises(ValueError, match="not positive definite.*not a maximum"):
-        mj.standard_errors(mdp, demos, jnp.zeros(3), horizon=T,
-                           reward_model=lambda p, f: f @ (c * p**2), checkpoint_every=None)
+        mj.standard_errors(
+            mdp, demos, jnp.zeros(3), horizon=T, reward_model=lambda p, f: f @ (c * p**2), checkpoint_every=None
+        )
 
 
 # ---------------------------------------------------------------------- bad input
-@pytest.mark.parametrize("change,match", [
-    (dict(demos=np.ones(5)), "demos must be a maxent_jax.Demonstrations"),
-    (dict(params=None), "params is required"),
-    (dict(params=jnp.zeros(2)), r"params of linear_reward\(\) must have shape \[K\] = \(3,\)"),
-    (dict(params=jnp.array([0.0, np.nan, 0.0])), "params has a non-finite value"),
-    (dict(l2=-1.0), "l2 must be a finite number >= 0"),
-    (dict(l2=np.inf), "l2 must be a finite number >= 0"),
-    (dict(l2=[0.1, 0.2]), "l2 must be a finite number >= 0"),
-    (dict(rcond=2.0), r"rcond must be None or a number in \(0, 1\)"),
-    (dict(horizon=0), "horizon must be a positive int"),
-    (dict(method="nope"), "method must be one of"),
-    (dict(horizon=None), "needs discount < 1"),
-])
+@pytest.mark.parametrize(
+    "change,match",
+    [
+        (dict(demos=np.ones(5)), "demos must be a maxent_jax.Demonstrations"),
+        (dict(params=None), "params is required"),
+        (dict(params=jnp.zeros(2)), r"params of linear_reward\(\) must have shape \[K\] = \(3,\)"),
+        (dict(params=jnp.array([0.0, np.nan, 0.0])), "params has a non-finite value"),
+        (dict(l2=-1.0), "l2 must be a finite number >= 0"),
+        (dict(l2=np.inf), "l2 must be a finite number >= 0"),
+        (dict(l2=[0.1, 0.2]), "l2 must be a finite number >= 0"),
+        (dict(rcond=2.0), r"rcond must be None or a number in \(0, 1\)"),
+        (dict(horizon=0), "horizon must be a positive int"),
+        (dict(method="nope"), "method must be one of"),
+        (dict(horizon=None), "needs discount < 1"),
+    ],
+)
 def test_bad_input_raises_value_error(change, match, x64):
     mdp, demos, theta, _ = _dense_case()
     kwargs = dict(demos=demos, params=theta, horizon=T)

@@ -28,8 +28,7 @@ def _mdp(seed, slip=0.0):
 def _demos(mdp, seed, n=30):
     theta = np.array([1.0, -1.0, 0.5])
     expert = mj.soft_value_iteration(mdp, mdp.features @ theta, horizon=T)
-    return mj.sample_demonstrations(jax.random.PRNGKey(seed), mdp, expert.policy,
-                                    num_trajectories=n)
+    return mj.sample_demonstrations(jax.random.PRNGKey(seed), mdp, expert.policy, num_trajectories=n)
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -52,8 +51,18 @@ def test_every_grid_point_equals_a_separate_fit(problem):
     mdp, demos, held_out = problem
     true_r = mdp.features @ np.array([1.0, -1.0, 0.5])
     lrs, l2s, temps = [0.05, 0.2], [0.0, 0.5], [1.0, 2.0]
-    res = sweep(mdp, demos, horizon=T, learning_rate=lrs, l2=l2s, temperature=temps, seeds=[0],
-                steps=STEPS, true_reward=true_r, eval_demos=held_out)
+    res = sweep(
+        mdp,
+        demos,
+        horizon=T,
+        learning_rate=lrs,
+        l2=l2s,
+        temperature=temps,
+        seeds=[0],
+        steps=STEPS,
+        true_reward=true_r,
+        eval_demos=held_out,
+    )
     assert len(res.rows) == 8
     assert res.history.loss.shape == (8, STEPS)
     assert res.params.shape == (8, 3)
@@ -66,22 +75,24 @@ def test_every_grid_point_equals_a_separate_fit(problem):
         for i, (_, lr, l2, tau, _) in enumerate(expected):
             if tau != temp:
                 continue
-            ref = mj.fit(mdp, demos, horizon=T, reward_model=model, learning_rate=lr, l2=l2,
-                         steps=STEPS)
+            ref = mj.fit(mdp, demos, horizon=T, reward_model=model, learning_rate=lr, l2=l2, steps=STEPS)
             np.testing.assert_allclose(res.params[i], ref.params, rtol=1e-10, atol=1e-12)
             np.testing.assert_allclose(res.history.loss[i], ref.history.loss, rtol=1e-10)
             np.testing.assert_allclose(res.reward[i], ref.reward, rtol=1e-10, atol=1e-12)
             row = res.rows[i]
             assert row["final_loss"] == pytest.approx(float(ref.history.loss[-1]), rel=1e-10)
-            assert row["final_grad_norm"] == pytest.approx(float(ref.history.grad_norm[-1]),
-                                                           rel=1e-10, abs=1e-12)
+            assert row["final_grad_norm"] == pytest.approx(float(ref.history.grad_norm[-1]), rel=1e-10, abs=1e-12)
             ll = mj.log_likelihood(mdp, ref.reward, held_out, horizon=T)
             assert row["eval_log_likelihood"] == pytest.approx(float(ll), rel=1e-10)
             evd = mj.expected_value_difference(mdp, true_r, ref.reward, horizon=T)
             assert row["evd"] == pytest.approx(float(evd), rel=1e-10, abs=1e-12)
     # the temperature really scales the reward the model plans with
-    np.testing.assert_allclose(res.reward, np.einsum("bk,sk->bs", res.params, mdp.features)
-                               / res.grid["temperature"][:, None], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(
+        res.reward,
+        np.einsum("bk,sk->bs", res.params, mdp.features) / res.grid["temperature"][:, None],
+        rtol=1e-12,
+        atol=1e-12,
+    )
     best = res.best("eval_log_likelihood", mode="max")
     assert best["eval_log_likelihood"] == max(r["eval_log_likelihood"] for r in res.rows)
     ax = res.plot(x="learning_rate", y="final_loss", hue="temperature")
@@ -100,8 +111,16 @@ def test_mdp_axis_and_chunked_progress(problem):
     mdp0, demos0, _ = problem
     mdp1 = _mdp(1)
     demos1 = _demos(mdp1, 2)
-    res = sweep([mdp0, mdp1], [demos0, demos1], horizon=T, learning_rate=[0.1], seeds=[0, 1],
-                steps=STEPS, chunk_steps=2, progress=True)
+    res = sweep(
+        [mdp0, mdp1],
+        [demos0, demos1],
+        horizon=T,
+        learning_rate=[0.1],
+        seeds=[0, 1],
+        steps=STEPS,
+        chunk_steps=2,
+        progress=True,
+    )
     assert [r["mdp"] for r in res.rows] == [0, 0, 1, 1]
     assert [r["seed"] for r in res.rows] == [0, 1, 0, 1]
     model = _scaled(mj.linear_reward(), 1.0)  # one model object: fit compiles once
@@ -117,13 +136,11 @@ def test_mdp_axis_and_chunked_progress(problem):
 def test_seeds_initialise_mlp_rewards_differently(problem):
     mdp, demos, _ = problem
     model = mj.mlp_reward((4,))
-    res = sweep(mdp, demos, horizon=T, learning_rate=0.05, seeds=[0, 7], steps=2,
-                reward_model=model)
+    res = sweep(mdp, demos, horizon=T, learning_rate=0.05, seeds=[0, 7], steps=2, reward_model=model)
     w0 = jax.tree_util.tree_leaves(res.params)[0]
     assert not np.allclose(w0[0], w0[1])
     init7 = model.init(jax.random.PRNGKey(7), mdp.features)
-    ref = mj.fit(mdp, demos, horizon=T, learning_rate=0.05, steps=2, params=init7,
-                 reward_model=_scaled(model, 1.0))
+    ref = mj.fit(mdp, demos, horizon=T, learning_rate=0.05, steps=2, params=init7, reward_model=_scaled(model, 1.0))
     np.testing.assert_allclose(res.history.loss[1], ref.history.loss, rtol=1e-10)
     # (the output bias is left out: a constant reward offset leaves the policy unchanged, so its
     # gradient is round-off noise that Adam normalises to full-size steps)
@@ -161,8 +178,7 @@ def test_bad_input_raises_value_error(problem, kwargs, match):
 def test_mdps_that_do_not_stack_are_rejected(problem):
     mdp, demos, _ = problem
     rng = np.random.default_rng(3)
-    other = mj.TabularMDP(rng.dirichlet(np.ones(4), size=(4, 2)), np.full(4, 0.25),
-                          features=rng.normal(size=(4, 3)))
+    other = mj.TabularMDP(rng.dirichlet(np.ones(4), size=(4, 2)), np.full(4, 0.25), features=rng.normal(size=(4, 3)))
     other_demos = mj.Demonstrations(np.zeros((30, T + 1), int), np.zeros((30, T), int))
     with pytest.raises(ValueError, match="one shape"):
         sweep([mdp, other], [demos, other_demos], horizon=T, steps=2)
@@ -194,17 +210,22 @@ def test_sweep_takes_what_fit_takes_and_reports_finite(problem):
 
     start = {"w": jnp.asarray([0.1, 0.0, -0.1]), "c": jnp.asarray(1.0)}
     opt = optax.sgd(0.1)
-    res = sweep(mdp, demos, horizon=T, reward_model=reward_fn, params=start, optimizer=opt,
-                l2=[0.0, 0.5], steps=STEPS)
+    res = sweep(mdp, demos, horizon=T, reward_model=reward_fn, params=start, optimizer=opt, l2=[0.0, 0.5], steps=STEPS)
     for i, l2 in enumerate([0.0, 0.5]):
-        ref = mj.fit(mdp, demos, horizon=T, reward_model=reward_fn, params=start, optimizer=opt,
-                     l2=l2, steps=STEPS)
+        ref = mj.fit(mdp, demos, horizon=T, reward_model=reward_fn, params=start, optimizer=opt, l2=l2, steps=STEPS)
         np.testing.assert_allclose(res.params["w"][i], ref.params["w"], rtol=2e-5, atol=1e-6)
         np.testing.assert_allclose(res.history.loss[i], ref.history.loss, rtol=2e-5)
         assert res.rows[i]["finite"] is True
     # a grid point whose reward is NaN (sqrt of a negative parameter) is reported, not hidden
-    bad = sweep(mdp, demos, horizon=T, reward_model=reward_fn, params={**start, "c": jnp.asarray(-1.0)},
-                optimizer=opt, steps=STEPS)
+    bad = sweep(
+        mdp,
+        demos,
+        horizon=T,
+        reward_model=reward_fn,
+        params={**start, "c": jnp.asarray(-1.0)},
+        optimizer=opt,
+        steps=STEPS,
+    )
     assert bad.rows[0]["finite"] is False
     with pytest.raises(ValueError, match="needs initial params="):
         sweep(mdp, demos, horizon=T, reward_model=reward_fn, steps=STEPS)

@@ -26,10 +26,18 @@ def _ref_from_P(P, S, A):
     return T, R
 
 
-@pytest.mark.parametrize("env_id,kwargs", [("FrozenLake-v1", {}), ("FrozenLake-v1", {"is_slippery": False}),
-                                           ("FrozenLake8x8-v1", {}), ("CliffWalkingSlippery-v1", {}),
-                                           ("CliffWalking-v1", {}), ("Taxi-v4", {}),
-                                           ("Taxi-v4", {"is_rainy": True})])
+@pytest.mark.parametrize(
+    "env_id,kwargs",
+    [
+        ("FrozenLake-v1", {}),
+        ("FrozenLake-v1", {"is_slippery": False}),
+        ("FrozenLake8x8-v1", {}),
+        ("CliffWalkingSlippery-v1", {}),
+        ("CliffWalking-v1", {}),
+        ("Taxi-v4", {}),
+        ("Taxi-v4", {"is_rainy": True}),
+    ],
+)
 def test_dynamics_and_rewards_match_P_outside_terminals(env_id, kwargs):
     env = gym.make(env_id, **kwargs)
     u = env.unwrapped
@@ -152,7 +160,7 @@ def test_state_entered_both_ways_gets_an_absorbing_copy():
     assert model.mdp.num_states == 4
     assert np.asarray(model.mdp.terminal).tolist() == [False, False, False, True]
     assert model.terminal_index.tolist() == [-1, -1, 3]
-    assert P[0, 0, 3] == 1.0 and model.reward[0, 0] == 5.0   # terminating entry -> copy
+    assert P[0, 0, 3] == 1.0 and model.reward[0, 0] == 5.0  # terminating entry -> copy
     assert P[1, 0, 2] == 1.0 and model.reward[1, 0] == -1.0  # live entry -> the state itself
     np.testing.assert_allclose(P[2, 1], [0.7, 0.0, 0.0, 0.3])  # state 2 still acts
     np.testing.assert_allclose(P[0, 1, 1], 1.0)  # duplicates added
@@ -228,8 +236,7 @@ def test_learn_frozenlake_slippery_and_taxi():
     assert np.asarray(res.params)[1] > np.asarray(res.params)[0]  # the goal is worth more
     learned = np.asarray(mj.value_iteration(mdp, res.reward, horizon=H, discount=gamma).policy)
     ev = tt.evaluate(env, model, learned, num_episodes=100, seed=1000, max_steps=H, success_reward=1.0)
-    rnd = tt.evaluate(env, model, np.full((16, 4), 0.25), num_episodes=100, seed=1000, max_steps=H,
-                      success_reward=1.0)
+    rnd = tt.evaluate(env, model, np.full((16, 4), 0.25), num_episodes=100, seed=1000, max_steps=H, success_reward=1.0)
     assert ev["success"] > 0.5 > 0.1 > rnd["success"]
 
     env = gym.make("Taxi-v4")

@@ -80,8 +80,15 @@ def test_l2_and_mlp_reward_and_optimizer(grid_problem):
     free = mj.fit(mdp, demos, horizon=T, steps=50, learning_rate=0.1)
     reg = mj.fit(mdp, demos, horizon=T, steps=50, learning_rate=0.1, l2=5.0)
     assert float(jnp.linalg.norm(reg.params)) < float(jnp.linalg.norm(free.params))
-    mlp = mj.fit(mdp, demos, horizon=T, steps=60, reward_model=mj.mlp_reward((16,)),
-                 optimizer=optax.adam(0.02), key=jax.random.PRNGKey(3))
+    mlp = mj.fit(
+        mdp,
+        demos,
+        horizon=T,
+        steps=60,
+        reward_model=mj.mlp_reward((16,)),
+        optimizer=optax.adam(0.02),
+        key=jax.random.PRNGKey(3),
+    )
     assert mlp.reward.shape == (mdp.num_states,)
     assert float(mlp.history.loss[-1]) < float(mlp.history.loss[0])
     assert np.all(np.isfinite(mlp.history.grad_norm))
@@ -123,9 +130,15 @@ def test_vmap_fit_over_a_batch_of_mdps(x64):
     rng = np.random.default_rng(5)
     mdps = [mj.TabularMDP(**random_dense(rng, 6, 2, num_successors=2)) for _ in range(3)]
     T = 4
-    demos = [mj.sample_demonstrations(jax.random.PRNGKey(i), m,
-                                      mj.soft_value_iteration(m, m.features @ jnp.ones(3), horizon=T).policy,
-                                      num_trajectories=20) for i, m in enumerate(mdps)]
+    demos = [
+        mj.sample_demonstrations(
+            jax.random.PRNGKey(i),
+            m,
+            mj.soft_value_iteration(m, m.features @ jnp.ones(3), horizon=T).policy,
+            num_trajectories=20,
+        )
+        for i, m in enumerate(mdps)
+    ]
     stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
     run = lambda m, d: mj.fit(m, d, horizon=T, steps=10).params  # noqa: E731
     batched = jax.vmap(run)(stack(mdps), stack(demos))
@@ -194,8 +207,7 @@ def test_discounted_feature_matching_against_imitation(x64, mce_problem):
     # with imitation's occupancy, loss_and_grad gives the exact gradient of the dual that counts
     # the same T + 1 rows (the final state's reward included); imitation's update is the
     # gradient of no function (tests/test_fit_promises.py) and differs from it by that reward
-    loss, g = mj.loss_and_grad(mdp, om, jnp.asarray(theta), horizon=T, discount=gamma,
-                               gradient="feature_matching")
+    loss, g = mj.loss_and_grad(mdp, om, jnp.asarray(theta), horizon=T, discount=gamma, gradient="feature_matching")
 
     def state_dual(th):
         return ref.state_occupancy_dual(P, arrays["initial"], F @ th, T, gamma, demo_om)
@@ -215,11 +227,18 @@ def test_discounted_feature_matching_against_imitation(x64, mce_problem):
     last = np.zeros(6)
     np.add.at(last, np.asarray(demos.states[:, T]), 1.0 / demos.num_trajectories)
     g_dec = g_imit - gamma**T * F.T @ (D[T] - last)
-    _, g = mj.loss_and_grad(mdp, demos, jnp.asarray(theta), horizon=T, discount=gamma,
-                            gradient="feature_matching")
+    _, g = mj.loss_and_grad(mdp, demos, jnp.asarray(theta), horizon=T, discount=gamma, gradient="feature_matching")
     np.testing.assert_allclose(g, g_dec, atol=1e-10)
-    step = mj.fit(mdp, demos, horizon=T, discount=gamma, gradient="feature_matching",
-                  params=jnp.asarray(theta), optimizer=optax.sgd(1.0), steps=1)
+    step = mj.fit(
+        mdp,
+        demos,
+        horizon=T,
+        discount=gamma,
+        gradient="feature_matching",
+        params=jnp.asarray(theta),
+        optimizer=optax.sgd(1.0),
+        steps=1,
+    )
     np.testing.assert_allclose(step.params, theta - g_dec, atol=1e-10)  # fit takes that step
 
     def dual(th):
@@ -246,15 +265,15 @@ def test_fit_on_an_occupancy_is_imitations_mce_irl_loop(x64, mce_problem):
     for _ in range(steps):  # MCEIRL.train's SGD loop in NumPy, on the T + 1-row dual
         g = [(state_dual(theta + eps * e) - state_dual(theta - eps * e)) / (2 * eps) for e in np.eye(3)]
         theta = theta - lr * np.asarray(g)
-    res = mj.fit(mdp, om, horizon=T, discount=gamma, gradient="feature_matching",
-                 optimizer=optax.sgd(lr), steps=steps)
+    res = mj.fit(mdp, om, horizon=T, discount=gamma, gradient="feature_matching", optimizer=optax.sgd(lr), steps=steps)
     np.testing.assert_allclose(res.params, theta, atol=1e-8)
     # the time-indexed form [T + 1, S] (imitation's D) gives the same fit
     D_demo = np.zeros((T + 1, 6))
     for t in range(T + 1):
         np.add.at(D_demo[t], np.asarray(demos.states[:, t]), 1.0 / demos.num_trajectories)
-    res_t = mj.fit(mdp, D_demo, horizon=T, discount=gamma, gradient="feature_matching",
-                   optimizer=optax.sgd(lr), steps=steps)
+    res_t = mj.fit(
+        mdp, D_demo, horizon=T, discount=gamma, gradient="feature_matching", optimizer=optax.sgd(lr), steps=steps
+    )
     np.testing.assert_allclose(res_t.params, res.params, atol=1e-10)
     # state-action occupancy [S, A] and [T, S, A]: the Demonstrations' own update (an occupancy
     # carries no start distribution: the model starts from mdp.initial, here the demos' one)
@@ -266,12 +285,12 @@ def test_fit_on_an_occupancy_is_imitations_mce_irl_loop(x64, mce_problem):
     np.testing.assert_allclose(a.params, b.params, atol=1e-10)
     Dsa = np.zeros((T, 6, 3))
     for t in range(T):
-        np.add.at(Dsa[t], (np.asarray(demos.states[:, t]), np.asarray(demos.actions[:, t])),
-                  1.0 / demos.num_trajectories)
+        np.add.at(
+            Dsa[t], (np.asarray(demos.states[:, t]), np.asarray(demos.actions[:, t])), 1.0 / demos.num_trajectories
+        )
     np.testing.assert_allclose(mj.fit(mdp, Dsa, **kw).params, a.params, atol=1e-10)
     # loss_and_grad is fit's step: one SGD step from 0 moves by -lr * grads, loss recorded
-    loss, g = mj.loss_and_grad(mdp, sa, jnp.zeros(3), horizon=T, discount=gamma,
-                               gradient="feature_matching")
+    loss, g = mj.loss_and_grad(mdp, sa, jnp.zeros(3), horizon=T, discount=gamma, gradient="feature_matching")
     one = mj.fit(mdp, sa, **{**kw, "steps": 1})
     np.testing.assert_allclose(one.params, -lr * np.asarray(g), atol=1e-12)
     np.testing.assert_allclose(one.history.loss[0], loss, atol=1e-12)
@@ -341,8 +360,7 @@ def test_sample_demonstrations_from_a_stationary_policy():
     with pytest.raises(ValueError, match="horizon="):
         mj.sample_demonstrations(key, mdp, pi, num_trajectories=2)
     with pytest.raises(ValueError, match="does not match"):
-        mj.sample_demonstrations(key, mdp, jnp.broadcast_to(pi, (7, 6, 3)), num_trajectories=2,
-                                 horizon=5)
+        mj.sample_demonstrations(key, mdp, jnp.broadcast_to(pi, (7, 6, 3)), num_trajectories=2, horizon=5)
 
 
 # --------------------------------------------------------------------------------------------
@@ -416,7 +434,6 @@ def test_restarts_argument_checks(tiny_problem):
             mj.fit(mdp, demos, horizon=T, steps=2, restarts=bad)
     first = mj.fit(mdp, demos, horizon=T, steps=2)
     with pytest.raises(ValueError, match="restarts= starts every run afresh"):
-        mj.fit(mdp, demos, horizon=T, steps=2, restarts=2, params=first.params,
-               opt_state=first.opt_state)
+        mj.fit(mdp, demos, horizon=T, steps=2, restarts=2, params=first.params, opt_state=first.opt_state)
     with pytest.raises(ValueError, match="restart_scale"):
         mj.fit(mdp, demos, horizon=T, steps=2, restarts=2, restart_scale=-1.0)

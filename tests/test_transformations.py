@@ -64,26 +64,40 @@ def _sparse(stochastic=False, terminal=False):
         prob = np.broadcast_to(np.array([0.8, 0.2]), (S, A, 2))
     else:
         succ, prob = SUCC[..., None], np.ones((S, A, 1))
-    return mj.SparseMDP(jnp.asarray(succ), jnp.asarray(prob), jnp.full(S, 1 / S), action_mask=MASK,
-                        features=jnp.asarray(FEATURES), terminal=TERMINAL if terminal else None)
+    return mj.SparseMDP(
+        jnp.asarray(succ),
+        jnp.asarray(prob),
+        jnp.full(S, 1 / S),
+        action_mask=MASK,
+        features=jnp.asarray(FEATURES),
+        terminal=TERMINAL if terminal else None,
+    )
 
 
 def _dense(stochastic=False, terminal=False):
     sp = _sparse(stochastic, terminal)
     P = np.zeros((S, A, S))
     for b in range(sp.successors.shape[-1]):
-        np.add.at(P, (np.arange(S)[:, None], np.arange(A)[None], np.asarray(sp.successors)[..., b]),
-                  np.asarray(sp.probabilities)[..., b])
+        np.add.at(
+            P,
+            (np.arange(S)[:, None], np.arange(A)[None], np.asarray(sp.successors)[..., b]),
+            np.asarray(sp.probabilities)[..., b],
+        )
     P = np.where(MASK[..., None], P, 0.0)
-    return mj.TabularMDP(jnp.asarray(P), jnp.full(S, 1 / S), action_mask=MASK,
-                         features=jnp.asarray(FEATURES), terminal=TERMINAL if terminal else None)
+    return mj.TabularMDP(
+        jnp.asarray(P),
+        jnp.full(S, 1 / S),
+        action_mask=MASK,
+        features=jnp.asarray(FEATURES),
+        terminal=TERMINAL if terminal else None,
+    )
 
 
 def _demos(goals=False, only_goal=None):
     paths = [p for p in _paths() if only_goal is None or p[2] == only_goal]
     return mj.Demonstrations(
-        [p[0] for p in paths], [p[1] for p in paths],
-        **({"goals": [p[2] for p in paths]} if goals else {}))
+        [p[0] for p in paths], [p[1] for p in paths], **({"goals": [p[2] for p in paths]} if goals else {})
+    )
 
 
 # name -> (mdp factory, demos factory, log_likelihood options)
@@ -93,14 +107,22 @@ CONFIGS = {
     "ziebart2008": (lambda: _sparse(), _demos, dict(horizon=T, method="ziebart2008")),
     "infinite": (lambda: _dense(stochastic=True), _demos, dict(horizon=None, discount=0.8, tol=1e-12)),
     "goal": (lambda: _sparse(terminal=True), lambda: _demos(only_goal=3), dict(horizon=T, boundary="goal")),
-    "maxentpp": (lambda: _sparse(terminal=True), lambda: _demos(only_goal=3),
-                 dict(horizon=T, boundary="shortest_path")),
-    "rhip": (lambda: _sparse(terminal=True), lambda: _demos(only_goal=3),
-             dict(horizon=2, boundary="shortest_path", receding=True)),
-    "goals": (lambda: _sparse(), lambda: _demos(goals=True),
-              dict(horizon=T, boundary="goal", goal_batch_size=None)),
-    "goals_rhip": (lambda: _sparse(), lambda: _demos(goals=True),
-                   dict(horizon=2, boundary="shortest_path", receding=True, goal_batch_size=1)),
+    "maxentpp": (
+        lambda: _sparse(terminal=True),
+        lambda: _demos(only_goal=3),
+        dict(horizon=T, boundary="shortest_path"),
+    ),
+    "rhip": (
+        lambda: _sparse(terminal=True),
+        lambda: _demos(only_goal=3),
+        dict(horizon=2, boundary="shortest_path", receding=True),
+    ),
+    "goals": (lambda: _sparse(), lambda: _demos(goals=True), dict(horizon=T, boundary="goal", goal_batch_size=None)),
+    "goals_rhip": (
+        lambda: _sparse(),
+        lambda: _demos(goals=True),
+        dict(horizon=2, boundary="shortest_path", receding=True, goal_batch_size=1),
+    ),
 }
 
 
@@ -154,8 +176,11 @@ def problem(request, x64):
     """(f, f of the same configuration on its unpadded MDP or None, whether every transformation
     runs on it)."""
     name, _, layout = request.param.partition("-")
-    return (_problem(name, per_action=bool(layout)), (_problem(name) if layout else None),
-            request.param in EVERY_TRANSFORMATION)
+    return (
+        _problem(name, per_action=bool(layout)),
+        (_problem(name) if layout else None),
+        request.param in EVERY_TRANSFORMATION,
+    )
 
 
 def test_first_and_second_order(problem):
@@ -172,15 +197,21 @@ def test_first_and_second_order(problem):
     @jax.jit
     def everything(x, t):
         y, dy = jax.jvp(f, (x,), (t,))
-        out = dict(f_at=jax.lax.map(f, points), grad_at=jax.lax.map(jax.grad(f), points),
-                   f=f(x), g=jax.grad(f)(x), y=y, dy=dy, H=jax.hessian(f)(x))
+        out = dict(
+            f_at=jax.lax.map(f, points),
+            grad_at=jax.lax.map(jax.grad(f), points),
+            f=f(x),
+            g=jax.grad(f)(x),
+            y=y,
+            dy=dy,
+            H=jax.hessian(f)(x),
+        )
         if every:
-            out.update(lin=jax.linearize(f, x)[1](t), ckpt=jax.grad(jax.checkpoint(f))(x),
-                       J=jax.jacrev(jax.grad(f))(x))
+            out.update(lin=jax.linearize(f, x)[1](t), ckpt=jax.grad(jax.checkpoint(f))(x), J=jax.jacrev(jax.grad(f))(x))
         return out
 
     r = everything(x, t)
-    fd = (r["f_at"][:3] - r["f_at"][3:]) / (2 * h)               # [K]
+    fd = (r["f_at"][:3] - r["f_at"][3:]) / (2 * h)  # [K]
     fd_grad = ((r["grad_at"][:3] - r["grad_at"][3:]) / (2 * h)).T  # [K, K], column k: d grad / dθ_k
     close(r["g"], fd, 1e-6)
     close(r["y"], r["f"], 1e-12)
@@ -213,9 +244,12 @@ def test_vmap_of_hessian_and_grad_of_vmapped_mean(name, x64):
 
     @jax.jit
     def both(xs):
-        return dict(H=jax.vmap(jax.hessian(f))(xs), H_loop=jax.lax.map(jax.hessian(f), xs),
-                    g=jax.grad(lambda xs: jnp.mean(jax.vmap(f)(xs)))(xs),
-                    g_loop=jax.lax.map(jax.grad(f), xs) / xs.shape[0])
+        return dict(
+            H=jax.vmap(jax.hessian(f))(xs),
+            H_loop=jax.lax.map(jax.hessian(f), xs),
+            g=jax.grad(lambda xs: jnp.mean(jax.vmap(f)(xs)))(xs),
+            g_loop=jax.lax.map(jax.grad(f), xs) / xs.shape[0],
+        )
 
     r = both(xs)
     close(r["H"], r["H_loop"], 1e-10, atol=1e-12)
@@ -242,9 +276,14 @@ def test_planning_and_visitation_compose(kind, x64):
 
     @jax.jit
     def everything(x):
-        return dict(fd=_fd_in_one_program(f, x), fd_grad=_fd_in_one_program(jax.grad(f), x),
-                    dy=jvp(x), H=jax.hessian(f)(x), tangents=jax.vmap(jvp)(xs),
-                    tangents_loop=jax.lax.map(jvp, xs))
+        return dict(
+            fd=_fd_in_one_program(f, x),
+            fd_grad=_fd_in_one_program(jax.grad(f), x),
+            dy=jvp(x),
+            H=jax.hessian(f)(x),
+            tangents=jax.vmap(jvp)(xs),
+            tangents_loop=jax.lax.map(jvp, xs),
+        )
 
     r = everything(x)
     close(r["dy"], r["fd"] @ np.asarray(t), 1e-6)
@@ -256,8 +295,7 @@ def test_discounted_occupancy_composes(x64):
     mdp = _dense(stochastic=True)
 
     def f(theta):
-        sv = mj.soft_value_iteration(mdp, jnp.asarray(FEATURES) @ theta, horizon=None, discount=0.8,
-                                     tol=1e-12)
+        sv = mj.soft_value_iteration(mdp, jnp.asarray(FEATURES) @ theta, horizon=None, discount=0.8, tol=1e-12)
         return jnp.sum(mj.discounted_state_action_occupancy(mdp, sv.policy, discount=0.8)[:, 1])
 
     x = jnp.asarray(THETA)

@@ -85,8 +85,12 @@ def test_state_without_actions_is_a_dead_end():
 
 
 def test_demonstration_errors_name_trajectory_and_step():
-    mdp = mj.TabularMDP(_P(), np.ones(3) / 3, action_mask=np.array([[1, 1], [1, 1], [1, 0]], bool),
-                        terminal=np.array([False, False, False]))
+    mdp = mj.TabularMDP(
+        _P(),
+        np.ones(3) / 3,
+        action_mask=np.array([[1, 1], [1, 1], [1, 0]], bool),
+        terminal=np.array([False, False, False]),
+    )
     good = mj.Demonstrations([[0, 1, 2]], [[1, 1]])
     mj.log_likelihood(mdp, np.zeros(3), good, horizon=2)
     cases = [
@@ -240,9 +244,11 @@ def test_visitation_rejects_policies_that_are_not_distributions(fit_problem, cas
         bad = policy[0].copy()
         bad[7] *= 0.5
         match = r"row at state 7 sums to 0.5"
-        calls = [lambda m, p: mj.discounted_occupancy(m, p, discount=0.9),
-                 lambda m, p: mj.discounted_state_action_occupancy(m, p, discount=0.9),
-                 lambda m, p: mj.feature_expectations(m, p, discount=0.9)]
+        calls = [
+            lambda m, p: mj.discounted_occupancy(m, p, discount=0.9),
+            lambda m, p: mj.discounted_state_action_occupancy(m, p, discount=0.9),
+            lambda m, p: mj.feature_expectations(m, p, discount=0.9),
+        ]
     for call in calls:
         with pytest.raises(ValueError, match=match):
             call(mdp, jnp.asarray(bad))
@@ -263,8 +269,11 @@ def test_fit_rejects_params_of_the_wrong_shape(fit_problem):
     import jax
 
     mdp, _, demos = fit_problem
-    with pytest.raises(ValueError, match=r"params of linear_reward\(\) must have shape \[K\] = \(3,\) "
-                                         r"for features of shape \(9, 3\), got \(4,\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"params of linear_reward\(\) must have shape \[K\] = \(3,\) "
+        r"for features of shape \(9, 3\), got \(4,\)",
+    ):
         mj.fit(mdp, demos, horizon=4, params=jnp.zeros(4), steps=2)
     with pytest.raises(ValueError, match=r"params of linear_reward\(\) must have shape \[K\]"):
         mj.fit(mdp, demos, horizon=4, params=jnp.zeros((3, 1)), steps=2)
@@ -273,8 +282,9 @@ def test_fit_rejects_params_of_the_wrong_shape(fit_problem):
     with pytest.raises(ValueError, match=r"do not fit the reward model on features of shape \(9, 3\)"):
         mj.fit(mdp, demos, horizon=4, reward_model=mlp, params=p, steps=2)
     with pytest.raises(ValueError, match=r"must give \[S\] = \(9,\) or \[S, A\] = \(9, 4\)"):
-        mj.fit(mdp, demos, horizon=4, reward_model=lambda p, f: f @ p[:, None] * jnp.ones(2),
-               params=jnp.zeros(3), steps=2)
+        mj.fit(
+            mdp, demos, horizon=4, reward_model=lambda p, f: f @ p[:, None] * jnp.ones(2), params=jnp.zeros(3), steps=2
+        )
 
 
 @pytest.mark.parametrize("x64_on", [False, True])
@@ -297,8 +307,7 @@ def test_integer_features_and_params_are_cast_to_the_float_dtype(fit_problem, x6
             assert res.params.dtype == want
             # the cast happens at the boundary: the same program on the same values, bit for bit
             np.testing.assert_array_equal(res.params, ref.params)
-        grad = jax.grad(lambda p: mj.log_likelihood(
-            mdp, mj.linear_reward().apply(p, int_f), demos, horizon=4))(p0)
+        grad = jax.grad(lambda p: mj.log_likelihood(mdp, mj.linear_reward().apply(p, int_f), demos, horizon=4))(p0)
         assert np.all(np.isfinite(grad)) and np.any(np.asarray(grad) != 0)
 
 

@@ -44,10 +44,16 @@ FLAGS = ("-O3", "-std=c++17", "-fno-math-errno", "-fPIC", "-w")
 # The source compiles as one object per dtype, in parallel processes, linked into one library
 # (on a 2-core AMD EPYC ~15-16 s, where one compiler process takes ~22 s: docs/api.md).
 PARTS = ("-DMJ_DTYPE_F32", "-DMJ_DTYPE_F64")
-TARGETS = {(kind, dtype): f"Mj{name}{dtype.upper()}"
-           for kind, name in (("value", "SoftBackupValue"), ("vjp", "SoftBackupVjp"),
-                              ("policy", "SoftBackupPolicy"), ("push", "Push"))
-           for dtype in ("f32", "f64")}
+TARGETS = {
+    (kind, dtype): f"Mj{name}{dtype.upper()}"
+    for kind, name in (
+        ("value", "SoftBackupValue"),
+        ("vjp", "SoftBackupVjp"),
+        ("policy", "SoftBackupPolicy"),
+        ("push", "Push"),
+    )
+    for dtype in ("f32", "f64")
+}
 
 # Set only in the child that tests a freshly built library: load exactly this file (no build,
 # no cache, no smoke test of its own).
@@ -128,8 +134,9 @@ def _cpu_flags() -> str:
 
 
 def _run(args, **kwargs) -> subprocess.CompletedProcess:
-    return subprocess.run(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                          timeout=_PROBE_TIMEOUT_S, **kwargs)
+    return subprocess.run(
+        args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, timeout=_PROBE_TIMEOUT_S, **kwargs
+    )
 
 
 def _accepts(command: tuple, flag: str) -> bool:
@@ -280,8 +287,11 @@ def _note(message: str) -> None:
 def _user_stacklevel() -> int:
     """The ``stacklevel`` for a warning issued by :func:`_warn` that names the first frame outside
     maxent_jax and jax (the user's line that called, jitted or lowered the computation)."""
-    internal = tuple(os.path.dirname(os.path.abspath(m.__file__)) + os.sep
-                     for m in (sys.modules.get("jax"), sys.modules.get("jaxlib")) if m and getattr(m, "__file__", None))
+    internal = tuple(
+        os.path.dirname(os.path.abspath(m.__file__)) + os.sep
+        for m in (sys.modules.get("jax"), sys.modules.get("jaxlib"))
+        if m and getattr(m, "__file__", None)
+    )
     internal += (_PACKAGE_ROOT + os.sep,)
     frame, level = sys._getframe(1), 1  # _warn's frame: stacklevel 1 of its warnings.warn
     while frame is not None:
@@ -313,16 +323,25 @@ def _failure_message(e: _BuildFailure) -> str:
     if e.kind == "compiler":
         return f"{head}: no C++ compiler found ({e.detail}), so {slow}. Set CXX to a C++17 compiler, or {off}."
     if e.kind == "cache":
-        return (f"{head}: no writable cache directory ({e.detail}), so {slow}. Set MAXENT_JAX_CACHE to a "
-                f"writable directory, or {off}.")
+        return (
+            f"{head}: no writable cache directory ({e.detail}), so {slow}. Set MAXENT_JAX_CACHE to a "
+            f"writable directory, or {off}."
+        )
     if e.kind == "config":
         return f"{head}: {e.detail}, so {slow}. Fix that variable, or {off}."
-    what = {"compile": "the compiler failed", "smoke": "the built library failed its test run",
-            "recorded": "an earlier process's build failed"}[e.kind]
-    retry = (f"The failure is recorded in {e.marker}, so later processes skip the build: delete that file "
-             "to retry (a changed source, compiler, CXX or MAXENT_JAX_CXXFLAGS builds afresh).")
-    return (f"{head} ({what}: {e.detail}), so {slow}. Compiler: {shlex.join(e.command)}; cache: {e.cache}. {retry} "
-            f"Set CXX to another compiler, MAXENT_JAX_CACHE to another directory, or {off}.")
+    what = {
+        "compile": "the compiler failed",
+        "smoke": "the built library failed its test run",
+        "recorded": "an earlier process's build failed",
+    }[e.kind]
+    retry = (
+        f"The failure is recorded in {e.marker}, so later processes skip the build: delete that file "
+        "to retry (a changed source, compiler, CXX or MAXENT_JAX_CXXFLAGS builds afresh)."
+    )
+    return (
+        f"{head} ({what}: {e.detail}), so {slow}. Compiler: {shlex.join(e.command)}; cache: {e.cache}. {retry} "
+        f"Set CXX to another compiler, MAXENT_JAX_CACHE to another directory, or {off}."
+    )
 
 
 def _tail(text: str, n: int = 1500) -> str:
@@ -347,13 +366,28 @@ def _library() -> Path:
     command = _command()
     if command is None:
         cxx = os.environ.get("CXX", "").strip()
-        raise _BuildFailure("compiler", f"CXX={cxx!r} names no program on the PATH" if cxx
-                            else "CXX is unset and neither c++ nor g++ is on the PATH")
+        raise _BuildFailure(
+            "compiler",
+            f"CXX={cxx!r} names no program on the PATH"
+            if cxx
+            else "CXX is unset and neither c++ nor g++ is on the PATH",
+        )
     arch, resolved = _arch_flags(tuple(command))
     flags = [*FLAGS, *arch, *_extra_flags()]
-    key = hashlib.sha256("\n".join([SOURCE.read_text(), shlex.join(flags), " ".join(PARTS), shlex.join(command),
-                                    _version(tuple(command)), resolved, jaxlib.__version__,
-                                    platform.machine()]).encode()).hexdigest()[:16]
+    key = hashlib.sha256(
+        "\n".join(
+            [
+                SOURCE.read_text(),
+                shlex.join(flags),
+                " ".join(PARTS),
+                shlex.join(command),
+                _version(tuple(command)),
+                resolved,
+                jaxlib.__version__,
+                platform.machine(),
+            ]
+        ).encode()
+    ).hexdigest()[:16]
     name = f"soft_backup-{key}"
     root = _cache_dir()
     if (root / f"{name}.so").exists():  # a read-only cache with the library in it is fine
@@ -364,10 +398,15 @@ def _library() -> Path:
         try:
             directory = _temporary_cache()
         except OSError as again:
-            raise _BuildFailure("cache", f"{root}: {error.strerror or error}; the temporary directory "
-                                f"{tempfile.gettempdir()}: {again.strerror or again}") from None
-        _note(f"maxent_jax: the kernel cache {root} is not writable ({error.strerror or error}); using {directory} "
-              "instead (set MAXENT_JAX_CACHE to a writable directory to keep the kernels between sessions)")
+            raise _BuildFailure(
+                "cache",
+                f"{root}: {error.strerror or error}; the temporary directory "
+                f"{tempfile.gettempdir()}: {again.strerror or again}",
+            ) from None
+        _note(
+            f"maxent_jax: the kernel cache {root} is not writable ({error.strerror or error}); using {directory} "
+            "instead (set MAXENT_JAX_CACHE to a writable directory to keep the kernels between sessions)"
+        )
     out, marker = directory / f"{name}.so", directory / f"{name}.failed"
 
     def failed(kind, detail, stderr):
@@ -378,8 +417,9 @@ def _library() -> Path:
     def recorded():
         with contextlib.suppress(OSError):
             lines = [line for line in marker.read_text().splitlines() if line.strip()]
-            return _BuildFailure("recorded", _tail(" | ".join(lines[:6]), 600), command=command,
-                                 cache=directory, marker=marker)
+            return _BuildFailure(
+                "recorded", _tail(" | ".join(lines[:6]), 600), command=command, cache=directory, marker=marker
+            )
         return None
 
     def existing():
@@ -403,33 +443,45 @@ def _build_locked(command, flags, directory: Path, out: Path, existing, failed) 
     with _exclusive(out.with_suffix(".lock")):
         if existing() is not None:  # built by another process while this one waited
             return out
-        _note(f"maxent_jax: building the native CPU kernels with {shlex.join(command)} into {directory} "
-              "(once per machine and compiler, ~20 s; MAXENT_JAX_NATIVE=0 skips them)")
+        _note(
+            f"maxent_jax: building the native CPU kernels with {shlex.join(command)} into {directory} "
+            "(once per machine and compiler, ~20 s; MAXENT_JAX_NATIVE=0 skips them)"
+        )
         # Built under a temporary name and renamed, so a library under the final name is complete.
         with tempfile.TemporaryDirectory(dir=directory) as tmp:
             objects = [os.path.join(tmp, f"part{i}.o") for i in range(len(PARTS))]
-            args = [[*command, *flags, part, "-I", jax.ffi.include_dir(), "-c", str(SOURCE), "-o", obj]
-                    for part, obj in zip(PARTS, objects)]
+            args = [
+                [*command, *flags, part, "-I", jax.ffi.include_dir(), "-c", str(SOURCE), "-o", obj]
+                for part, obj in zip(PARTS, objects)
+            ]
             try:
-                compiles = [subprocess.Popen(a, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-                            for a in args]
+                compiles = [
+                    subprocess.Popen(a, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for a in args
+                ]
             except OSError as e:
-                raise failed("compile", f"{shlex.join(command)} could not be run: {e}",
-                             _marker_text(args[0], repr(e))) from None
+                raise failed(
+                    "compile", f"{shlex.join(command)} could not be run: {e}", _marker_text(args[0], repr(e))
+                ) from None
             results = []
             for a, p in zip(args, compiles):
                 stdout, stderr = p.communicate()
                 results.append((a, p.returncode, stdout, stderr))
             for a, rc, stdout, stderr in results:
                 if rc != 0:
-                    raise failed("compile", f"{_describe_exit(rc)}: {_tail(stderr or stdout, 800)}",
-                                 _marker_text(a, stderr + stdout))
+                    raise failed(
+                        "compile",
+                        f"{_describe_exit(rc)}: {_tail(stderr or stdout, 800)}",
+                        _marker_text(a, stderr + stdout),
+                    )
             library = os.path.join(tmp, out.name)
             link = [*command, "-shared", *flags, *objects, "-o", library]
             p = subprocess.run(link, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
             if p.returncode != 0:
-                raise failed("compile", f"linking: {_describe_exit(p.returncode)}: {_tail(p.stderr or p.stdout, 800)}",
-                             _marker_text(link, p.stderr + p.stdout))
+                raise failed(
+                    "compile",
+                    f"linking: {_describe_exit(p.returncode)}: {_tail(p.stderr or p.stdout, 800)}",
+                    _marker_text(link, p.stderr + p.stdout),
+                )
             problem = _smoke(library)
             if problem is not None:
                 raise failed("smoke", _tail(problem, 800), problem)
@@ -462,9 +514,14 @@ def _smoke(library) -> Optional[str]:
     """Runs the library at ``library`` once in a child process (``maxent_jax/_kernels/_smoke.py``): None where
     its results match XLA's, else what went wrong (a crash, an illegal instruction, a mismatch)."""
     try:
-        p = subprocess.run([sys.executable, "-c", "from maxent_jax._kernels._smoke import main; main()"],
-                           env=_smoke_env(library), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                           timeout=_SMOKE_TIMEOUT_S)
+        p = subprocess.run(
+            [sys.executable, "-c", "from maxent_jax._kernels._smoke import main; main()"],
+            env=_smoke_env(library),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            timeout=_SMOKE_TIMEOUT_S,
+        )
     except subprocess.TimeoutExpired:
         return f"its test run took more than {_SMOKE_TIMEOUT_S} s"
     except OSError as e:
@@ -482,8 +539,10 @@ def targets() -> Optional[dict]:
     import jax
 
     if not hasattr(jax, "ffi"):
-        _warn(f"maxent_jax: jax {jax.__version__} has no jax.ffi, so the native CPU soft-backup kernels are off "
-              "and XLA computes the same results more slowly (MAXENT_JAX_NATIVE=0 silences this)")
+        _warn(
+            f"maxent_jax: jax {jax.__version__} has no jax.ffi, so the native CPU soft-backup kernels are off "
+            "and XLA computes the same results more slowly (MAXENT_JAX_NATIVE=0 silences this)"
+        )
         return None
     try:
         path = os.environ.get(_LIBRARY_VAR) or _library()
@@ -494,8 +553,10 @@ def targets() -> Optional[dict]:
         _warn(_failure_message(e))
         return None
     except Exception as e:  # a failed load or registration: XLA's path stays correct
-        _warn(f"maxent_jax: building the native CPU soft-backup kernels failed (loading the library: {e!r}), so "
-              f"XLA computes the same results more slowly. Delete the library in {_cache_dir()} to rebuild it, "
-              "or MAXENT_JAX_NATIVE=0 turns the kernels off and silences this.")
+        _warn(
+            f"maxent_jax: building the native CPU soft-backup kernels failed (loading the library: {e!r}), so "
+            f"XLA computes the same results more slowly. Delete the library in {_cache_dir()} to rebuild it, "
+            "or MAXENT_JAX_NATIVE=0 turns the kernels off and silences this."
+        )
         return None
     return dict(TARGETS)

@@ -63,6 +63,8 @@ def main() -> None:
             # polynomials (relative error < 2e-8), a few roundings over one step.
             tol = dict(rtol=1e-9, atol=1e-12) if x64 else dict(rtol=1e-4, atol=1e-6)
             if a.shape != b.shape or not np.allclose(a, b, **tol):
-                sys.exit(f"{name} ({'float64' if x64 else 'float32'}) differs from XLA's: max |diff| "
-                         f"{np.max(np.abs(a - b)) if a.shape == b.shape else (a.shape, b.shape)}")
+                sys.exit(
+                    f"{name} ({'float64' if x64 else 'float32'}) differs from XLA's: max |diff| "
+                    f"{np.max(np.abs(a - b)) if a.shape == b.shape else (a.shape, b.shape)}"
+                )
     print(json.dumps(sorted(used)))

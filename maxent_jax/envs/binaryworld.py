@@ -40,10 +40,17 @@ def binaryworld_from_grid(blue, *, determinism: float = 0.7) -> GridWorldMDP:
     size = blue.shape[0]
     succ, prob = grid_successors(size, determinism)
     padded = np.pad(blue, 1, constant_values=False)
-    cols = [padded[1 + dy:1 + dy + size, 1 + dx:1 + dx + size] for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
+    cols = [padded[1 + dy : 1 + dy + size, 1 + dx : 1 + dx + size] for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
     features = np.stack(cols, axis=-1).reshape(size * size, 9).astype(np.float64)
     count = features.sum(1)
     reward = np.where(count == 4, 1.0, np.where(count == 5, -1.0, 0.0))
     S = size * size
-    return GridWorldMDP(successors=succ, probabilities=prob, initial=np.full(S, 1.0 / S), features=features,
-                        reward=reward, size=size, info={"blue": blue})
+    return GridWorldMDP(
+        successors=succ,
+        probabilities=prob,
+        initial=np.full(S, 1.0 / S),
+        features=features,
+        reward=reward,
+        size=size,
+        info={"blue": blue},
+    )

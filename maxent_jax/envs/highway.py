@@ -120,13 +120,9 @@ def _unwrapped(env):
         raise ValueError("env has no ego vehicle: call env.reset() first")
     actions = getattr(getattr(u, "action_type", None), "actions", None)
     if actions is None or tuple(actions[i] for i in sorted(actions)) != ACTIONS:
-        raise ValueError(
-            f"env must use DiscreteMetaAction with the 5 meta-actions {ACTIONS}, got {actions!r}"
-        )
+        raise ValueError(f"env must use DiscreteMetaAction with the 5 meta-actions {ACTIONS}, got {actions!r}")
     if not hasattr(u.vehicle, "speed_index") or not hasattr(u.vehicle, "target_speeds"):
-        raise ValueError(
-            f"the ego vehicle must be an MDPVehicle (with target speeds), got {type(u.vehicle).__name__}"
-        )
+        raise ValueError(f"the ego vehicle must be an MDPVehicle (with target speeds), got {type(u.vehicle).__name__}")
     return u
 
 
@@ -157,8 +153,7 @@ def ttc_grid(env, *, time_quantization: float = 1.0, horizon: float = 10.0) -> n
     u = _unwrapped(env)
     if not time_quantization > 0 or not horizon > time_quantization:
         raise ValueError(
-            f"need 0 < time_quantization < horizon, got time_quantization={time_quantization}, "
-            f"horizon={horizon}"
+            f"need 0 < time_quantization < horizon, got time_quantization={time_quantization}, horizon={horizon}"
         )
     return np.asarray(compute_ttc_grid(u, float(time_quantization), float(horizon)), dtype=np.float64)
 
@@ -183,9 +178,7 @@ def ttc_arrays(grid, speed_index: int, lane_index: int, *, discount: float = 1.0
         raise ValueError("grid values must be finite and in [0, 1]")
     V_, L, T = grid.shape
     if not (0 <= int(speed_index) < V_ and 0 <= int(lane_index) < L):
-        raise ValueError(
-            f"ego cell (speed {speed_index}, lane {lane_index}) is outside the grid {grid.shape}"
-        )
+        raise ValueError(f"ego cell (speed {speed_index}, lane {lane_index}) is outside the grid {grid.shape}")
     if not 0 <= float(discount) <= 1:
         raise ValueError(f"discount must be in [0, 1], got {discount}")
     S, A = grid.size, len(ACTIONS)
@@ -220,8 +213,7 @@ def arrays_to_mdp(arrays: TTCArrays) -> SparseMDP:
     )
 
 
-def ttc_mdp(env, *, time_quantization: float = 1.0, horizon: float = 10.0,
-            discount: float = 1.0) -> TTCStep:
+def ttc_mdp(env, *, time_quantization: float = 1.0, horizon: float = 10.0, discount: float = 1.0) -> TTCStep:
     """The TTC MDP of the live simulation at the current decision step.
 
     Args:
@@ -366,9 +358,17 @@ class EpisodeRecord(NamedTuple):
     frames: list
 
 
-def drive(env, policy: Policy, *, seed: int, max_steps: Optional[int] = None,
-          time_quantization: float = 1.0, horizon: float = 10.0, discount: float = 1.0,
-          render: bool = False) -> EpisodeRecord:
+def drive(
+    env,
+    policy: Policy,
+    *,
+    seed: int,
+    max_steps: Optional[int] = None,
+    time_quantization: float = 1.0,
+    horizon: float = 10.0,
+    discount: float = 1.0,
+    render: bool = False,
+) -> EpisodeRecord:
     """Run one episode of the real simulator, building the TTC MDP before every decision.
 
     Args:
@@ -403,8 +403,15 @@ def drive(env, policy: Policy, *, seed: int, max_steps: Optional[int] = None,
         if terminated or truncated:
             crashed = bool(u.vehicle.crashed)
             break
-    return EpisodeRecord(steps, np.asarray(actions, np.int64), np.asarray(rewards),
-                         np.asarray(speeds), np.asarray(lanes, np.int64), crashed, frames)
+    return EpisodeRecord(
+        steps,
+        np.asarray(actions, np.int64),
+        np.asarray(rewards),
+        np.asarray(speeds),
+        np.asarray(lanes, np.int64),
+        crashed,
+        frames,
+    )
 
 
 def episode_metrics(record: EpisodeRecord, *, num_lanes: int) -> dict:

@@ -112,22 +112,26 @@ class IntersectionConfig:
         if not self.light_m < self.route_length_m:
             raise ValueError(
                 f"IntersectionConfig.light_m ({self.light_m}) must lie before the destination "
-                f"(route_length_m={self.route_length_m})")
+                f"(route_length_m={self.route_length_m})"
+            )
         n = _num_cells(self)
         stop = _stop_cell(self)
         if stop < 0:
             raise ValueError(
                 f"IntersectionConfig.light_m ({self.light_m}) must be more than one step "
-                f"({self.step_m:.3f} m) after the start")
+                f"({self.step_m:.3f} m) after the start"
+            )
         if stop + 1 >= n:
             raise ValueError(
                 f"IntersectionConfig.light_m ({self.light_m}) must be at least one step before the "
-                f"destination (route_length_m={self.route_length_m}, step {self.step_m:.3f} m)")
+                f"destination (route_length_m={self.route_length_m}, step {self.step_m:.3f} m)"
+            )
         if _view_cell(self) > stop:
             raise ValueError(
                 f"IntersectionConfig.view_distance_m ({self.view_distance_m}) is shorter than the gap "
                 f"between the last position before the light ({stop * self.step_m:g} m) and the stop "
-                f"line ({self.light_m:g} m): the light is never seen")
+                f"line ({self.light_m:g} m): the light is never seen"
+            )
         return self
 
 
@@ -194,7 +198,8 @@ class Intersection(NamedTuple):
         hits = np.flatnonzero((self.cell == cell) & (self.phase == phase))
         if hits.size != 1:
             raise ValueError(
-                f"Intersection.state: no state at cell {cell} with light {PHASE_NAMES[phase] if 0 <= phase < 3 else phase!r}")
+                f"Intersection.state: no state at cell {cell} with light {PHASE_NAMES[phase] if 0 <= phase < 3 else phase!r}"
+            )
         return int(hits[0])
 
     def to_mdp(self, *, sparse: bool = True, dtype=None):
@@ -216,13 +221,16 @@ class Intersection(NamedTuple):
 
     def describe(self) -> str:
         c = self.config
-        return (f"route {c.route_length_m:g} m, stop line at {c.light_m:g} m, light seen from "
-                f"{c.light_m - c.view_distance_m:g} m; {self.num_states} states; cells 0..{self.num_cells}, "
-                f"view cell {self.view_cell}, last cell before the light {self.stop_cell}")
+        return (
+            f"route {c.route_length_m:g} m, stop line at {c.light_m:g} m, light seen from "
+            f"{c.light_m - c.view_distance_m:g} m; {self.num_states} states; cells 0..{self.num_cells}, "
+            f"view cell {self.view_cell}, last cell before the light {self.stop_cell}"
+        )
 
 
-def intersection(config: IntersectionConfig = SCENARIO_1, *,
-                 feature_names: Sequence[str] = THESIS_FEATURES) -> Intersection:
+def intersection(
+    config: IntersectionConfig = SCENARIO_1, *, feature_names: Sequence[str] = THESIS_FEATURES
+) -> Intersection:
     """Build the intersection MDP of ``config``.
 
     Args:
@@ -293,18 +301,30 @@ def intersection(config: IntersectionConfig = SCENARIO_1, *,
     columns = {
         "red": (phase == RED).astype(np.float64),
         "distance": np.round(remaining / config.route_length_m, 3),
-        "red_gap": np.where(phase == RED,
-                            np.round(np.clip(config.light_m - x, 0, None) / config.view_distance_m, 3), 0.0),
+        "red_gap": np.where(
+            phase == RED, np.round(np.clip(config.light_m - x, 0, None) / config.view_distance_m, 3), 0.0
+        ),
     }
     features = np.stack([columns[name] for name in feature_names], axis=1)
-    return Intersection(transitions=transitions, initial=initial, features=features, terminal=terminal,
-                        cell=cell, phase=phase, feature_names=feature_names, config=config,
-                        stop_cell=stop, view_cell=view, num_cells=n)
+    return Intersection(
+        transitions=transitions,
+        initial=initial,
+        features=features,
+        terminal=terminal,
+        cell=cell,
+        phase=phase,
+        feature_names=feature_names,
+        config=config,
+        stop_cell=stop,
+        view_cell=view,
+        num_cells=n,
+    )
 
 
 # --------------------------------------------------------------------------------------------
 # Policies
 # --------------------------------------------------------------------------------------------
+
 
 def expert_policy(env: Intersection) -> np.ndarray:
     """The thesis' expert: brake whenever a red light is observed, drive otherwise.
@@ -369,8 +389,9 @@ class Rollouts(NamedTuple):
         }
 
 
-def rollout(env: Intersection, policy, *, num_runs: int, max_steps: int, seed: int = 0,
-            demo_dynamics: str = "model") -> Rollouts:
+def rollout(
+    env: Intersection, policy, *, num_runs: int, max_steps: int, seed: int = 0, demo_dynamics: str = "model"
+) -> Rollouts:
     """Simulate ``num_runs`` runs of ``policy`` from the start (independent NumPy simulator).
 
     Args:
@@ -451,9 +472,18 @@ def rollout(env: Intersection, policy, *, num_runs: int, max_steps: int, seed: i
     stops = (braking & ~prev).sum(1)
     saw_red = ((env.phase[states] == RED) & (np.arange(T + 1)[None, :] <= lengths[:, None])).any(1)
     brake_cells = [np.unique(env.cell[st[i][braking[i]]]) for i in range(N)]
-    return Rollouts(states=states, actions=actions, lengths=lengths, arrived=arrived,
-                    arrival_time_s=arrival, violations=violations, stops=stops,
-                    stopped_time_s=braking.sum(1) * dt, brake_cells=brake_cells, saw_red=saw_red)
+    return Rollouts(
+        states=states,
+        actions=actions,
+        lengths=lengths,
+        arrived=arrived,
+        arrival_time_s=arrival,
+        violations=violations,
+        stops=stops,
+        stopped_time_s=braking.sum(1) * dt,
+        brake_cells=brake_cells,
+        saw_red=saw_red,
+    )
 
 
 def brake_profile(env: Intersection, policy) -> dict:

@@ -110,14 +110,26 @@ class GridWorldMDP(NamedTuple):
         f = self.features if features is None else features
         f = jnp.asarray(f, dtype)
         if sparse:
-            return SparseMDP(successors=jnp.asarray(self.successors), probabilities=jnp.asarray(self.probabilities, dtype),
-                             initial=jnp.asarray(self.initial, dtype), features=f)
-        return TabularMDP(transitions=jnp.asarray(self.transitions, dtype), initial=jnp.asarray(self.initial, dtype),
-                          features=f)
+            return SparseMDP(
+                successors=jnp.asarray(self.successors),
+                probabilities=jnp.asarray(self.probabilities, dtype),
+                initial=jnp.asarray(self.initial, dtype),
+                features=f,
+            )
+        return TabularMDP(
+            transitions=jnp.asarray(self.transitions, dtype), initial=jnp.asarray(self.initial, dtype), features=f
+        )
 
 
-def objectworld(size: int = 32, *, num_objects: int = 50, num_colours: int = 2, determinism: float = 0.7,
-                feature_type: str = "discrete", seed: int = 0) -> GridWorldMDP:
+def objectworld(
+    size: int = 32,
+    *,
+    num_objects: int = 50,
+    num_colours: int = 2,
+    determinism: float = 0.7,
+    feature_type: str = "discrete",
+    seed: int = 0,
+) -> GridWorldMDP:
     """Build an objectworld.
 
     Args:
@@ -145,12 +157,25 @@ def objectworld(size: int = 32, *, num_objects: int = 50, num_colours: int = 2, 
     outer = rng.integers(0, num_colours, size=num_objects)
     inner = rng.integers(0, num_colours, size=num_objects)
     objects = np.stack([cells % size, cells // size, outer, inner], axis=1).astype(np.int64)
-    return objectworld_from_objects(size, objects, num_colours=num_colours, determinism=determinism,
-                                    feature_type=feature_type, _dynamics=(succ, prob))
+    return objectworld_from_objects(
+        size,
+        objects,
+        num_colours=num_colours,
+        determinism=determinism,
+        feature_type=feature_type,
+        _dynamics=(succ, prob),
+    )
 
 
-def objectworld_from_objects(size: int, objects, *, num_colours: int = 2, determinism: float = 0.7,
-                             feature_type: str = "discrete", _dynamics=None) -> GridWorldMDP:
+def objectworld_from_objects(
+    size: int,
+    objects,
+    *,
+    num_colours: int = 2,
+    determinism: float = 0.7,
+    feature_type: str = "discrete",
+    _dynamics=None,
+) -> GridWorldMDP:
     """Objectworld with given objects: int ``[M, 4]`` rows ``(x, y, outer colour, inner colour)``."""
     size = check_int("objectworld: size", size, 2)
     num_colours = check_int("objectworld: num_colours", num_colours, 2)
@@ -181,11 +206,23 @@ def objectworld_from_objects(size: int, objects, *, num_colours: int = 2, determ
         features = np.concatenate([outer_d, inner_d], axis=1)
     elif feature_type == "discrete":
         ds = np.arange(1, size)
-        features = np.concatenate([(outer_d[:, :, None] < ds).reshape(S, -1),
-                                   (inner_d[:, :, None] < ds).reshape(S, -1)], axis=1).astype(np.float64)
+        features = np.concatenate(
+            [(outer_d[:, :, None] < ds).reshape(S, -1), (inner_d[:, :, None] < ds).reshape(S, -1)], axis=1
+        ).astype(np.float64)
     else:
         raise ValueError(f"objectworld: feature_type must be 'discrete' or 'continuous', got {feature_type!r}")
-    return GridWorldMDP(successors=succ, probabilities=prob, initial=np.full(S, 1.0 / S), features=features,
-                        reward=reward, size=size,
-                        info={"objects": objects, "outer_distance": outer_d, "inner_distance": inner_d,
-                              "num_colours": num_colours, "feature_type": feature_type})
+    return GridWorldMDP(
+        successors=succ,
+        probabilities=prob,
+        initial=np.full(S, 1.0 / S),
+        features=features,
+        reward=reward,
+        size=size,
+        info={
+            "objects": objects,
+            "outer_distance": outer_d,
+            "inner_distance": inner_d,
+            "num_colours": num_colours,
+            "feature_type": feature_type,
+        },
+    )

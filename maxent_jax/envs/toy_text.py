@@ -32,8 +32,16 @@ from maxent_jax._gymnasium import FEATURE_KINDS, toy_text_arrays
 from maxent_jax.demonstrations import Demonstrations
 from maxent_jax.mdp import TabularMDP
 
-__all__ = ["FEATURE_KINDS", "ToyTextModel", "evaluate", "from_gymnasium", "record_demonstrations",
-           "rollout", "toy_text_model"]
+__all__ = [
+    "FEATURE_KINDS",
+    "ToyTextModel",
+    "evaluate",
+    "from_gymnasium",
+    "record_demonstrations",
+    "rollout",
+    "toy_text_model",
+]
+
 
 class ToyTextModel(NamedTuple):
     """A toy_text environment as a maxent_jax MDP.
@@ -63,8 +71,7 @@ def toy_text_model(env, *, features: str = "outcomes") -> ToyTextModel:
     """Build the :class:`ToyTextModel` of a toy_text environment (see the module docstring)."""
     x = toy_text_arrays(env, features=features)
     mdp = TabularMDP(x.transitions, x.initial, features=x.features, terminal=x.terminal)
-    return ToyTextModel(mdp, x.reward, x.reward_weights, x.terminal_index, x.horizon,
-                        x.feature_names)
+    return ToyTextModel(mdp, x.reward, x.reward_weights, x.terminal_index, x.horizon, x.feature_names)
 
 
 def from_gymnasium(env, *, features: str = "outcomes") -> TabularMDP:
@@ -104,8 +111,9 @@ def rollout(env, model: ToyTextModel, policy, *, seed: int, max_steps: Optional[
     policy = np.asarray(policy, dtype=np.float64)
     S = model.mdp.num_states
     if policy.ndim not in (2, 3) or policy.shape[-2:] != (S, model.mdp.num_actions):
-        raise ValueError(f"policy must be [T, S, A] or [S, A] with S={S}, A={model.mdp.num_actions}, "
-                         f"got {policy.shape}")
+        raise ValueError(
+            f"policy must be [T, S, A] or [S, A] with S={S}, A={model.mdp.num_actions}, got {policy.shape}"
+        )
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=int(seed))
     states, actions, rewards = [int(obs)], [], []
@@ -119,8 +127,10 @@ def rollout(env, model: ToyTextModel, policy, *, seed: int, max_steps: Optional[
         if terminated:
             s2 = int(model.terminal_index[s2])
             if s2 < 0:
-                raise ValueError(f"the environment terminated in state {obs}, which the model "
-                                 "never enters by a terminating transition")
+                raise ValueError(
+                    f"the environment terminated in state {obs}, which the model "
+                    "never enters by a terminating transition"
+                )
         states.append(s2)
         actions.append(a)
         rewards.append(float(r))
@@ -129,8 +139,9 @@ def rollout(env, model: ToyTextModel, policy, *, seed: int, max_steps: Optional[
     return np.asarray(states), np.asarray(actions, np.int64), np.asarray(rewards), bool(terminated)
 
 
-def record_demonstrations(env, model: ToyTextModel, policy, *, num_episodes: int, seed: int = 0,
-                          max_steps: Optional[int] = None) -> Demonstrations:
+def record_demonstrations(
+    env, model: ToyTextModel, policy, *, num_episodes: int, seed: int = 0, max_steps: Optional[int] = None
+) -> Demonstrations:
     """``Demonstrations`` recorded by running ``policy`` in the real environment with ``env.step``.
 
     Episode i uses seed ``seed + i``. The result is validated against ``model.mdp``.
@@ -147,8 +158,16 @@ def record_demonstrations(env, model: ToyTextModel, policy, *, num_episodes: int
     return demos
 
 
-def evaluate(env, model: ToyTextModel, policy, *, num_episodes: int, seed: int = 0,
-             max_steps: Optional[int] = None, success_reward: Optional[float] = None) -> dict:
+def evaluate(
+    env,
+    model: ToyTextModel,
+    policy,
+    *,
+    num_episodes: int,
+    seed: int = 0,
+    max_steps: Optional[int] = None,
+    success_reward: Optional[float] = None,
+) -> dict:
     """Mean env return, episode length, termination rate (and success rate) over real episodes.
 
     ``success_reward``: an episode counts as a success when it terminates with this last reward
@@ -162,7 +181,12 @@ def evaluate(env, model: ToyTextModel, policy, *, num_episodes: int, seed: int =
         term.append(t)
         success.append(t and (success_reward is None or (len(r) > 0 and r[-1] == success_reward)))
     se = lambda x: float(np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else 0.0  # noqa: E731
-    return {"return": float(np.mean(returns)), "return_se": se(returns),
-            "length": float(np.mean(lengths)), "terminated": float(np.mean(term)),
-            "success": float(np.mean(success)), "success_se": se(np.asarray(success, float)),
-            "episodes": int(num_episodes)}
+    return {
+        "return": float(np.mean(returns)),
+        "return_se": se(returns),
+        "length": float(np.mean(lengths)),
+        "terminated": float(np.mean(term)),
+        "success": float(np.mean(success)),
+        "success_se": se(np.asarray(success, float)),
+        "episodes": int(num_episodes),
+    }

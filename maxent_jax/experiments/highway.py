@@ -27,8 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from maxent_jax.cli import (discount_factor, nonnegative_float, nonnegative_int, positive_float,
-                            positive_int)
+from maxent_jax.cli import discount_factor, nonnegative_float, nonnegative_int, positive_float, positive_int
 from maxent_jax.demonstrations import Demonstrations
 from maxent_jax.envs import highway as hw
 from maxent_jax.likelihood import trajectory_log_probs
@@ -36,8 +35,7 @@ from maxent_jax.likelihood import trajectory_log_probs
 METRICS = ("crashed", "mean_speed", "right_lane_share", "return", "steps")
 
 
-def make_env(env_id: str = "highway-fast-v0", *, duration: Optional[int] = None,
-             render_mode: Optional[str] = None):
+def make_env(env_id: str = "highway-fast-v0", *, duration: Optional[int] = None, render_mode: Optional[str] = None):
     """``gym.make(env_id)`` after ``import highway_env`` (headless unless ``render_mode`` is set)."""
     import gymnasium as gym
     import highway_env  # noqa: F401  (registers the environments)
@@ -52,8 +50,10 @@ def collect(env, policy, seeds: Sequence[int], *, discount: float, progress: boo
     for i, seed in enumerate(seeds):
         records.append(hw.drive(env, policy, seed=int(seed), discount=discount))
         if progress:
-            print(f"  episode {i + 1}/{len(seeds)}: {len(records[-1].actions)} steps, "
-                  f"crashed={records[-1].crashed}", flush=True)
+            print(
+                f"  episode {i + 1}/{len(seeds)}: {len(records[-1].actions)} steps, crashed={records[-1].crashed}",
+                flush=True,
+            )
     return records
 
 
@@ -88,10 +88,10 @@ def batch_log_likelihood(theta, mdps, demos, *, horizon: int, discount=1.0, meth
 
     ``mdps`` and ``demos`` carry a leading batch axis (see :func:`demonstration_batch`).
     """
+
     def one(mdp, demo):
         reward = mdp.features @ theta
-        return trajectory_log_probs(mdp, reward, demo, horizon=horizon, discount=discount,
-                                    method=method)[0]
+        return trajectory_log_probs(mdp, reward, demo, horizon=horizon, discount=discount, method=method)[0]
 
     return jnp.mean(jax.vmap(one)(mdps, demos))
 
@@ -101,9 +101,8 @@ def _fit(theta0, mdps, demos, learning_rate, l2, discount, *, horizon, method, s
     opt = optax.adam(learning_rate)
 
     def loss(theta):
-        ll = batch_log_likelihood(theta, mdps, demos, horizon=horizon, discount=discount,
-                                  method=method)
-        return -ll + 0.5 * l2 * jnp.sum(theta ** 2)
+        ll = batch_log_likelihood(theta, mdps, demos, horizon=horizon, discount=discount, method=method)
+        return -ll + 0.5 * l2 * jnp.sum(theta**2)
 
     def step(carry, _):
         theta, state = carry
@@ -115,8 +114,18 @@ def _fit(theta0, mdps, demos, learning_rate, l2, discount, *, horizon, method, s
     return theta, losses
 
 
-def fit_weights(mdps, demos, *, horizon: int, discount: float = 1.0, method: str = "causal",
-                steps: int = 300, learning_rate: float = 0.05, l2: float = 0.0, init=None):
+def fit_weights(
+    mdps,
+    demos,
+    *,
+    horizon: int,
+    discount: float = 1.0,
+    method: str = "causal",
+    steps: int = 300,
+    learning_rate: float = 0.05,
+    l2: float = 0.0,
+    init=None,
+):
     """Maximum-likelihood (MaxEnt IRL) weights over a batch of per-step TTC MDPs.
 
     Returns:
@@ -131,8 +140,17 @@ def fit_weights(mdps, demos, *, horizon: int, discount: float = 1.0, method: str
     if theta0.shape != (K,):
         raise ValueError(f"init must have shape [{K}], got {theta0.shape}")
     dtype = mdps.features.dtype
-    return _fit(theta0, mdps, demos, jnp.asarray(learning_rate, dtype), jnp.asarray(l2, dtype),
-                jnp.asarray(discount, dtype), horizon=int(horizon), method=method, steps=int(steps))
+    return _fit(
+        theta0,
+        mdps,
+        demos,
+        jnp.asarray(learning_rate, dtype),
+        jnp.asarray(l2, dtype),
+        jnp.asarray(discount, dtype),
+        horizon=int(horizon),
+        method=method,
+        steps=int(steps),
+    )
 
 
 def summarize(records, *, num_lanes: int) -> dict:
@@ -153,22 +171,36 @@ def cosine(a, b) -> float:
 
 
 def format_table(results: dict) -> str:
-    lines = ["| policy | episodes | collision rate | mean speed (m/s) | right-lane share | return |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        "| policy | episodes | collision rate | mean speed (m/s) | right-lane share | return |",
+        "|---|---|---|---|---|---|",
+    ]
     for name, r in results.items():
         lines.append(
             f"| {name} | {r['episodes']} | {r['crashed']:.2f} ± {r['crashed_se']:.2f} | "
             f"{r['mean_speed']:.2f} ± {r['mean_speed_se']:.2f} | "
             f"{r['right_lane_share']:.2f} ± {r['right_lane_share_se']:.2f} | "
-            f"{r['return']:.2f} ± {r['return_se']:.2f} |")
+            f"{r['return']:.2f} ± {r['return_se']:.2f} |"
+        )
     return "\n".join(lines)
 
 
-def run(*, env_id: str = "highway-fast-v0", train_episodes: int = 10, eval_episodes: int = 50,
-        duration: Optional[int] = None, discount: float = 0.8, method: str = "causal",
-        steps: int = 300, learning_rate: float = 0.05, l2: float = 0.0, seed: int = 0,
-        policies: Sequence[str] = ("expert", "learned", "random", "idle"),
-        progress: bool = False, time_compile: bool = False) -> dict:
+def run(
+    *,
+    env_id: str = "highway-fast-v0",
+    train_episodes: int = 10,
+    eval_episodes: int = 50,
+    duration: Optional[int] = None,
+    discount: float = 0.8,
+    method: str = "causal",
+    steps: int = 300,
+    learning_rate: float = 0.05,
+    l2: float = 0.0,
+    seed: int = 0,
+    policies: Sequence[str] = ("expert", "learned", "random", "idle"),
+    progress: bool = False,
+    time_compile: bool = False,
+) -> dict:
     """The whole experiment; returns a JSON-able dict (weights, timings, per-policy metrics).
 
     ``time_compile=True`` fits twice and reports the second (compiled) run apart as ``fit_run``.
@@ -191,19 +223,31 @@ def run(*, env_id: str = "highway-fast-v0", train_episodes: int = 10, eval_episo
 
     mdps, demos, horizon = demonstration_batch(train)
     t0 = time.perf_counter()
-    theta, losses = fit_weights(mdps, demos, horizon=horizon, discount=discount, method=method,
-                                steps=steps, learning_rate=learning_rate, l2=l2)
+    theta, losses = fit_weights(
+        mdps, demos, horizon=horizon, discount=discount, method=method, steps=steps, learning_rate=learning_rate, l2=l2
+    )
     theta = np.asarray(jax.block_until_ready(theta), dtype=np.float64)
     t_fit = time.perf_counter() - t0
     t_fit_run = None
     if time_compile:
         t0 = time.perf_counter()
-        again, _ = fit_weights(mdps, demos, horizon=horizon, discount=discount, method=method,
-                               steps=steps, learning_rate=learning_rate, l2=l2)
+        again, _ = fit_weights(
+            mdps,
+            demos,
+            horizon=horizon,
+            discount=discount,
+            method=method,
+            steps=steps,
+            learning_rate=learning_rate,
+            l2=l2,
+        )
         jax.block_until_ready(again)
         t_fit_run = time.perf_counter() - t0
-    ll_true = float(batch_log_likelihood(jnp.asarray(true_w, mdps.features.dtype), mdps, demos,
-                                         horizon=horizon, discount=discount, method=method))
+    ll_true = float(
+        batch_log_likelihood(
+            jnp.asarray(true_w, mdps.features.dtype), mdps, demos, horizon=horizon, discount=discount, method=method
+        )
+    )
 
     learned = hw.reward_policy(theta, discount=discount)
     table = {"expert": expert, "learned": learned, "random": hw.random_policy, "idle": hw.idle_policy}
@@ -227,11 +271,24 @@ def run(*, env_id: str = "highway-fast-v0", train_episodes: int = 10, eval_episo
         "loss_first_last": [float(losses[0]), float(losses[-1])],
         "log_likelihood_learned": -float(losses[-1]) if l2 == 0 else None,
         "log_likelihood_true_weights": ll_true,
-        "seconds": {"record": t_record, "fit": t_fit, "fit_run": t_fit_run, **{f"eval_{k}": v for k, v in t_eval.items()}},
+        "seconds": {
+            "record": t_record,
+            "fit": t_fit,
+            "fit_run": t_fit_run,
+            **{f"eval_{k}": v for k, v in t_eval.items()},
+        },
         "results": results,
-        "config": {"train_episodes": train_episodes, "eval_episodes": eval_episodes,
-                   "duration": duration, "discount": discount, "method": method, "steps": steps,
-                   "learning_rate": learning_rate, "l2": l2, "seed": seed},
+        "config": {
+            "train_episodes": train_episodes,
+            "eval_episodes": eval_episodes,
+            "duration": duration,
+            "discount": discount,
+            "method": method,
+            "steps": steps,
+            "learning_rate": learning_rate,
+            "l2": l2,
+            "seed": seed,
+        },
     }
 
 
@@ -239,39 +296,64 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="maxent-jax highway",
         description="MaxEnt IRL on highway-env: record a value-iteration expert on the "
-                    "time-to-collision MDP, learn the reward weights over the batch of per-step "
-                    "MDPs, drive the simulator with them and compare with the expert, a random "
-                    "and an always-IDLE policy.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--env-id", default="highway-fast-v0",
-                   help="highway-env environment id with DiscreteMetaAction (default: %(default)s)")
-    p.add_argument("--train-episodes", type=positive_int, default=10,
-                   help="expert episodes recorded as demonstrations (default: %(default)s)")
-    p.add_argument("--eval-episodes", type=positive_int, default=50,
-                   help="held-out episodes per evaluated policy (default: %(default)s)")
-    p.add_argument("--duration", type=positive_int, default=None,
-                   help="episode length in decisions; None: the environment's (30 for "
-                        "highway-fast-v0)")
-    p.add_argument("--discount", type=discount_factor, default=0.8,
-                   help="planner discount for the expert, the likelihood and the learned agent "
-                        "(default: %(default)s)")
-    p.add_argument("--method", choices=("causal", "ziebart2008"), default="causal",
-                   help="soft Bellman backup of the likelihood; identical on these deterministic "
-                        "MDPs (default: %(default)s)")
+        "time-to-collision MDP, learn the reward weights over the batch of per-step "
+        "MDPs, drive the simulator with them and compare with the expert, a random "
+        "and an always-IDLE policy.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument(
+        "--env-id",
+        default="highway-fast-v0",
+        help="highway-env environment id with DiscreteMetaAction (default: %(default)s)",
+    )
+    p.add_argument(
+        "--train-episodes",
+        type=positive_int,
+        default=10,
+        help="expert episodes recorded as demonstrations (default: %(default)s)",
+    )
+    p.add_argument(
+        "--eval-episodes",
+        type=positive_int,
+        default=50,
+        help="held-out episodes per evaluated policy (default: %(default)s)",
+    )
+    p.add_argument(
+        "--duration",
+        type=positive_int,
+        default=None,
+        help="episode length in decisions; None: the environment's (30 for highway-fast-v0)",
+    )
+    p.add_argument(
+        "--discount",
+        type=discount_factor,
+        default=0.8,
+        help="planner discount for the expert, the likelihood and the learned agent (default: %(default)s)",
+    )
+    p.add_argument(
+        "--method",
+        choices=("causal", "ziebart2008"),
+        default="causal",
+        help="soft Bellman backup of the likelihood; identical on these deterministic MDPs (default: %(default)s)",
+    )
     p.add_argument("--steps", type=positive_int, default=300, help="Adam steps (default: %(default)s)")
-    p.add_argument("--learning-rate", type=positive_float, default=0.05,
-                   help="Adam learning rate (default: %(default)s)")
-    p.add_argument("--l2", type=nonnegative_float, default=0.0,
-                   help="L2 penalty on the weights (default: %(default)s)")
-    p.add_argument("--seed", type=nonnegative_int, default=0,
-                   help="training episodes use seeds seed.., evaluation seed+10000.. "
-                        "(default: %(default)s)")
-    p.add_argument("--policies", default="expert,learned,random,idle",
-                   help="comma-separated policies to evaluate (default: %(default)s)")
-    p.add_argument("--json", default=None, metavar="PATH",
-                   help="also write the results as JSON to PATH")
-    p.add_argument("--no-progress", action="store_true",
-                   help="do not print one line per recorded training episode")
+    p.add_argument(
+        "--learning-rate", type=positive_float, default=0.05, help="Adam learning rate (default: %(default)s)"
+    )
+    p.add_argument("--l2", type=nonnegative_float, default=0.0, help="L2 penalty on the weights (default: %(default)s)")
+    p.add_argument(
+        "--seed",
+        type=nonnegative_int,
+        default=0,
+        help="training episodes use seeds seed.., evaluation seed+10000.. (default: %(default)s)",
+    )
+    p.add_argument(
+        "--policies",
+        default="expert,learned,random,idle",
+        help="comma-separated policies to evaluate (default: %(default)s)",
+    )
+    p.add_argument("--json", default=None, metavar="PATH", help="also write the results as JSON to PATH")
+    p.add_argument("--no-progress", action="store_true", help="do not print one line per recorded training episode")
     return p
 
 
@@ -279,18 +361,32 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     """Command line entry point (``maxent-jax highway``)."""
     args = _parser().parse_args(argv)
     policies = [s.strip() for s in args.policies.split(",") if s.strip()]
-    out = run(env_id=args.env_id, train_episodes=args.train_episodes,
-              eval_episodes=args.eval_episodes, duration=args.duration, discount=args.discount,
-              method=args.method, steps=args.steps, learning_rate=args.learning_rate, l2=args.l2,
-              seed=args.seed, policies=policies, progress=not args.no_progress)
+    out = run(
+        env_id=args.env_id,
+        train_episodes=args.train_episodes,
+        eval_episodes=args.eval_episodes,
+        duration=args.duration,
+        discount=args.discount,
+        method=args.method,
+        steps=args.steps,
+        learning_rate=args.learning_rate,
+        l2=args.l2,
+        seed=args.seed,
+        policies=policies,
+        progress=not args.no_progress,
+    )
     names = out["feature_names"]
-    print(f"{out['decisions']} decisions ({out['num_states']} states each, horizon "
-          f"{out['horizon']}); fit {out['seconds']['fit']:.1f} s, loss "
-          f"{out['loss_first_last'][0]:.4f} -> {out['loss_first_last'][1]:.4f}")
+    print(
+        f"{out['decisions']} decisions ({out['num_states']} states each, horizon "
+        f"{out['horizon']}); fit {out['seconds']['fit']:.1f} s, loss "
+        f"{out['loss_first_last'][0]:.4f} -> {out['loss_first_last'][1]:.4f}"
+    )
     print("weights:      " + "  ".join(f"{n}={w:+.3f}" for n, w in zip(names, out["true_weights"])))
     print("learned:      " + "  ".join(f"{n}={w:+.3f}" for n, w in zip(names, out["learned_weights"])))
-    print(f"cosine(learned, true) = {out['cosine_to_true']:.3f}; mean log-lik. of the expert's "
-          f"actions: true weights {out['log_likelihood_true_weights']:.4f}")
+    print(
+        f"cosine(learned, true) = {out['cosine_to_true']:.3f}; mean log-lik. of the expert's "
+        f"actions: true weights {out['log_likelihood_true_weights']:.4f}"
+    )
     print(format_table(out["results"]))
     if args.json:
         with open(args.json, "w") as f:

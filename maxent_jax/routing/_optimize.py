@@ -10,8 +10,7 @@ import numpy as np
 from maxent_jax._validation import float_dtype
 
 
-def minimize(value_and_grad, theta0, *, optimizer: str, steps: int, learning_rate: float,
-             l2: float, progress=None):
+def minimize(value_and_grad, theta0, *, optimizer: str, steps: int, learning_rate: float, l2: float, progress=None):
     """Minimise ``-objective + l2/2 |theta|^2``; value_and_grad(theta) -> (objective, grad).
 
     ``optimizer="lbfgs"``: scipy's L-BFGS-B (at most ``steps`` iterations), "adam": optax Adam.
@@ -34,8 +33,9 @@ def minimize(value_and_grad, theta0, *, optimizer: str, steps: int, learning_rat
     if optimizer == "lbfgs":
         from scipy.optimize import minimize as scipy_minimize
 
-        out = scipy_minimize(loss, np.asarray(theta0, np.float64), jac=True, method="L-BFGS-B",
-                       options={"maxiter": steps, "gtol": 1e-6})
+        out = scipy_minimize(
+            loss, np.asarray(theta0, np.float64), jac=True, method="L-BFGS-B", options={"maxiter": steps, "gtol": 1e-6}
+        )
         theta = out.x
     elif optimizer == "adam":
         import optax

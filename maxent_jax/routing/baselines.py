@@ -39,8 +39,7 @@ from ._optimize import minimize
 from .maxent import costs_to_reward, greedy_path, initial_costs, make_batch, planned_routes
 from .network import RoadNetwork
 
-__all__ = ["action_best_routes", "action_route_log_probs", "fit_action", "fit_mmp", "linear_costs",
-           "time_costs"]
+__all__ = ["action_best_routes", "action_route_log_probs", "fit_action", "fit_mmp", "linear_costs", "time_costs"]
 
 
 def time_costs(feats: RouteFeatures) -> np.ndarray:
@@ -77,8 +76,7 @@ def _mmp_subgradient(theta, mdp, demos, counts, length_km, loss_per_km, *, horiz
         states, goal, count = args
         on_route = jnp.zeros(succ.shape[0], bool).at[states].set(True)
         loss_sa = jnp.where(on_route[succ], 0.0, loss_per_km * length_km[succ])
-        vi = value_iteration(mdp, -(cost - loss_sa), horizon=horizon, boundary="goal",
-                             goal=goal)
+        vi = value_iteration(mdp, -(cost - loss_sa), horizon=horizon, boundary="goal", goal=goal)
         path = greedy_path(succ, vi.policy, states[0], goal)
         hinge = count @ theta + vi.v[0, states[0]]  # demo cost - min augmented cost
         return count - _path_counts(succ, feats, path, goal), hinge
@@ -96,9 +94,18 @@ class LinearCostModel:
     history: np.ndarray
 
 
-def fit_mmp(net: RoadNetwork, feats: RouteFeatures, trips: Trips, *, steps: int = 100,
-            learning_rate: float = 2.0, l2: float = 1e-2, loss_per_km: float = 5.0,
-            horizon: int | None = None, theta0=None) -> LinearCostModel:
+def fit_mmp(
+    net: RoadNetwork,
+    feats: RouteFeatures,
+    trips: Trips,
+    *,
+    steps: int = 100,
+    learning_rate: float = 2.0,
+    l2: float = 1e-2,
+    loss_per_km: float = 5.0,
+    horizon: int | None = None,
+    theta0=None,
+) -> LinearCostModel:
     """Max Margin Planning by subgradient descent (step ``learning_rate / sqrt(k + 1)``).
 
     Returns the average of the iterates (the usual subgradient-method output); ``history`` is
@@ -115,8 +122,7 @@ def fit_mmp(net: RoadNetwork, feats: RouteFeatures, trips: Trips, *, steps: int 
     avg = jnp.zeros_like(theta)
     hist = []
     for k in range(steps):
-        g, hinge = _mmp_subgradient(theta, mdp, demos, counts, length_km,
-                                    jnp.asarray(loss_per_km, dtype), horizon=T)
+        g, hinge = _mmp_subgradient(theta, mdp, demos, counts, length_km, jnp.asarray(loss_per_km, dtype), horizon=T)
         hist.append(float(hinge + 0.5 * l2 * theta @ theta))
         theta = theta - learning_rate / np.sqrt(k + 1.0) * (l2 * theta + g)
         avg = avg + (theta - avg) / (k + 1.0)
@@ -164,9 +170,18 @@ def _goal_index(demos):
     return jnp.asarray(unique, jnp.int32), jnp.asarray(index.ravel(), jnp.int32)
 
 
-def fit_action(net: RoadNetwork, feats: RouteFeatures, trips: Trips, *, steps: int = 100,
-               optimizer: Literal["lbfgs", "adam"] = "lbfgs", learning_rate: float = 0.2, l2: float = 1e-3,
-               horizon: int | None = None, theta0=None) -> LinearCostModel:
+def fit_action(
+    net: RoadNetwork,
+    feats: RouteFeatures,
+    trips: Trips,
+    *,
+    steps: int = 100,
+    optimizer: Literal["lbfgs", "adam"] = "lbfgs",
+    learning_rate: float = 0.2,
+    l2: float = 1e-3,
+    horizon: int | None = None,
+    theta0=None,
+) -> LinearCostModel:
     """Maximum-likelihood costs of the action-based model (L-BFGS or Adam, like fit_maxent)."""
     if steps < 1:
         raise ValueError(f"fit_action: steps must be >= 1, got {steps}")
@@ -175,14 +190,18 @@ def fit_action(net: RoadNetwork, feats: RouteFeatures, trips: Trips, *, steps: i
     unique, index = _goal_index(demos)
     theta = initial_costs(feats) if theta0 is None else np.asarray(theta0, float_dtype())
 
-    vg = jax.jit(jax.value_and_grad(  # arrays as arguments: no constant folding
-        lambda x, m, d, u, i: jnp.mean(action_log_probs(x, m, d, u, i, horizon=T))))
+    vg = jax.jit(
+        jax.value_and_grad(  # arrays as arguments: no constant folding
+            lambda x, m, d, u, i: jnp.mean(action_log_probs(x, m, d, u, i, horizon=T))
+        )
+    )
 
     def value_and_grad(th):
         return vg(th, mdp, demos, unique, index)
 
-    theta, vals, _ = minimize(value_and_grad, theta, optimizer=optimizer, steps=steps,
-                              learning_rate=learning_rate, l2=l2)
+    theta, vals, _ = minimize(
+        value_and_grad, theta, optimizer=optimizer, steps=steps, learning_rate=learning_rate, l2=l2
+    )
     return LinearCostModel(theta, vals)  # mean train log-probability per evaluation
 
 
@@ -199,17 +218,15 @@ def action_best_routes(theta, feats: RouteFeatures, origins, goals, *, horizon: 
     (the cheapest route under the costs -log pi)."""
     mdp = route_mdp(feats)
     unique, index = np.unique(np.asarray(goals), return_inverse=True)
-    nll = _action_nll(jnp.asarray(theta, mdp.features.dtype), mdp, jnp.asarray(unique, jnp.int32),
-                      horizon=int(horizon))
-    return planned_routes(feats, nll[jnp.asarray(index.ravel())], origins, goals,
-                          horizon=horizon)
+    nll = _action_nll(jnp.asarray(theta, mdp.features.dtype), mdp, jnp.asarray(unique, jnp.int32), horizon=int(horizon))
+    return planned_routes(feats, nll[jnp.asarray(index.ravel())], origins, goals, horizon=horizon)
 
 
-def action_route_log_probs(theta, feats: RouteFeatures, net: RoadNetwork, trips: Trips, *,
-                           horizon: int | None = None) -> np.ndarray:
+def action_route_log_probs(
+    theta, feats: RouteFeatures, net: RoadNetwork, trips: Trips, *, horizon: int | None = None
+) -> np.ndarray:
     """`[N]` log-probability of ``trips`` under the action-based model."""
     demos, T = make_batch(trips, net, feats, horizon=horizon)
     unique, index = _goal_index(demos)
     mdp = route_mdp(feats)
-    return np.asarray(action_log_probs(jnp.asarray(theta, mdp.features.dtype), mdp, demos,
-                                       unique, index, horizon=T))
+    return np.asarray(action_log_probs(jnp.asarray(theta, mdp.features.dtype), mdp, demos, unique, index, horizon=T))

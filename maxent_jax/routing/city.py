@@ -23,8 +23,11 @@ from .network import LEFT, ROAD_CLASSES, UTURN, RoadNetwork, classify_turns
 
 __all__ = ["city_for_size", "make_city"]
 
-_HIGHWAY, _ARTERIAL, _LOCAL = (ROAD_CLASSES.index("motorway"), ROAD_CLASSES.index("primary"),
-                               ROAD_CLASSES.index("local"))
+_HIGHWAY, _ARTERIAL, _LOCAL = (
+    ROAD_CLASSES.index("motorway"),
+    ROAD_CLASSES.index("primary"),
+    ROAD_CLASSES.index("local"),
+)
 
 
 def _line_classes(n: int, highway_every: int, arterial_every: int):
@@ -38,9 +41,17 @@ def _line_classes(n: int, highway_every: int, arterial_every: int):
     return cls, oneway, direction
 
 
-def make_city(rows: int = 24, cols: int = 24, *, spacing: float = 150.0, jitter: float = 20.0,
-              highway_every: int = 12, arterial_every: int = 4, ban_left: float = 0.1,
-              seed: int = 0) -> RoadNetwork:
+def make_city(
+    rows: int = 24,
+    cols: int = 24,
+    *,
+    spacing: float = 150.0,
+    jitter: float = 20.0,
+    highway_every: int = 12,
+    arterial_every: int = 4,
+    ban_left: float = 0.1,
+    seed: int = 0,
+) -> RoadNetwork:
     """Generate a synthetic city (see module doc). Returns a validated :class:`RoadNetwork`."""
     if rows < 2 or cols < 2:
         raise ValueError(f"make_city: rows and cols must be >= 2, got rows={rows}, cols={cols}")
@@ -118,11 +129,20 @@ def make_city(rows: int = 24, cols: int = 24, *, spacing: float = 150.0, jitter:
     keep |= left_over[src] == 0
     ids = np.char.add(np.char.add(u.astype(str), ">"), v.astype(str)).astype(object)
     return RoadNetwork(
-        segment_ids=ids, length=length, speed=speed_kmh / 3.6, lanes=lanes.astype(np.int64),
-        road_class=seg_cls.astype(np.int64), start_xy=start_xy, end_xy=end_xy,
-        src=src[keep].astype(np.int64), dst=dst[keep].astype(np.int64),
-        turn=turn[keep].astype(np.int64), signal=signal[keep], shapes=None,
-        name=f"city{rows}x{cols}").validate()
+        segment_ids=ids,
+        length=length,
+        speed=speed_kmh / 3.6,
+        lanes=lanes.astype(np.int64),
+        road_class=seg_cls.astype(np.int64),
+        start_xy=start_xy,
+        end_xy=end_xy,
+        src=src[keep].astype(np.int64),
+        dst=dst[keep].astype(np.int64),
+        turn=turn[keep].astype(np.int64),
+        signal=signal[keep],
+        shapes=None,
+        name=f"city{rows}x{cols}",
+    ).validate()
 
 
 def city_for_size(num_segments: int, **kwargs) -> RoadNetwork:

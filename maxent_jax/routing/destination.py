@@ -34,8 +34,7 @@ def _log_partitions(theta, mdp, candidates, *, horizon):
     reward = costs_to_reward(theta, mdp.features)
 
     def one(goal):  # one candidate at a time: only log Z is kept, not the [T, S, A] policy
-        return soft_value_iteration(mdp, reward, horizon=horizon, method="ziebart2008",
-                                    boundary="goal", goal=goal).v
+        return soft_value_iteration(mdp, reward, horizon=horizon, method="ziebart2008", boundary="goal", goal=goal).v
 
     return jnp.moveaxis(jax.lax.map(one, candidates), 0, -1)
 
@@ -47,8 +46,11 @@ def candidate_log_partitions(theta, feats: RouteFeatures, candidates, *, horizon
     ``boundary="goal"``, ``goal=g``), one backward pass per candidate.
     """
     mdp = route_mdp(feats)
-    return np.asarray(_log_partitions(jnp.asarray(theta, mdp.features.dtype), mdp,
-                                      jnp.asarray(candidates, jnp.int32), horizon=int(horizon)))
+    return np.asarray(
+        _log_partitions(
+            jnp.asarray(theta, mdp.features.dtype), mdp, jnp.asarray(candidates, jnp.int32), horizon=int(horizon)
+        )
+    )
 
 
 def destination_posterior(logz: np.ndarray, candidates, prior, prefix) -> np.ndarray:
@@ -60,10 +62,12 @@ def destination_posterior(logz: np.ndarray, candidates, prior, prefix) -> np.nda
     if m < 0:
         raise ValueError("destination_posterior: the prefix is empty")
     if m >= logz.shape[0]:
-        raise ValueError(f"destination_posterior: prefix of {m} moves exceeds the horizon "
-                         f"{logz.shape[0] - 1}")
-    log_post = (np.log(np.maximum(prior, 1e-300)) + logz[m, prefix[-1]].astype(np.float64)
-                - logz[0, prefix[0]].astype(np.float64))
+        raise ValueError(f"destination_posterior: prefix of {m} moves exceeds the horizon {logz.shape[0] - 1}")
+    log_post = (
+        np.log(np.maximum(prior, 1e-300))
+        + logz[m, prefix[-1]].astype(np.float64)
+        - logz[0, prefix[0]].astype(np.float64)
+    )
     passed = np.isin(candidates, prefix[:-1])
     impossible = passed | (logz[m, prefix[-1]] <= IMPOSSIBLE) | (prior <= 0)
     log_post = np.where(impossible, -np.inf, log_post)
@@ -74,9 +78,17 @@ def destination_posterior(logz: np.ndarray, candidates, prior, prefix) -> np.nda
     return post / post.sum()
 
 
-def destination_accuracy(theta, net: RoadNetwork, feats: RouteFeatures, trips: Trips,
-                         candidates, prior, *, fractions=(0.0, 0.2, 0.4, 0.6, 0.8, 0.9),
-                         horizon: int | None = None) -> dict:
+def destination_accuracy(
+    theta,
+    net: RoadNetwork,
+    feats: RouteFeatures,
+    trips: Trips,
+    candidates,
+    prior,
+    *,
+    fractions=(0.0, 0.2, 0.4, 0.6, 0.8, 0.9),
+    horizon: int | None = None,
+) -> dict:
     """Top-1 accuracy of the MaxEnt posterior and of the prior alone vs fraction observed.
 
     Every trip's destination must be one of ``candidates``. Returns ``{"fractions",
@@ -87,8 +99,10 @@ def destination_accuracy(theta, net: RoadNetwork, feats: RouteFeatures, trips: T
     where = {int(c): i for i, c in enumerate(candidates)}
     missing = [k for k, g in enumerate(trips.destinations) if int(g) not in where]
     if missing:
-        raise ValueError(f"destination_accuracy: trip {missing[0]} ends at segment "
-                         f"{net.segment_ids[trips.destinations[missing[0]]]!s}, not a candidate")
+        raise ValueError(
+            f"destination_accuracy: trip {missing[0]} ends at segment "
+            f"{net.segment_ids[trips.destinations[missing[0]]]!s}, not a candidate"
+        )
     T = choose_horizon(trips) if horizon is None else horizon
     logz = candidate_log_partitions(theta, feats, candidates, horizon=T)
     prior = np.asarray(prior, np.float64)
@@ -102,7 +116,10 @@ def destination_accuracy(theta, net: RoadNetwork, feats: RouteFeatures, trips: T
             probs.append(post[where[int(g)]])
         acc.append(float(np.mean(hits)))
         p_true.append(float(np.mean(probs)))
-        acc_prior.append(float(np.mean(np.argmax(prior) == np.array(
-            [where[int(g)] for g in trips.destinations]))))
-    return {"fractions": list(map(float, fractions)), "maxent": acc, "prior": acc_prior,
-            "mean_true_probability": p_true}
+        acc_prior.append(float(np.mean(np.argmax(prior) == np.array([where[int(g)] for g in trips.destinations]))))
+    return {
+        "fractions": list(map(float, fractions)),
+        "maxent": acc,
+        "prior": acc_prior,
+        "mean_true_probability": p_true,
+    }

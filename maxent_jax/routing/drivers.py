@@ -28,16 +28,34 @@ from scipy.sparse import csgraph
 from .features import RouteFeatures, route_mdp
 from .network import RoadNetwork
 
-__all__ = ["TRUE_COSTS_SECONDS", "Drivers", "MatchedTrips", "Trips", "load_trips", "make_trips",
-           "popular_destinations", "save_trips", "simulate_drivers", "simulate_trips",
-           "trips_from_matched", "validate_trips"]
+__all__ = [
+    "TRUE_COSTS_SECONDS",
+    "Drivers",
+    "MatchedTrips",
+    "Trips",
+    "load_trips",
+    "make_trips",
+    "popular_destinations",
+    "save_trips",
+    "simulate_drivers",
+    "simulate_trips",
+    "trips_from_matched",
+    "validate_trips",
+]
 
 #: The simulated population's hidden costs, in seconds per feature unit (time: per minute).
 TRUE_COSTS_SECONDS = {
     "time": 60.0,
-    "road:motorway": 0.0, "road:primary": 0.0, "road:secondary": 6.0, "road:tertiary": 15.0,
-    "road:local": 40.0, "road:service": 120.0,
-    "turn:left": 12.0, "turn:right": 4.0, "turn:U-turn": 45.0, "signal": 10.0,
+    "road:motorway": 0.0,
+    "road:primary": 0.0,
+    "road:secondary": 6.0,
+    "road:tertiary": 15.0,
+    "road:local": 40.0,
+    "road:service": 120.0,
+    "turn:left": 12.0,
+    "turn:right": 4.0,
+    "turn:U-turn": 45.0,
+    "signal": 10.0,
 }
 
 
@@ -90,12 +108,12 @@ def _check_shape(i: int, r: np.ndarray, net: RoadNetwork) -> None:
     """Trip ``i`` has >= 2 segments, all in the network."""
     s = net.num_segments
     if r.ndim != 1 or r.size < 2:
-        raise ValueError(f"trip {i}: a route needs an origin and at least one more segment, "
-                         f"got {r.size} segment(s)")
+        raise ValueError(f"trip {i}: a route needs an origin and at least one more segment, got {r.size} segment(s)")
     bad = np.flatnonzero((r < 0) | (r >= s))
     if bad.size:
-        raise ValueError(f"trip {i}: step {int(bad[0])} names segment index {int(r[bad[0]])}"
-                         f", not in the network ({s} segments)")
+        raise ValueError(
+            f"trip {i}: step {int(bad[0])} names segment index {int(r[bad[0]])}, not in the network ({s} segments)"
+        )
 
 
 def _check_arrival(i: int, r: np.ndarray, net: RoadNetwork) -> None:
@@ -107,7 +125,8 @@ def _check_arrival(i: int, r: np.ndarray, net: RoadNetwork) -> None:
             f"trip {i}: the route reaches its destination {net.segment_ids[r[-1]]!s} at step {t}"
             f" and goes on for {r.size - 1 - t} more move(s); the destination is absorbing, so "
             f"such a route has no probability under the model. Cut it at the first arrival "
-            f"(routes[{i}][:{t + 1}]) or clean map-matched traces with trips_from_matched")
+            f"(routes[{i}][:{t + 1}]) or clean map-matched traces with trips_from_matched"
+        )
 
 
 def validate_trips(trips: Trips, net: RoadNetwork, feats: RouteFeatures) -> Trips:
@@ -128,7 +147,8 @@ def validate_trips(trips: Trips, net: RoadNetwork, feats: RouteFeatures) -> Trip
             t = int(bad[0])
             raise ValueError(
                 f"trip {i}: segments {net.segment_ids[r[t]]!s} -> {net.segment_ids[r[t + 1]]!s}"
-                f" (step {t}) are not connected in {net.name}")
+                f" (step {t}) are not connected in {net.name}"
+            )
         _check_arrival(i, r, net)
     return trips
 
@@ -145,15 +165,15 @@ def check_reachable(net: RoadNetwork, origins, destinations) -> None:
     adj = net.adjacency()
     for i in np.unique(origins):
         which = np.flatnonzero(origins == i)
-        dist = csgraph.breadth_first_order(adj, int(i), directed=True,
-                                           return_predecessors=False)
+        dist = csgraph.breadth_first_order(adj, int(i), directed=True, return_predecessors=False)
         reach = np.zeros(net.num_segments, bool)
         reach[dist] = True
         for k in which:
             if not reach[destinations[k]]:
                 raise ValueError(
                     f"trip {int(k)}: destination segment {net.segment_ids[destinations[k]]!s} "
-                    f"is unreachable from origin segment {net.segment_ids[i]!s}")
+                    f"is unreachable from origin segment {net.segment_ids[i]!s}"
+                )
 
 
 def _transition_costs(feats: RouteFeatures, weights: np.ndarray) -> np.ndarray:
@@ -194,10 +214,16 @@ class Drivers:
     sigma: np.ndarray
 
 
-def simulate_drivers(feats: RouteFeatures, true_costs: dict | None = None, *,
-                     num_drivers: int = 20, weight_noise: float = 0.3,
-                     temperature: tuple = (10.0, 30.0), sigma: tuple = (0.2, 0.6),
-                     seed: int = 0) -> Drivers:
+def simulate_drivers(
+    feats: RouteFeatures,
+    true_costs: dict | None = None,
+    *,
+    num_drivers: int = 20,
+    weight_noise: float = 0.3,
+    temperature: tuple = (10.0, 30.0),
+    sigma: tuple = (0.2, 0.6),
+    seed: int = 0,
+) -> Drivers:
     """Drivers whose costs are ``true * exp(weight_noise * eps)`` per feature (eps ~ N(0, 1)),
     with temperature and sigma uniform in the given (lo, hi) ranges."""
     if num_drivers < 1:
@@ -210,8 +236,9 @@ def simulate_drivers(feats: RouteFeatures, true_costs: dict | None = None, *,
     rng = np.random.default_rng(seed)
     base = feats.weights(TRUE_COSTS_SECONDS if true_costs is None else true_costs)
     w = base[None] * np.exp(weight_noise * rng.standard_normal((num_drivers, base.size)))
-    return Drivers(weights=w, temperature=rng.uniform(*temperature, num_drivers),
-                   sigma=rng.uniform(*sigma, num_drivers))
+    return Drivers(
+        weights=w, temperature=rng.uniform(*temperature, num_drivers), sigma=rng.uniform(*sigma, num_drivers)
+    )
 
 
 def _sample_boltzmann_routes(feats: RouteFeatures, rewards, origins, goals, horizon, seed):
@@ -233,8 +260,7 @@ def _sample_boltzmann_routes(feats: RouteFeatures, rewards, origins, goals, hori
     @jax.jit
     def one(args):
         reward_sa, o, g, key = args
-        sv = soft_value_iteration(mdp, reward_sa, horizon=horizon, method="ziebart2008",
-                                  boundary="goal", goal=g)
+        sv = soft_value_iteration(mdp, reward_sa, horizon=horizon, method="ziebart2008", boundary="goal", goal=g)
 
         def step(carry, log_pi):
             s, k = carry
@@ -255,11 +281,21 @@ def _sample_boltzmann_routes(feats: RouteFeatures, rewards, origins, goals, hori
     return paths, np.array(lz)
 
 
-def simulate_trips(net: RoadNetwork, feats: RouteFeatures, drivers: Drivers, *,
-                   num_trips: int, min_steps: int = 4, max_steps: int | None = None,
-                   destinations=None, destination_prior=None,
-                   model: Literal["boltzmann", "perturbed"] = "boltzmann",
-                   horizon_factor: float = 2.0, seed: int = 0, max_tries: int = 50) -> Trips:
+def simulate_trips(
+    net: RoadNetwork,
+    feats: RouteFeatures,
+    drivers: Drivers,
+    *,
+    num_trips: int,
+    min_steps: int = 4,
+    max_steps: int | None = None,
+    destinations=None,
+    destination_prior=None,
+    model: Literal["boltzmann", "perturbed"] = "boltzmann",
+    horizon_factor: float = 2.0,
+    seed: int = 0,
+    max_tries: int = 50,
+) -> Trips:
     """Sample origin-destination trips and each driver's (noisy) cheapest route.
 
     Origins are uniform over segments; destinations are uniform over segments, or drawn from
@@ -279,13 +315,17 @@ def simulate_trips(net: RoadNetwork, feats: RouteFeatures, drivers: Drivers, *,
         destinations = np.asarray(destinations, np.int64)
         bad = np.flatnonzero((destinations < 0) | (destinations >= net.num_segments))
         if bad.size:
-            raise ValueError(f"simulate_trips: destination {int(bad[0])} is segment index "
-                             f"{int(destinations[bad[0]])}, not in {net.name}")
-        prior = (np.full(destinations.size, 1.0 / destinations.size)
-                 if destination_prior is None else np.asarray(destination_prior, float))
+            raise ValueError(
+                f"simulate_trips: destination {int(bad[0])} is segment index "
+                f"{int(destinations[bad[0]])}, not in {net.name}"
+            )
+        prior = (
+            np.full(destinations.size, 1.0 / destinations.size)
+            if destination_prior is None
+            else np.asarray(destination_prior, float)
+        )
         if prior.shape != destinations.shape or (prior < 0).any() or prior.sum() <= 0:
-            raise ValueError("simulate_trips: destination_prior must be non-negative, one "
-                             "entry per destination")
+            raise ValueError("simulate_trips: destination_prior must be non-negative, one entry per destination")
         prior = prior / prior.sum()
     f_edge = feats.edge_features().astype(np.float64)
     routes, who = [], []
@@ -302,7 +342,7 @@ def simulate_trips(net: RoadNetwork, feats: RouteFeatures, drivers: Drivers, *,
             cost = np.maximum(f_edge @ drivers.weights[d], 1e-3)
             if model == "perturbed":
                 sig = drivers.sigma[d]
-                cost = cost * np.exp(sig * rng.standard_normal(f_edge.shape[0]) - 0.5 * sig ** 2)
+                cost = cost * np.exp(sig * rng.standard_normal(f_edge.shape[0]) - 0.5 * sig**2)
             try:
                 route = shortest_routes(net, cost, [o], [g])[0]
             except ValueError:  # destination unreachable from this origin: draw again
@@ -311,18 +351,20 @@ def simulate_trips(net: RoadNetwork, feats: RouteFeatures, drivers: Drivers, *,
             if n >= min_steps and (max_steps is None or n <= max_steps):
                 break
         else:
-            raise ValueError(f"simulate_trips: trip {i}: no route with {min_steps}.."
-                             f"{max_steps} moves after {max_tries} tries")
+            raise ValueError(
+                f"simulate_trips: trip {i}: no route with {min_steps}..{max_steps} moves after {max_tries} tries"
+            )
         routes.append(route)
         who.append(d)
     if model == "boltzmann":
         horizon = int(np.ceil(horizon_factor * max(r.size - 1 for r in routes))) + 10
-        rewards = [-np.maximum(np.einsum("sak,k->sa", feats.features, drivers.weights[d]), 1e-3)
-                   / drivers.temperature[d] for d in who]
+        rewards = [
+            -np.maximum(np.einsum("sak,k->sa", feats.features, drivers.weights[d]), 1e-3) / drivers.temperature[d]
+            for d in who
+        ]
         origins = [int(r[0]) for r in routes]
         goals = [int(r[-1]) for r in routes]
-        paths, _ = _sample_boltzmann_routes(feats, rewards, origins, goals, horizon,
-                                            int(rng.integers(2 ** 31)))
+        paths, _ = _sample_boltzmann_routes(feats, rewards, origins, goals, horizon, int(rng.integers(2**31)))
         routes = []
         for p, g in zip(paths, goals):
             hit = np.flatnonzero(p == g)
@@ -330,8 +372,9 @@ def simulate_trips(net: RoadNetwork, feats: RouteFeatures, drivers: Drivers, *,
     return Trips(tuple(routes), np.array(who, np.int64))
 
 
-def popular_destinations(net: RoadNetwork, num: int, *, seed: int = 0,
-                         concentration: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+def popular_destinations(
+    net: RoadNetwork, num: int, *, seed: int = 0, concentration: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
     """``num`` distinct destination segments and a Dirichlet(``concentration``) prior on them."""
     if not 1 <= num <= net.num_segments:
         raise ValueError(f"popular_destinations: num must be in 1..{net.num_segments}, got {num}")
@@ -363,7 +406,7 @@ def load_trips(path: str, net: RoadNetwork, feats: RouteFeatures | None = None) 
                 continue
             d = -1
             if line[0].startswith("driver="):
-                d = int(line[0][len("driver="):])
+                d = int(line[0][len("driver=") :])
                 line = line[1:]
             try:
                 routes.append(np.array([net.index_of(x) for x in line], np.int64))
@@ -412,8 +455,7 @@ def _clean_one(seq: np.ndarray, net: RoadNetwork, feats: RouteFeatures, min_move
         ok = np.ones(0, bool)
     gaps = np.flatnonzero(~ok)
     if gaps.size:
-        where = ", ".join(f"{net.segment_ids[seq[g]]!s} -> {net.segment_ids[seq[g + 1]]!s}"
-                          for g in gaps)
+        where = ", ".join(f"{net.segment_ids[seq[g]]!s} -> {net.segment_ids[seq[g + 1]]!s}" for g in gaps)
         notes.append(f"split at {gaps.size} gap(s) (not connected: {where})")
     pieces = np.split(seq, gaps + 1)
     out = []
@@ -422,9 +464,11 @@ def _clean_one(seq: np.ndarray, net: RoadNetwork, feats: RouteFeatures, min_move
         early = np.flatnonzero(piece[:-1] == piece[-1]) if piece.size else piece
         if early.size:
             t = int(early[0])
-            notes.append(f"{label}: cut at the first arrival at its destination "
-                         f"{net.segment_ids[piece[-1]]!s} (step {t}; dropped "
-                         f"{piece.size - 1 - t} later move(s))")
+            notes.append(
+                f"{label}: cut at the first arrival at its destination "
+                f"{net.segment_ids[piece[-1]]!s} (step {t}; dropped "
+                f"{piece.size - 1 - t} later move(s))"
+            )
             piece = piece[: t + 1]
         if piece.size - 1 < min_moves:
             notes.append(f"{label}: dropped ({piece.size - 1} move(s), fewer than {min_moves})")
@@ -433,9 +477,15 @@ def _clean_one(seq: np.ndarray, net: RoadNetwork, feats: RouteFeatures, min_move
     return out, notes
 
 
-def trips_from_matched(sequences: Sequence[Sequence], net: RoadNetwork, feats: RouteFeatures,
-                       *, ids: bool = True, min_moves: int = 1,
-                       driver=None) -> MatchedTrips:
+def trips_from_matched(
+    sequences: Sequence[Sequence],
+    net: RoadNetwork,
+    feats: RouteFeatures,
+    *,
+    ids: bool = True,
+    min_moves: int = 1,
+    driver=None,
+) -> MatchedTrips:
     """Turn map-matched GPS segment sequences into valid trips, saying what was changed.
 
     For each sequence (segment ids of ``net``, or indices with ``ids=False``), in this order:
@@ -456,8 +506,9 @@ def trips_from_matched(sequences: Sequence[Sequence], net: RoadNetwork, feats: R
     sequences = list(sequences)
     drv = np.full(len(sequences), -1, np.int64) if driver is None else np.asarray(driver)
     if drv.shape != (len(sequences),):
-        raise ValueError(f"trips_from_matched: driver needs one entry per sequence "
-                         f"({len(sequences)}), got shape {drv.shape}")
+        raise ValueError(
+            f"trips_from_matched: driver needs one entry per sequence ({len(sequences)}), got shape {drv.shape}"
+        )
     routes, source, who, report, changed = [], [], [], [], []
     for j, seq in enumerate(sequences):
         if ids:
@@ -466,23 +517,23 @@ def trips_from_matched(sequences: Sequence[Sequence], net: RoadNetwork, feats: R
                 try:
                     idx.append(net.index_of(x))
                 except ValueError as exc:
-                    raise ValueError(f"trips_from_matched: sequence {j}, position {pos}: "
-                                     f"{exc}") from None
+                    raise ValueError(f"trips_from_matched: sequence {j}, position {pos}: {exc}") from None
             seq = np.array(idx, np.int64)
         else:
             seq = np.asarray(seq, np.int64).ravel()
             bad = np.flatnonzero((seq < 0) | (seq >= net.num_segments))
             if bad.size:
-                raise ValueError(f"trips_from_matched: sequence {j}, position {int(bad[0])}: "
-                                 f"segment index {int(seq[bad[0]])} is not in {net.name}")
+                raise ValueError(
+                    f"trips_from_matched: sequence {j}, position {int(bad[0])}: "
+                    f"segment index {int(seq[bad[0]])} is not in {net.name}"
+                )
         pieces, notes = _clean_one(seq, net, feats, min_moves)
         for piece in pieces:
             routes.append(piece)
             source.append(j)
             who.append(int(drv[j]))
         kept = f"{len(pieces)} trip(s)"
-        report.append(f"sequence {j}: " + ("; ".join(notes) + f" -> {kept}" if notes
-                                           else "unchanged"))
+        report.append(f"sequence {j}: " + ("; ".join(notes) + f" -> {kept}" if notes else "unchanged"))
         changed.append(bool(notes))
     trips = Trips(tuple(routes), np.array(who, np.int64))
     validate_trips(trips, net, feats)

@@ -25,8 +25,7 @@ import numpy as np
 
 from .network import LEFT, RIGHT, UTURN, RoadNetwork
 
-__all__ = ["RouteFeatures", "costs_in_seconds", "route_features", "route_mdp",
-           "seconds_standard_errors"]
+__all__ = ["RouteFeatures", "costs_in_seconds", "route_features", "route_mdp", "seconds_standard_errors"]
 
 SPEED_BINS_KMH = (30.0, 50.0, 70.0)
 SPEED_NAMES = ("speed:<=30", "speed:31-50", "speed:51-70", "speed:>70")
@@ -110,9 +109,16 @@ def _column_blocks(net: RoadNetwork):
     return blocks
 
 
-_ALL_NAMES = {"time", *(f"road:{c}" for c in
-                        ("motorway", "primary", "secondary", "tertiary", "local", "service")),
-              *SPEED_NAMES, *LANE_NAMES, "turn:left", "turn:right", "turn:U-turn", "signal"}
+_ALL_NAMES = {
+    "time",
+    *(f"road:{c}" for c in ("motorway", "primary", "secondary", "tertiary", "local", "service")),
+    *SPEED_NAMES,
+    *LANE_NAMES,
+    "turn:left",
+    "turn:right",
+    "turn:U-turn",
+    "signal",
+}
 
 
 def route_features(net: RoadNetwork) -> RouteFeatures:
@@ -137,9 +143,9 @@ def route_features(net: RoadNetwork) -> RouteFeatures:
         names.append("signal")
         units.append("count")
     feats = np.stack(cols, axis=-1) * mask[..., None]
-    return RouteFeatures(successors=succ, mask=mask, edge=edge,
-                         features=feats.astype(np.float32), names=tuple(names),
-                         units=tuple(units))
+    return RouteFeatures(
+        successors=succ, mask=mask, edge=edge, features=feats.astype(np.float32), names=tuple(names), units=tuple(units)
+    )
 
 
 def route_mdp(feats: RouteFeatures, *, dtype=None):
@@ -161,7 +167,8 @@ def route_mdp(feats: RouteFeatures, *, dtype=None):
         initial=jnp.full((s,), 1.0 / s, dtype),
         action_mask=jnp.asarray(feats.mask),
         features=jnp.asarray(feats.features, dtype),
-        terminal=jnp.zeros((s,), bool))
+        terminal=jnp.zeros((s,), bool),
+    )
 
 
 def costs_in_seconds(weights, feats: RouteFeatures) -> dict:
@@ -175,16 +182,24 @@ def costs_in_seconds(weights, feats: RouteFeatures) -> dict:
     """
     w = np.asarray(weights, np.float64)
     if w.shape != (feats.num_features,):
-        raise ValueError(f"costs_in_seconds: weights have shape {w.shape}, expected "
-                         f"({feats.num_features},) for features {feats.names}")
+        raise ValueError(
+            f"costs_in_seconds: weights have shape {w.shape}, expected "
+            f"({feats.num_features},) for features {feats.names}"
+        )
     for group in feats.identical_columns():
-        warnings.warn(f"costs_in_seconds: features {', '.join(group)} are identical on every move "
-                      f"of this network; only the sum of their costs is determined, the split "
-                      f"between them is arbitrary", UserWarning, stacklevel=2)
+        warnings.warn(
+            f"costs_in_seconds: features {', '.join(group)} are identical on every move "
+            f"of this network; only the sum of their costs is determined, the split "
+            f"between them is arbitrary",
+            UserWarning,
+            stacklevel=2,
+        )
     per_second = w[feats.index("time")] / 60.0
     if not per_second > 0:
-        raise ValueError(f"costs_in_seconds: the time weight is {w[feats.index('time')]:.4g}; "
-                         "it must be positive to express costs in seconds")
+        raise ValueError(
+            f"costs_in_seconds: the time weight is {w[feats.index('time')]:.4g}; "
+            "it must be positive to express costs in seconds"
+        )
     out = {}
     for k, (name, unit) in enumerate(zip(feats.names, feats.units)):
         if name == "time":
@@ -206,12 +221,15 @@ def seconds_standard_errors(weights, covariance, feats: RouteFeatures) -> dict:
     cov = np.asarray(covariance, np.float64)
     K = feats.num_features
     if w.shape != (K,) or cov.shape != (K, K):
-        raise ValueError(f"seconds_standard_errors: weights {w.shape} and covariance {cov.shape} "
-                         f"must be ({K},) and ({K}, {K}) for features {feats.names}")
+        raise ValueError(
+            f"seconds_standard_errors: weights {w.shape} and covariance {cov.shape} "
+            f"must be ({K},) and ({K}, {K}) for features {feats.names}"
+        )
     t = feats.index("time")
     if not w[t] > 0:
-        raise ValueError(f"seconds_standard_errors: the time weight is {w[t]:.4g}; it must be "
-                         "positive to express costs in seconds")
+        raise ValueError(
+            f"seconds_standard_errors: the time weight is {w[t]:.4g}; it must be positive to express costs in seconds"
+        )
     out = {}
     for k, name in enumerate(feats.names):
         if k == t:

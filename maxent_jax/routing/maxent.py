@@ -33,8 +33,16 @@ from .drivers import Trips, route_actions, validate_trips
 from .features import RouteFeatures, route_mdp
 from .network import RoadNetwork
 
-__all__ = ["MaxEntRoutes", "best_routes", "choose_horizon", "fit_maxent", "make_batch",
-           "maxent_covariance", "maxent_log_probs", "route_mdp"]
+__all__ = [
+    "MaxEntRoutes",
+    "best_routes",
+    "choose_horizon",
+    "fit_maxent",
+    "make_batch",
+    "maxent_covariance",
+    "maxent_log_probs",
+    "route_mdp",
+]
 
 
 def choose_horizon(trips: Trips, *, slack: float = 0.25, minimum: int = 4) -> int:
@@ -43,9 +51,15 @@ def choose_horizon(trips: Trips, *, slack: float = 0.25, minimum: int = 4) -> in
     return max(minimum, longest + int(math.ceil(slack * longest)))
 
 
-def make_batch(trips: Trips, net: RoadNetwork, feats: RouteFeatures, *,
-               horizon: int | None = None, slack: float = 0.25,
-               receding: bool = False) -> tuple[Demonstrations, int]:
+def make_batch(
+    trips: Trips,
+    net: RoadNetwork,
+    feats: RouteFeatures,
+    *,
+    horizon: int | None = None,
+    slack: float = 0.25,
+    receding: bool = False,
+) -> tuple[Demonstrations, int]:
     """Validate ``trips`` and pack them as ``Demonstrations`` with ``goals``: ``(demos, T)``.
 
     States `[N, L + 1]` are padded with the destination, actions `[N, L]` with 0, ``lengths``
@@ -59,19 +73,24 @@ def make_batch(trips: Trips, net: RoadNetwork, feats: RouteFeatures, *,
     if T < 1:
         raise ValueError(f"make_batch: horizon must be >= 1, got {T}")
     if T < longest and not receding:
-        raise ValueError(f"make_batch: horizon {T} is shorter than the longest trip "
-                         f"({longest} moves, trip {int(np.argmax(trips.num_steps))})")
+        raise ValueError(
+            f"make_batch: horizon {T} is shorter than the longest trip "
+            f"({longest} moves, trip {int(np.argmax(trips.num_steps))})"
+        )
     n = len(trips)
     states = np.zeros((n, longest + 1), np.int32)
     actions = np.zeros((n, longest), np.int32)
     for i, r in enumerate(trips.routes):
         a = route_actions(r, feats)
         states[i, : r.size] = r
-        states[i, r.size:] = r[-1]
+        states[i, r.size :] = r[-1]
         actions[i, : a.size] = a
-    demos = Demonstrations(jnp.asarray(states), jnp.asarray(actions),
-                           jnp.asarray(trips.num_steps.astype(np.int32)),
-                           goals=jnp.asarray(trips.destinations.astype(np.int32)))
+    demos = Demonstrations(
+        jnp.asarray(states),
+        jnp.asarray(actions),
+        jnp.asarray(trips.num_steps.astype(np.int32)),
+        goals=jnp.asarray(trips.destinations.astype(np.int32)),
+    )
     return demos, T
 
 
@@ -81,9 +100,16 @@ def costs_to_reward(theta, features):
 
 
 # ---------------------------------------------------------------------- the objective
-def objective_fn(net: RoadNetwork, feats: RouteFeatures, trips: Trips, *,
-                 horizon: int | None = None, boundary: Literal["goal", "shortest_path"] = "goal",
-                 receding: bool = False, **core_options):
+def objective_fn(
+    net: RoadNetwork,
+    feats: RouteFeatures,
+    trips: Trips,
+    *,
+    horizon: int | None = None,
+    boundary: Literal["goal", "shortest_path"] = "goal",
+    receding: bool = False,
+    **core_options,
+):
     """``(value_and_grad(theta), T)``: the mean train log-probability and its gradient.
 
     :func:`maxent_jax.log_likelihood` of the trips (``method="ziebart2008"``, the destinations
@@ -106,15 +132,22 @@ def objective_fn(net: RoadNetwork, feats: RouteFeatures, trips: Trips, *,
 
     def objective(theta, mdp, states, actions, lengths):
         d = Demonstrations(states, actions, lengths, goals=goals)
-        return log_likelihood(mdp, costs_to_reward(theta, mdp.features), d, horizon=T,
-                              method="ziebart2008", boundary=boundary, receding=receding,
-                              **core_options)
+        return log_likelihood(
+            mdp,
+            costs_to_reward(theta, mdp.features),
+            d,
+            horizon=T,
+            method="ziebart2008",
+            boundary=boundary,
+            receding=receding,
+            **core_options,
+        )
 
     grad_fn = jax.jit(jax.value_and_grad(objective))
 
     def value_and_grad(theta):
-        return grad_fn(jnp.asarray(theta, mdp.features.dtype), mdp, demos.states,
-                       demos.actions, demos.lengths)
+        return grad_fn(jnp.asarray(theta, mdp.features.dtype), mdp, demos.states, demos.actions, demos.lengths)
+
     return value_and_grad, T
 
 
@@ -141,10 +174,22 @@ def initial_costs(feats: RouteFeatures, *, per_minute: float = 10.0) -> np.ndarr
     return theta
 
 
-def fit_maxent(net: RoadNetwork, feats: RouteFeatures, trips: Trips, *, steps: int = 100,
-               optimizer: Literal["lbfgs", "adam"] = "lbfgs", learning_rate: float = 0.2, l2: float = 1e-3,
-               horizon: int | None = None, boundary: Literal["goal", "shortest_path"] = "goal", receding: bool = False,
-               theta0=None, progress=None, **core_options) -> MaxEntRoutes:
+def fit_maxent(
+    net: RoadNetwork,
+    feats: RouteFeatures,
+    trips: Trips,
+    *,
+    steps: int = 100,
+    optimizer: Literal["lbfgs", "adam"] = "lbfgs",
+    learning_rate: float = 0.2,
+    l2: float = 1e-3,
+    horizon: int | None = None,
+    boundary: Literal["goal", "shortest_path"] = "goal",
+    receding: bool = False,
+    theta0=None,
+    progress=None,
+    **core_options,
+) -> MaxEntRoutes:
     """Maximise the mean log-probability of ``trips`` (L2 ``l2``) over the costs.
 
     The objective is :func:`maxent_jax.log_likelihood` with the trips' destinations as goals
@@ -162,29 +207,58 @@ def fit_maxent(net: RoadNetwork, feats: RouteFeatures, trips: Trips, *, steps: i
     if optimizer not in OPTIMIZERS:  # the names maxent_jax.fit takes too
         raise ValueError(f"fit_maxent: optimizer must be one of {OPTIMIZERS}, got {optimizer!r}")
     if receding and horizon is None:
-        raise ValueError("fit_maxent: receding=True (RHIP) needs the planning horizon H as "
-                         "horizon=")
-    value_and_grad, T = objective_fn(net, feats, trips, horizon=horizon, boundary=boundary,
-                                     receding=receding, **core_options)
-    return fit_objective(value_and_grad, T, feats, steps=steps, optimizer=optimizer,
-                         learning_rate=learning_rate, l2=l2, boundary=boundary,
-                         receding=receding, theta0=theta0, progress=progress)
+        raise ValueError("fit_maxent: receding=True (RHIP) needs the planning horizon H as horizon=")
+    value_and_grad, T = objective_fn(
+        net, feats, trips, horizon=horizon, boundary=boundary, receding=receding, **core_options
+    )
+    return fit_objective(
+        value_and_grad,
+        T,
+        feats,
+        steps=steps,
+        optimizer=optimizer,
+        learning_rate=learning_rate,
+        l2=l2,
+        boundary=boundary,
+        receding=receding,
+        theta0=theta0,
+        progress=progress,
+    )
 
 
-def fit_objective(value_and_grad, T: int, feats: RouteFeatures, *, steps: int = 100,
-                  optimizer: Literal["lbfgs", "adam"] = "lbfgs", learning_rate: float = 0.2, l2: float = 1e-3,
-                  boundary: Literal["goal", "shortest_path"] = "goal", receding: bool = False, theta0=None,
-                  progress=None) -> MaxEntRoutes:
+def fit_objective(
+    value_and_grad,
+    T: int,
+    feats: RouteFeatures,
+    *,
+    steps: int = 100,
+    optimizer: Literal["lbfgs", "adam"] = "lbfgs",
+    learning_rate: float = 0.2,
+    l2: float = 1e-3,
+    boundary: Literal["goal", "shortest_path"] = "goal",
+    receding: bool = False,
+    theta0=None,
+    progress=None,
+) -> MaxEntRoutes:
     """:func:`fit_maxent` on an objective from :func:`objective_fn` (reuses its compilation)."""
     theta = initial_costs(feats) if theta0 is None else np.asarray(theta0, float_dtype())
-    theta, vals, norms = minimize(value_and_grad, theta, optimizer=optimizer, steps=steps,
-                                  learning_rate=learning_rate, l2=l2, progress=progress)
+    theta, vals, norms = minimize(
+        value_and_grad, theta, optimizer=optimizer, steps=steps, learning_rate=learning_rate, l2=l2, progress=progress
+    )
     return MaxEntRoutes(theta, T, vals, norms, boundary, receding)
 
 
-def maxent_log_probs(theta, feats: RouteFeatures, net: RoadNetwork, trips: Trips, *,
-                     horizon: int | None = None, boundary: Literal["goal", "shortest_path"] = "goal",
-                     receding: bool = False, **core_options) -> np.ndarray:
+def maxent_log_probs(
+    theta,
+    feats: RouteFeatures,
+    net: RoadNetwork,
+    trips: Trips,
+    *,
+    horizon: int | None = None,
+    boundary: Literal["goal", "shortest_path"] = "goal",
+    receding: bool = False,
+    **core_options,
+) -> np.ndarray:
     """`[N]` log P(route | destination) of ``trips`` under costs ``theta``.
 
     :func:`maxent_jax.trajectory_log_probs` of the trips as goal-conditioned demonstrations
@@ -195,14 +269,25 @@ def maxent_log_probs(theta, feats: RouteFeatures, net: RoadNetwork, trips: Trips
     demos, T = make_batch(trips, net, feats, horizon=horizon, receding=receding)
     mdp = route_mdp(feats)
     reward = costs_to_reward(jnp.asarray(theta, mdp.features.dtype), mdp.features)
-    return np.asarray(trajectory_log_probs(mdp, reward, demos, horizon=T, method="ziebart2008",
-                                           boundary=boundary, receding=receding,
-                                           **core_options))
+    return np.asarray(
+        trajectory_log_probs(
+            mdp, reward, demos, horizon=T, method="ziebart2008", boundary=boundary, receding=receding, **core_options
+        )
+    )
 
 
-def maxent_covariance(theta, feats: RouteFeatures, net: RoadNetwork, trips: Trips, *,
-                      horizon: int | None = None, l2: float = 1e-3, boundary: Literal["goal", "shortest_path"] = "goal",
-                      receding: bool = False, **core_options) -> np.ndarray:
+def maxent_covariance(
+    theta,
+    feats: RouteFeatures,
+    net: RoadNetwork,
+    trips: Trips,
+    *,
+    horizon: int | None = None,
+    l2: float = 1e-3,
+    boundary: Literal["goal", "shortest_path"] = "goal",
+    receding: bool = False,
+    **core_options,
+) -> np.ndarray:
     """`[K, K]` covariance of the fitted costs ``theta``: the inverse observed information.
 
     ``maxent_jax._inference.covariance`` (the matrix behind :func:`maxent_jax.standard_errors`)
@@ -220,9 +305,17 @@ def maxent_covariance(theta, feats: RouteFeatures, net: RoadNetwork, trips: Trip
         demos, T = make_batch(trips, net, feats, horizon=horizon, receding=receding)
         mdp = route_mdp(feats, dtype=jnp.float64)
         cov, _, _ = _inference.covariance(
-            mdp, demos, jnp.asarray(theta, jnp.float64), horizon=T, method="ziebart2008",
-            boundary=boundary, receding=receding, reward_model=_costs_reward, l2=float(l2),
-            **core_options)
+            mdp,
+            demos,
+            jnp.asarray(theta, jnp.float64),
+            horizon=T,
+            method="ziebart2008",
+            boundary=boundary,
+            receding=receding,
+            reward_model=_costs_reward,
+            l2=float(l2),
+            **core_options,
+        )
     return cov
 
 
@@ -234,6 +327,7 @@ def _costs_reward(theta, features):  # one function object, so repeated calls hi
 def greedy_path(successors, policy, origin, goal):
     """`[T + 1]` states of a rollout of the one-hot time-indexed ``policy`` `[T, S, A]`
     from ``origin`` (it stays at ``goal`` once there)."""
+
     def step(s, pi_t):
         nxt = successors[s, jnp.argmax(pi_t[s])]
         nxt = jnp.where(s == goal, s, nxt)
@@ -273,9 +367,15 @@ def planned_routes(feats: RouteFeatures, cost_sa, origins, goals, *, horizon: in
     """
     mdp = route_mdp(feats)
     goals = np.asarray(goals)
-    paths = np.asarray(_planned_paths(mdp, jnp.asarray(cost_sa, mdp.features.dtype),
-                                      jnp.asarray(origins, jnp.int32),
-                                      jnp.asarray(goals, jnp.int32), horizon=int(horizon)))
+    paths = np.asarray(
+        _planned_paths(
+            mdp,
+            jnp.asarray(cost_sa, mdp.features.dtype),
+            jnp.asarray(origins, jnp.int32),
+            jnp.asarray(goals, jnp.int32),
+            horizon=int(horizon),
+        )
+    )
     return tuple(trim_at_goal(p, int(g)) for p, g in zip(paths, goals))
 
 

@@ -26,17 +26,16 @@ def route_match(demonstrated: np.ndarray, predicted: np.ndarray, length: np.ndar
     return float(length[demo[shared]].sum() / length[demo].sum())
 
 
-def route_matches(demonstrated: Sequence[np.ndarray], predicted: Sequence[np.ndarray],
-                  net: RoadNetwork) -> np.ndarray:
+def route_matches(demonstrated: Sequence[np.ndarray], predicted: Sequence[np.ndarray], net: RoadNetwork) -> np.ndarray:
     """`[N]` route_match of each trip."""
     if len(demonstrated) != len(predicted):
-        raise ValueError(f"route_matches: {len(demonstrated)} demonstrated routes but "
-                         f"{len(predicted)} predicted routes")
+        raise ValueError(
+            f"route_matches: {len(demonstrated)} demonstrated routes but {len(predicted)} predicted routes"
+        )
     return np.array([route_match(d, p, net.length) for d, p in zip(demonstrated, predicted)])
 
 
-def summarize(matches: np.ndarray, log_probs: np.ndarray | None = None, *,
-              threshold: float = 0.9) -> dict:
+def summarize(matches: np.ndarray, log_probs: np.ndarray | None = None, *, threshold: float = 0.9) -> dict:
     """``{"match": %, "above90": %, "log_prob": mean or None}`` (percentages 0..100)."""
     matches = np.asarray(matches, float)
     return {

@@ -37,10 +37,12 @@ def plot_routes(net: RoadNetwork, routes: dict, path: str, *, title: str = "") -
     ax = fig.subplots()
     from matplotlib.collections import LineCollection
 
-    ax.add_collection(LineCollection(_lines(net, range(net.num_segments)), colors="0.8",
-                                     linewidths=0.6))
-    styles = [dict(color="tab:blue", lw=5, alpha=0.6), dict(color="tab:red", lw=2, ls="--"),
-              dict(color="tab:green", lw=1.5, ls=":")]
+    ax.add_collection(LineCollection(_lines(net, range(net.num_segments)), colors="0.8", linewidths=0.6))
+    styles = [
+        dict(color="tab:blue", lw=5, alpha=0.6),
+        dict(color="tab:red", lw=2, ls="--"),
+        dict(color="tab:green", lw=1.5, ls=":"),
+    ]
     for (label, route), style in zip(routes.items(), styles):
         lines = _lines(net, route)
         ax.plot([], [], label=label, **style)
@@ -66,8 +68,7 @@ def plot_destination_accuracy(result: dict, path: str, *, title: str = "") -> No
     ax = fig.subplots()
     x = 100 * np.asarray(result["fractions"])
     ax.plot(x, 100 * np.asarray(result["maxent"]), "o-", label="MaxEnt posterior (top-1)")
-    ax.plot(x, 100 * np.asarray(result["mean_true_probability"]), "s--",
-            label="MaxEnt P(true destination)")
+    ax.plot(x, 100 * np.asarray(result["mean_true_probability"]), "s--", label="MaxEnt P(true destination)")
     ax.plot(x, 100 * np.asarray(result["prior"]), "k:", label="prior only (top-1)")
     ax.set_xlabel("% of route observed")
     ax.set_ylabel("%")
@@ -85,19 +86,16 @@ def plot_rhip(results: dict, path: str, *, title: str = "") -> None:
     ``results``: ``{map name: rows of experiments.routes.rhip_sweep}``. RHIP rows sit at their
     H; MaxEnt++ (H = inf) at the right end; plain MaxEnt as a dashed level per map.
     """
-    finite = sorted({r["H"] for rows in results.values() for r in rows
-                     if r["receding"] and r["H"] is not None})
+    finite = sorted({r["H"] for rows in results.values() for r in rows if r["receding"] and r["H"] is not None})
     x_inf = (finite[-1] * 2.5) if finite else 1.0
     fig = _figure(figsize=(11, 4.2))
     ax1, ax2 = fig.subplots(1, 2)
     for k, (name, rows) in enumerate(results.items()):
         color = f"C{k}"
-        pts = sorted((r["H"] if r["receding"] else x_inf, r) for r in rows
-                     if r["boundary"] == "shortest_path")
+        pts = sorted((r["H"] if r["receding"] else x_inf, r) for r in rows if r["boundary"] == "shortest_path")
         xs = [x for x, _ in pts]
         ax1.plot(xs, [r["match"] for _, r in pts], "o-", color=color, label=name)
-        ax2.plot(xs, [1e3 * r["fit_cpu_per_evaluation_s"] for _, r in pts], "o-", color=color,
-                 label=name)
+        ax2.plot(xs, [1e3 * r["fit_cpu_per_evaluation_s"] for _, r in pts], "o-", color=color, label=name)
         for r in rows:
             if r["boundary"] == "goal":
                 ax1.axhline(r["match"], color=color, ls="--", lw=1)
