@@ -278,7 +278,17 @@ np.save(sys.argv[1], np.asarray(policy))
 """
 
 
-def test_the_fallback_warning_names_the_users_line(fake, tmp_path):
+def _jnp_policy(monkeypatch):
+    """The user scripts' policy as XLA computes it without the kernels, here (the child processes
+    inherit this process's compiler settings, so the two are the same program)."""
+    import maxent_jax as mj
+
+    monkeypatch.setenv("MAXENT_JAX_NATIVE", "0")
+    mdp = mj.SparseMDP(np.array([[[0], [1]], [[1], [0]]]), np.ones((2, 2, 1)), initial=np.array([1.0, 0.0]))
+    return np.asarray(jax.jit(lambda r: mj.soft_value_iteration(mdp, r, horizon=3).policy)(jnp.array([0.0, 1.0])))
+
+
+def test_the_fallback_warning_names_the_users_line(fake, tmp_path, monkeypatch):
     """In a fresh process with a compiler that fails: one RuntimeWarning, attributed to the user's
     line that ran the jitted function (not maxent_jax's or jax's), and XLA's result."""
     script = tmp_path / "user.py"
@@ -290,12 +300,10 @@ def test_the_fallback_warning_names_the_users_line(fake, tmp_path):
     assert (Path(filename).resolve(), lineno, category) == (script.resolve(), line, "RuntimeWarning")
     assert "the compiler failed" in message and str(fake.path) in message
     assert "building the native CPU kernels with" in run.stderr  # the one-line note of the build
-    off = _run_python([str(script), str(tmp_path / "q.npy")], dict(os.environ, MAXENT_JAX_NATIVE="0"), tmp_path)
-    assert off.returncode == 0, off.stderr[-3000:]
-    np.testing.assert_array_equal(np.load(tmp_path / "p.npy"), np.load(tmp_path / "q.npy"))
+    np.testing.assert_array_equal(np.load(tmp_path / "p.npy"), _jnp_policy(monkeypatch))
 
 
-def test_warnings_as_errors_do_not_break_the_users_jit(fake, tmp_path):
+def test_warnings_as_errors_do_not_break_the_users_jit(fake, tmp_path, monkeypatch):
     """``python -W error``: the fallback's warning would raise inside the lowering rule; it is
     printed instead, and the jitted function returns XLA's result."""
     script = tmp_path / "user.py"
@@ -312,9 +320,7 @@ def test_warnings_as_errors_do_not_break_the_users_jit(fake, tmp_path):
     assert run.returncode == 0, run.stderr[-3000:]
     assert "building the native CPU soft-backup kernels failed" in run.stderr
     assert "warnings are errors" in run.stderr
-    off = _run_python([str(script), str(tmp_path / "q.npy")], dict(os.environ, MAXENT_JAX_NATIVE="0"), tmp_path)
-    assert off.returncode == 0, off.stderr[-3000:]
-    np.testing.assert_array_equal(np.load(tmp_path / "p.npy"), np.load(tmp_path / "q.npy"))
+    np.testing.assert_array_equal(np.load(tmp_path / "p.npy"), _jnp_policy(monkeypatch))
 
 
 @pytest.mark.skipif(_kernels.compiler() is None, reason="no C++ compiler here: nothing is built")
