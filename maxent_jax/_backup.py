@@ -545,7 +545,9 @@ def _vjp_tangent(
     clamped, pm = q <= V.IMPOSSIBLE, col(pmask)
     live = pm & ~clamped
     x = jnp.where(pm, jnp.where(clamped, V.NEG, q), -jnp.inf)
-    # the reductions over the actions as A - 1 elementwise ops (see max_exps_and_total)
+    # the reductions over the actions as A - 1 elementwise ops, as max_exps_and_total does them, on
+    # the stacked [A, ...] array: splitting it into max_exps_and_total's list and stacking the
+    # exponentials back cost ~20% of a single Hessian (3.5 s against 4.3 s, S = 4096)
     m = x[0]
     for a in range(1, A):
         m = jnp.maximum(m, x[a])
