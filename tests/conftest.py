@@ -15,16 +15,20 @@ import os
 #   emitted kernels (level 0, no expensive passes); XLA's own HLO passes (fusion, simplification)
 #   still run. The kernels then run slower, so the few tests whose time is running, not
 #   compiling, are marked ``llvm_optimized`` and compile with jax's defaults (see ``llvm_level``).
-# * XLA:CPU's older loop emitters instead of its MLIR fusion emitters
-#   (``--xla_cpu_use_fusion_emitters=false``): an XLA flag, and XLA aborts the process on a flag it
-#   does not know (one that is removed, or one an older jaxlib never had), so a one-line program is
-#   first compiled with it in a subprocess and the flag is set only where that succeeds.
+# * two XLA:CPU flags: its older loop emitters instead of its MLIR fusion emitters
+#   (``--xla_cpu_use_fusion_emitters=false``), and LLVM's code generated as one module, not split
+#   into parts compiled on a thread pool (``--xla_cpu_parallel_codegen_split_count=1``): with both
+#   cores busy with a test each, the split only adds work (-22% compile CPU time over 18 small
+#   likelihood, gradient and Hessian programs, three runs each way). XLA aborts the process on a
+#   flag it does not know (one that is removed, or one an older jaxlib never had), so a one-line
+#   program is first compiled with each in a subprocess and a flag is set only where that succeeds.
 # A user's own setting of either is kept. Both are set before jax creates its CPU backend (it
 # reads XLA_FLAGS then); the probe runs once per test run (xdist's controller loads this file
 # first, its workers inherit os.environ with the result).
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
-_FUSION_FLAG = "--xla_cpu_use_fusion_emitters"
+# the XLA flags the suite sets where XLA takes them (their names, and the value set)
+XLA_TEST_FLAGS = {"--xla_cpu_use_fusion_emitters": "false", "--xla_cpu_parallel_codegen_split_count": "1"}
 _PROBED = "MAXENT_JAX_TESTS_XLA_FLAGS_PROBED"
 
 
@@ -43,8 +47,11 @@ def _xla_accepts(flag: str) -> bool:
 
 if _PROBED not in os.environ:
     os.environ[_PROBED] = "1"
-    if _FUSION_FLAG not in os.environ.get("XLA_FLAGS", "") and _xla_accepts(f"{_FUSION_FLAG}=false"):
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_FUSION_FLAG}=false").strip()
+    wanted = [f"{k}={v}" for k, v in XLA_TEST_FLAGS.items() if k not in os.environ.get("XLA_FLAGS", "")]
+    # both in one probe where XLA takes both (the usual case), else each on its own
+    taken = wanted if wanted and _xla_accepts(" ".join(wanted)) else [f for f in wanted if _xla_accepts(f)]
+    if taken:
+        os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), *taken]).strip()
 
 # One run's processes (pytest-xdist's workers, and the subprocesses and notebook kernels the tests
 # start, which inherit os.environ) share jax's persistent compilation cache, in a directory made

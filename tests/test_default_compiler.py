@@ -1,9 +1,10 @@
 """The engine under XLA's own compiler settings, the code a user's process runs.
 
-The suite compiles with cheaper settings than a user gets (tests/conftest.py: LLVM level 0 and
-XLA:CPU's older loop emitters, chosen for compile time). This test runs a few core computations
-in a fresh process whose XLA_FLAGS carry neither setting (XLA's defaults: level 3, fusion
-emitters), in float64 and in float32, and compares them with the same computations compiled here:
+The suite compiles with cheaper settings than a user gets (tests/conftest.py: LLVM level 0,
+XLA:CPU's older loop emitters, unsplit code generation, chosen for compile time). This test runs a
+few core computations in a fresh process whose XLA_FLAGS carry none of these settings (XLA's
+defaults: level 3, fusion emitters, split code generation), in float64 and in float32, and
+compares them with the same computations compiled here:
 
 * float64 there vs float64 here: two builds of one computation, equal to 1e-10;
 * float32 there (the default dtype) vs float64 here: the float32 tolerance below.
@@ -29,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import maxent_jax as mj
+from conftest import XLA_TEST_FLAGS
 
 TESTS = pathlib.Path(__file__).resolve().parent
 S, A, K, T = 10, 3, 3, 8
@@ -122,9 +124,9 @@ print(json.dumps(dict(f64=f64, f32=t.compute())))
 
 def test_default_compiler_settings_give_the_suites_values(x64):
     env = dict(os.environ)
-    flags = re.sub(
-        r"--xla_backend_optimization_level=\S+|--xla_cpu_use_fusion_emitters=\S+", "", env.get("XLA_FLAGS", "")
-    )
+    # without the suite's XLA flags (tests/conftest.py) and level
+    names = ["--xla_backend_optimization_level", *XLA_TEST_FLAGS]
+    flags = re.sub("|".join(re.escape(n) + r"=\S+" for n in names), "", env.get("XLA_FLAGS", ""))
     env["XLA_FLAGS"] = " ".join(flags.split())
     env["JAX_PLATFORMS"] = env.get("JAX_PLATFORMS", "cpu")
     env.pop("JAX_DISABLE_MOST_OPTIMIZATIONS", None)  # the suite's own setting (tests/conftest.py)
