@@ -45,6 +45,11 @@ MUST_HAVE_EXAMPLES = (
     "linear_reward",
 )
 
+# the tests that read the built site share one worker (pyproject.toml: --dist loadgroup), so the
+# site (a strict build that executes the quickstart notebook) is built once per run, not once
+# per worker
+needs_site = pytest.mark.xdist_group("docs_site")
+
 
 @pytest.fixture(scope="module")
 def site(tmp_path_factory):
@@ -75,6 +80,7 @@ def site(tmp_path_factory):
     return out
 
 
+@needs_site
 def test_docs_build_strict(site):
     assert (site / "index.html").exists()
     assert (site / "reference" / "index.html").exists()
@@ -85,6 +91,7 @@ def _reference_ids(site) -> set[str]:
     return set(re.findall(r'id="(maxent_jax(?:\.\w+)*)"', html))
 
 
+@needs_site
 def test_reference_names_every_public_object(site):
     """Each name of each public module's __all__ has an entry: under that module's path, or under
     another public module that exports the same object (``maxent_jax.fit`` for
@@ -106,6 +113,7 @@ def test_reference_names_every_public_object(site):
     assert not missing, f"not in the API reference (docs/reference/*.md): {missing}"
 
 
+@needs_site
 def test_docstring_cross_references_are_links(site):
     """:class:`Demonstrations` in fit's docstring (docs/_ext/sphinx_roles.py) is a link to its
     entry, not inline code."""

@@ -1,20 +1,20 @@
 """Tests for maxent_jax.sharding.
 
-The multi-device checks run in one subprocess with ``XLA_FLAGS=--xla_force_host_platform_device_count=8``
-(the flag must be set before jax initialises its CPU backend), in float64, and compare every
+The multi-device checks run in a subprocess with ``XLA_FLAGS=--xla_force_host_platform_device_count=8``
+(the flag must be set before jax initialises its CPU backend; tests/eight_devices.py runs them
+with tests/test_sharding_placement.py's in one), in float64, and compare every
 sharded result with the same computation on one device at 1e-10: the two paths differ only in
 reduction order, which float64 leaves at ~1e-16 relative on any CPU (a float32 comparison of five
 Adam steps failed on an AVX2-only CPU at rtol 1e-5).
 """
 
 import os
-import subprocess
-import sys
 import textwrap
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import eight_devices
 import pytest
 
 import maxent_jax as mj
@@ -137,17 +137,13 @@ EIGHT_DEVICES = textwrap.dedent(
 )
 
 
+eight_devices.register("test_sharding", EIGHT_DEVICES)
+
+
 @pytest.mark.slow
+@pytest.mark.xdist_group(eight_devices.GROUP)
 def test_eight_devices_equal_one_device():
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8"
-    env["JAX_PLATFORMS"] = "cpu"
-    env["PYTHONPATH"] = REPO + os.pathsep + env.get("PYTHONPATH", "")
-    proc = subprocess.run(
-        [sys.executable, "-c", EIGHT_DEVICES], capture_output=True, text=True, env=env, cwd=REPO, timeout=600
-    )
-    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-6000:]
-    assert "ALL OK" in proc.stdout
+    assert "ALL OK" in eight_devices.run("test_sharding")
 
 
 # ----------------------------------------------------------------------------------------------

@@ -14,17 +14,16 @@ rows, the value vector gathered ``[M, S]``), and for a chunk of destinations on 
 graph (values ``[S, G]``: each device its rows of every column). Goal sharding (``mesh=`` with destinations) runs the
 kernels on each device's own destinations, with no all-gather of the MDP or of values.
 
-The checks run in one subprocess (``XLA_FLAGS`` must name the device count before jax starts its
-CPU backend). The per-action threshold (``mdp.PER_ACTION_MIN_ELEMENTS``) is lowered there so
+The checks run in a subprocess (``XLA_FLAGS`` must name the device count before jax starts its
+CPU backend; tests/eight_devices.py runs them with tests/test_sharding.py's in one). The per-action threshold (``mdp.PER_ACTION_MIN_ELEMENTS``) is lowered there so
 that the likelihood's value and reverse kernels run at S = 1024, which keeps the compile short.
 """
 
 import math
 import os
-import subprocess
-import sys
 import textwrap
 
+import eight_devices
 import pytest
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -169,25 +168,16 @@ EIGHT_DEVICES = textwrap.dedent(
 )
 
 
-def _run(script):
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8"
-    env["JAX_PLATFORMS"] = "cpu"
-    env.pop("MAXENT_JAX_NATIVE", None)
-    env["PYTHONPATH"] = REPO + os.pathsep + env.get("PYTHONPATH", "")
-    return subprocess.run(
-        [sys.executable, "-c", script], capture_output=True, text=True, env=env, cwd=REPO, timeout=600, check=False
-    )
+eight_devices.register("test_sharding_placement", EIGHT_DEVICES)
 
 
+@pytest.mark.xdist_group(eight_devices.GROUP)
 def test_state_sharded_kernels_run_on_each_devices_rows():
     from maxent_jax import _kernels
 
     if not _kernels.available():
         pytest.skip("the native kernels are off or have no compiler here")
-    proc = _run(EIGHT_DEVICES)
-    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-6000:]
-    assert "ALL OK" in proc.stdout
+    assert "ALL OK" in eight_devices.run("test_sharding_placement")
 
 
 def test_placement_check_fails_on_replicated_kernels():
