@@ -1,11 +1,11 @@
 """Native CPU kernels, built from the C++ sources beside this file with the system's compiler.
 
 Why: XLA:CPU runs reverse mode of a per-action soft backup as ~17 loops over the states per step
-(benchmarks/README.md, round 5); ``soft_backup.cc`` does the same arithmetic in one pass. Each
+(benchmarks/hotspots.py); ``soft_backup.cc`` does the same arithmetic in one pass. Each
 kernel is the CPU lowering of a JAX primitive (``maxent_jax/_backup.py``, ``maxent_jax/_push.py``)
 whose jnp computation stays its reference and its lowering on other backends, under
 ``jax.export`` and wherever the kernel cannot run. They run in chunks of states on XLA's CPU
-threads (``MAXENT_JAX_THREADS`` caps them; rounds 7 and 8).
+threads (``MAXENT_JAX_THREADS`` caps them).
 
 The library is compiled at first use (once per machine and compiler; the time is in
 docs/api.md) into a cache directory (``$MAXENT_JAX_CACHE``, else ``$XDG_CACHE_HOME/maxent_jax`` or
