@@ -60,7 +60,11 @@ def test_notebook_runs_top_to_bottom(path, monkeypatch):
     if path.name in RUNTIME_BOUND:
         monkeypatch.setenv("JAX_DISABLE_MOST_OPTIMIZATIONS", "0")
     nb = nbformat.read(path, as_version=4)
-    client = NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(path.parent)}})
+    # startup_timeout: a kernel starting on a loaded 2-core machine (both workers busy) missed
+    # nbclient's default 60 s once
+    client = NotebookClient(
+        nb, timeout=600, startup_timeout=300, kernel_name="python3", resources={"metadata": {"path": str(path.parent)}}
+    )
     client.execute()  # raises CellExecutionError, naming the cell, on any error
     code_cells = [c for c in nb.cells if c.cell_type == "code"]
     assert code_cells, f"{path.name} has no code cells"
