@@ -1,8 +1,9 @@
 """The checks on 8 simulated CPU devices (tests/test_sharding.py, tests/test_sharding_placement.py)
 run in one subprocess: ``XLA_FLAGS`` must name the device count before jax starts its CPU backend,
 so each such check needs a fresh process, and one process for all of them starts python, imports
-jax and builds the 8-device backend once (each check's script runs in its own namespace, in the
-order the modules registered them; a failing script does not stop the next).
+jax and builds the 8-device backend once. Each check's script runs in its own namespace, in the
+order of their names (a script may set module state, e.g. test_sharding_placement's lowered
+per-action threshold, for the ones after it); a failing script does not stop the next.
 
 The tests that read these results share one pytest-xdist worker (``xdist_group("eight_devices")``),
 so the subprocess runs once per test run.
@@ -63,7 +64,7 @@ def _run_all(names: tuple[str, ...]) -> tuple[dict, str]:
 def run(name: str) -> str:
     """The stdout of the registered script ``name``, run with every other registered one in one
     8-device subprocess; fails the calling test with the script's traceback if it raised."""
-    results, log = _run_all(tuple(SCRIPTS))
+    results, log = _run_all(tuple(sorted(SCRIPTS)))
     assert name in results, f"the 8-device subprocess did not run {name}: {log}"
     ok, out = results[name]
     assert ok, f"{name} failed on 8 devices:\n{out[-8000:]}"

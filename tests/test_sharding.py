@@ -8,7 +8,6 @@ reduction order, which float64 leaves at ~1e-16 relative on any CPU (a float32 c
 Adam steps failed on an AVX2-only CPU at rtol 1e-5).
 """
 
-import os
 import textwrap
 
 import jax
@@ -20,7 +19,6 @@ import pytest
 import maxent_jax as mj
 from maxent_jax import sharding
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 EIGHT_DEVICES = textwrap.dedent(
     r"""

@@ -15,18 +15,16 @@ graph (values ``[S, G]``: each device its rows of every column). Goal sharding (
 kernels on each device's own destinations, with no all-gather of the MDP or of values.
 
 The checks run in a subprocess (``XLA_FLAGS`` must name the device count before jax starts its
-CPU backend; tests/eight_devices.py runs them with tests/test_sharding.py's in one). The per-action threshold (``mdp.PER_ACTION_MIN_ELEMENTS``) is lowered there so
-that the likelihood's value and reverse kernels run at S = 1024, which keeps the compile short.
+CPU backend; tests/eight_devices.py runs them after tests/test_sharding.py's, in one). The
+per-action threshold (``mdp.PER_ACTION_MIN_ELEMENTS``) is lowered there so that the likelihood's
+value and reverse kernels run at S = 1024, which keeps the compile short.
 """
 
 import math
-import os
 import textwrap
 
 import eight_devices
 import pytest
-
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def check_placement(hlo, S, n, kinds, dtype, value=None):
