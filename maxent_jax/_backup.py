@@ -21,8 +21,9 @@ into a scratch cotangent that the lowering adds as a third output).
 ``backup_jvp`` and ``backup_vjp`` are each other's transpose. Their batching (``vmap``) rules run
 the kernels on the batch (below). For the second order (``hessian``, ``jacfwd`` of ``grad``), the
 JVPs of ``backup_value`` and ``backup_vjp`` keep the native kernels for their primal and compute
-their tangents from ``backup_jvp`` and the push kernel; the other JVPs differentiate the jnp
-definitions (:func:`plain_soft_value`, ``jax.jvp`` / ``jax.vjp`` of it). Those definitions are also
+their tangents on kernels too: ``backup_jvp``, and ``backup_vjp_tangent`` (a fifth primitive,
+the reverse step's tangent, on K tangent columns at once: ``hessian``'s); the other JVPs
+differentiate the jnp definitions (:func:`plain_soft_value`, ``jax.jvp`` / ``jax.vjp`` of it). Those definitions are also
 the primitives' lowering wherever the kernels do not run (other backends, a dtype other than float32 /
 float64, more than 8 actions or 16 successors, ``MAXENT_JAX_NATIVE=0``, no compiler) and the
 reference that tests/test_backup.py checks the kernels against. The tangents in the discount, the
@@ -577,6 +578,117 @@ def _vjp_tangent(
     return d_ct_v.astype(v_next.dtype), d_ct_reward.astype(reward.dtype)
 
 
+# The reverse step's tangent on the native kernel (``MjSoftBackupVjpTangent*``): the primitive
+# ``backup_vjp_tangent(ct, v_next, reward, discount, succ, prob, pmask, terminal, dct, dv_next,
+# dreward)`` -> (d ct_v_next, d ct_reward), :func:`_vjp_tangent` for one element. Its static
+# ``cols`` (True once a ``jax.vmap`` batches only the tangents: ``jacfwd``'s and ``hessian``'s
+# columns) gives the three tangents and both outputs an axis of K columns after the batch's
+# (``[N, K, ...]``), which share the element's primal step: the kernel computes a state's softmax
+# once for all K columns, where the jnp form under two ``vmap``s recomputes and re-lays it out per
+# column. Values ``[R]`` only (destinations' ``[R, G]`` keep the jnp form); under SPMD sharding and
+# for ``jax.export`` it lowers the jnp form (which XLA's partitioner splits).
+def _plain_tangent(ct, v_next, reward, discount, succ, prob, pmask, terminal, dct, dv_next, dreward, *, causal, cols):
+    f = functools.partial(_vjp_tangent, causal=causal)
+    if cols:
+        f = jax.vmap(f, in_axes=(None,) * 8 + (0, 0, 0))
+    return list(f(ct, v_next, reward, discount, succ, prob, pmask, terminal, dct, dv_next, dreward))
+
+
+def _tangent_abstract_eval(*args, causal, cols, batch=()):
+    del causal
+    b = _flags(batch, len(args))
+    v, r, dct = _element(args[1], b[1]), _element(args[2], b[2]), _element(args[8], b[8])
+    lead = dct.shape[:1] if cols else ()
+    return _prefix(
+        b, [jax.core.ShapedArray(lead + v.shape, v.dtype), jax.core.ShapedArray(lead + r.shape, r.dtype)], args
+    )
+
+
+_tangent_p = Primitive("maxent_soft_backup_vjp_tangent")
+_tangent_p.multiple_results = True
+_tangent_p.def_impl(_with_batch(_plain_tangent))
+_tangent_p.def_abstract_eval(_tangent_abstract_eval)
+_plain_tangent_lowering = mlir.lower_fun(_with_batch(_plain_tangent), multiple_results=True)
+mlir.register_lowering(_tangent_p, _plain_tangent_lowering)
+
+
+def _tangent_lowering_cpu(ctx, *args, causal, cols, batch=()):
+    flags = _flags(batch, len(args))
+    el = [_element(a, f) for a, f in zip(ctx.avals_in, flags)]
+    ct, v, r, discount, succ, prob, pmask, terminal, dct, dv, dr = el
+    k = dct.shape[0] if cols else 1
+    lead = (k,) if cols else ()
+    if (
+        native_lowering_on(ctx)
+        and _spmd.mode(ctx) == "local"
+        and v.ndim == 1
+        and kernel_runs(v, r, discount, succ, prob, pmask, terminal, causal=causal, more=(ct,))
+        and dct.shape == lead + ct.shape
+        and dv.shape == lead + v.shape
+        and dr.shape == lead + r.shape
+        and all(x.dtype == v.dtype for x in (dct, dv, dr))
+    ):
+        targets = _kernels.targets()
+        if targets is not None:
+            dtype = "f32" if np.dtype(v.dtype) == np.float32 else "f64"
+            attrs = dict(causal=np.int32(causal), threads=np.int32(_kernels.threads()), batched=batch_mask(flags))
+            return jax.ffi.ffi_lowering(targets["tangent", dtype])(ctx, *args, **attrs)
+    return _plain_tangent_lowering(ctx, *args, causal=causal, cols=cols, batch=batch)
+
+
+mlir.register_lowering(_tangent_p, _tangent_lowering_cpu, platform="cpu")
+
+
+def _tangent_batch(args, dims, *, causal, cols, batch=()):
+    """``backup_vjp_tangent`` under ``jax.vmap``: a vmap of the tangents alone (the primal step
+    shared) becomes the columns' axis, placed after the call's batch; any other one the call's
+    batch (:func:`batch_operands`)."""
+    if cols or any(d is not None for d in dims[:8]):
+        args, flags, unfold = batch_operands(args, dims, batch)
+        out = _tangent_p.bind(*args, causal=causal, cols=cols, batch=flags)
+        return [unfold(o) for o in out], [0, 0]
+    b = _flags(batch, len(args))
+    at = 1 if any(b) else 0  # the columns' axis: after the call's batch
+    k = next(a.shape[d] for a, d in zip(args, dims) if d is not None)
+    moved = list(args[:8])
+    for a, d, flagged in zip(args[8:], dims[8:], b[8:]):
+        if d is None:
+            # a tangent the vmap does not batch: the same for every column
+            a = jnp.broadcast_to(
+                jnp.expand_dims(a, 1 if flagged else 0), a.shape[:1] + (k,) + a.shape[1:] if flagged else (k,) + a.shape
+            )
+        else:
+            a = jnp.moveaxis(a, d, 1 if flagged else 0)
+        moved.append(a)
+    out = _tangent_p.bind(*moved, causal=causal, cols=True, batch=batch)
+    return out, [at, at]
+
+
+batching.primitive_batchers[_tangent_p] = _tangent_batch
+
+
+def _tangent_transpose(cts, *args, causal, cols, batch=()):
+    primals, tangents = args[:8], args[8:]
+    if any(ad.is_undefined_primal(x) for x in primals):
+        raise ValueError("backup_vjp_tangent is linear in its tangents only")
+    undefined = [ad.is_undefined_primal(t) for t in tangents]
+    f = _with_batch(_plain_tangent)
+
+    def linear(*ts):
+        it = iter(ts)
+        full = [next(it) if u else t for t, u in zip(tangents, undefined)]
+        return f(*primals, *full, causal=causal, cols=cols, batch=batch)
+
+    avals = [t.aval for t, u in zip(tangents, undefined) if u]
+    cts = [ad.instantiate_zeros(c) for c in cts]
+    out = iter(jax.linear_transpose(linear, *avals)(cts))
+    return (*([None] * 8), *(next(out) if u else None for u in undefined))
+
+
+ad.primitive_transposes[_tangent_p] = _tangent_transpose
+ad.primitive_jvps[_tangent_p] = _jvp_of(_with_batch(_plain_tangent))
+
+
 def _vjp_jvp(primals, tangents, *, causal, batch=()):
     """``backup_vjp``'s JVP: the native reverse step for the primal and :func:`_vjp_tangent` for
     the tangent, batched as the call is."""
@@ -587,6 +699,10 @@ def _vjp_jvp(primals, tangents, *, causal, batch=()):
     out = _vjp_p.bind(*primals, causal=causal, batch=batch)
     args = (*primals, *(ad.instantiate_zeros(t) for t in (dct, dv_next, dreward)))
     b = _flags(batch, len(primals))
+    el = [_element(getattr(x, "aval", x), f) for x, f in zip(primals, b)]
+    if _kernels.enabled() and el[1].ndim == 1 and kernel_runs(*el[1:], causal=causal, more=(el[0],)):
+        # the native tangent kernel (the lowering falls back to the jnp form where it cannot run)
+        return out, _tangent_p.bind(*args, causal=causal, cols=False, batch=(*b, *b[:3]) if any(b) else ())
     if any(b) and not any(b[3:]) and v_next.ndim - b[1] == 1:
         # values and rewards batched on one MDP: the batch as the trailing axis, where each
         # successor's gather reads a contiguous row of N values and the push kernel runs the N

@@ -544,8 +544,8 @@ def test_second_order_rules_equal_the_jnp_definitions_jvps(case, x64):
 
 @needs_compiler
 def test_the_hessian_runs_the_kernels(x64):
-    """Forward over reverse of a backup's scalar: the backups, the reverse steps and the pushes of
-    their tangents are the kernels' custom calls, and the Hessian equals the jnp reference's."""
+    """Forward over reverse of a backup's scalar: the backups, the reverse steps and their
+    tangents are the kernels' custom calls, and the Hessian equals the jnp reference's."""
     p = _problem(6, 29, 4, 2, causal=True, per_state=True, dtype="float64")
     lib = _scalar(lambda v, r, *a: _backup.soft_value(v, r, *a, True), p)
     ref = _scalar(lambda v, r, *a: _jnp_value(v, r, *a, True), p)
@@ -553,7 +553,7 @@ def test_the_hessian_runs_the_kernels(x64):
     hessian = lambda f: jax.hessian(lambda r: f(r, *x[1:]))  # noqa: E731
     text = jax.jit(hessian(lib)).lower(x[0]).as_text()
     if _kernels.targets() is not None:
-        for kind in ("value", "vjp", "push"):
+        for kind in ("value", "vjp", "tangent"):
             assert _kernels.TARGETS[kind, "f64"] in text, kind
     _assert_trees_close(jax.jit(hessian(lib))(x[0]), jax.jit(hessian(ref))(x[0]))
 

@@ -57,6 +57,8 @@ def _problem(seed, S, A, B, *, dtype, R=None, N=None, stacked=False):
     v_terminal = rng.normal(size=lead + (S,))
     ct = rng.normal(size=lead + (S,))
     x = rng.random(lead + (A, S))
+    # tangents of the reverse step's cotangent, values and reward (its tangent kernel)
+    dct, dv, dr = rng.normal(size=lead + (S,)), rng.normal(size=lead + (R,)), rng.normal(size=lead + (A, S))
     f = lambda a: jnp.asarray(a, dtype)  # noqa: E731
     return dict(
         v_next=f(v_next),
@@ -70,6 +72,9 @@ def _problem(seed, S, A, B, *, dtype, R=None, N=None, stacked=False):
         dead_end=jnp.zeros(terminal.shape, bool),
         ct=f(ct),
         x=f(x),
+        dct=f(dct),
+        dv=f(dv),
+        dr=f(dr),
     )
 
 
@@ -102,6 +107,15 @@ def _vjp(p, causal=True):
     )
 
 
+def _tangent(p, causal=True):
+    return _backup._tangent_p.bind(
+        *(p[k] for k in ("ct", "v_next", "reward", "discount", "succ", "prob", "pmask", "terminal", "dct", "dv", "dr")),
+        causal=causal,
+        cols=False,
+        batch=(),
+    )
+
+
 def _policy(p, causal=True):
     return _backup.soft_policy(
         p["v_next"],
@@ -123,11 +137,12 @@ def _push_rows(p):
 
 KERNELS = {
     "value": (_value, "MjSoftBackupValue"),
-    "vjp": (_vjp, "MjSoftBackupVjp"),
+    "vjp": (_vjp, "MjSoftBackupVjpF"),  # F32 / F64: not the tangent's MjSoftBackupVjpTangent
+    "tangent": (_tangent, "MjSoftBackupVjpTangent"),
     "policy": (_policy, "MjSoftBackupPolicy"),
     "push": (_push_rows, "MjPush"),
 }
-BATCHED_KEYS = ("v_next", "reward", "discount", "v_terminal", "ct", "x")
+BATCHED_KEYS = ("v_next", "reward", "discount", "v_terminal", "ct", "x", "dct", "dv", "dr")
 
 
 def _loop(fn, p, N, batched):
@@ -200,6 +215,41 @@ def test_vmap_of_the_pass_gradient_and_hessian_equal_a_loop(x64):
     np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10)
 
 
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_the_tangent_kernel_takes_columns_of_tangents_sharing_a_step(dtype, x64, monkeypatch):
+    """``jax.vmap`` of the reverse step's tangent over its tangents alone (``jacfwd``'s columns:
+    the primal step shared) runs the kernel on K columns per element, also under a second vmap
+    over the rewards: bit for bit a loop of single calls (each column computed as alone), and the
+    jnp definition's numbers with the kernels off."""
+    S, A, B, N, K = 37, 3, 2, 4, 3
+    p = _problem(7, S, A, B, dtype=dtype, N=N)
+    rng = np.random.default_rng(8)
+    cols = {k: jnp.asarray(rng.normal(size=(K,) + p[k].shape), dtype) for k in ("dct", "dv", "dr")}
+    p = dict(p, **cols)  # tangents [K, N, ...]
+    primal_keys = ("v_next", "reward", "discount", "ct")
+
+    def columns(q):  # K tangent columns sharing one element's step
+        return jax.vmap(_tangent, in_axes=({k: (0 if k in cols else None) for k in q},))(q)
+
+    f = jax.jit(jax.vmap(columns, in_axes=({k: (1 if k in cols else 0 if k in primal_keys else None) for k in p},)))
+    got = f(p)
+    assert "MjSoftBackupVjpTangent" in f.lower(p).as_text()
+    single = jax.jit(_tangent)
+    want = [
+        [
+            single({k: (v[j, m] if k in cols else v[m] if k in primal_keys else v) for k, v in p.items()})
+            for j in range(K)
+        ]
+        for m in range(N)
+    ]
+    want = jax.tree.map(lambda *xs: jnp.stack(xs).reshape((N, K) + xs[0].shape), *[w for row in want for w in row])
+    jax.tree.map(np.testing.assert_array_equal, got, want)
+    plain, text = _kernels_off(monkeypatch, f, p)
+    assert "MjSoftBackupVjpTangent" not in text
+    tol = 1e-12 if dtype == "float64" else 2e-5  # float32: the kernel's polynomial exp, ~1e-7 relative
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=tol, atol=tol), got, plain)
+
+
 def _kernels_off(monkeypatch, fn, *args):
     monkeypatch.setenv("MAXENT_JAX_NATIVE", "0")
     try:
@@ -244,7 +294,7 @@ def test_out_of_range_indices_under_jit_do_what_jnp_does(kind, dtype, x64, monke
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=tol, atol=tol), got, want)
 
 
-@pytest.mark.parametrize("kind", ["value", "vjp", "policy"])
+@pytest.mark.parametrize("kind", ["value", "vjp", "tangent", "policy"])
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_non_finite_inputs_give_what_jnp_gives_in_every_lane(kind, bad, dtype, x64, monkeypatch):

@@ -49,6 +49,7 @@ TARGETS = {
     for kind, name in (
         ("value", "SoftBackupValue"),
         ("vjp", "SoftBackupVjp"),
+        ("tangent", "SoftBackupVjpTangent"),
         ("policy", "SoftBackupPolicy"),
         ("push", "Push"),
     )
@@ -533,7 +534,7 @@ def _smoke(library) -> Optional[str]:
 
 @functools.lru_cache(maxsize=None)
 def targets() -> Optional[dict]:
-    """``{(kind, dtype): FFI target}`` (kind ``"value"``, ``"vjp"``, ``"policy"`` or ``"push"``, dtype
+    """``{(kind, dtype): FFI target}`` (kind ``"value"``, ``"vjp"``, ``"tangent"``, ``"policy"`` or ``"push"``, dtype
     ``"f32"`` or ``"f64"``) of the native kernels (the soft backup's and the forward step's),
     registered with XLA on CPU; None (after one warning) when they cannot be built."""
     import jax

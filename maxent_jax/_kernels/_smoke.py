@@ -13,9 +13,9 @@ from maxent_jax._kernels import TARGETS, targets
 
 def main() -> None:
     """The child of ``maxent_jax._kernels._smoke``: public calls that reach each kernel (``soft_value_iteration``,
-    the gradient of ``log_likelihood``, ``state_visitation``) on a small per-action sparse MDP, in
+    the gradient of ``log_likelihood`` and its JVP, ``state_visitation``) on a small per-action sparse MDP, in
     float32 and float64, with the kernels on and off; exits non-zero where they differ. Prints
-    (JSON, last line) the kernels the programs called. It took 10.4 s of CPU (the child's rusage)
+    (JSON, last line) the kernels the programs called. It took 11.5 s of CPU (the child's rusage)
     on this project's 2-core AMD EPYC, ~3.5 s of it importing jax, most of the rest compiling
     the four programs."""
     import numpy as np
@@ -46,8 +46,9 @@ def main() -> None:
 
             def f(r):
                 policy = mj.soft_value_iteration(mdp, r, horizon=H).policy
-                grad = jax.grad(lambda r: mj.log_likelihood(mdp, r, demos, horizon=H, checkpoint_every=None))(r)
-                return policy, grad, mj.state_visitation(mdp, policy)
+                grad = jax.grad(lambda r: mj.log_likelihood(mdp, r, demos, horizon=H, checkpoint_every=None))
+                hvp = jax.jvp(grad, (r,), (jax.numpy.cos(r),))[1]  # forward over reverse: the tangent kernel
+                return policy, grad(r), mj.state_visitation(mdp, policy), hvp
 
             lowered = jax.jit(f).lower(jax.numpy.asarray(reward))
             text = lowered.as_text()
@@ -58,7 +59,7 @@ def main() -> None:
     os.environ["MAXENT_JAX_NATIVE"] = "0"
     jax.clear_caches()
     for x64 in (False, True):
-        for name, a, b in zip(("policy", "gradient", "visitation"), native[x64], run(x64)):
+        for name, a, b in zip(("policy", "gradient", "visitation", "Hessian-vector product"), native[x64], run(x64)):
             # float64: the same arithmetic to rounding; float32: the kernels' exp and log are
             # polynomials (relative error < 2e-8), a few roundings over one step.
             tol = dict(rtol=1e-9, atol=1e-12) if x64 else dict(rtol=1e-4, atol=1e-6)

@@ -13,10 +13,12 @@
 //   ct_v'[succ_b(a, s)] += d(s) p_b(a, s) g_a(s)   (p = 1 for ziebart2008),
 // with g = 0 at terminal states. XLA:CPU runs the jnp form of the reverse step as ~17 loops over
 // the states; here it is one loop (gathers, softmax, g) and one scatter loop. MjSoftBackupPolicy*
-// returns v with pi and log pi (soft_value_iteration's step); MjPush* is the visitation's forward
-// step. All four run in chunks of states on XLA's threads. float32 runs eight states at a time in vector
-// registers (GCC / Clang vector extensions; GCC's auto-vectoriser left the plain loop scalar),
-// with exp and log by polynomials; float64 runs the plain loop with std::exp / std::log.
+// returns v with pi and log pi (soft_value_iteration's step); MjSoftBackupVjpTangent* is the
+// reverse step's tangent (forward over reverse: the Hessian); MjPush* is the visitation's forward
+// step. They run in chunks (of states; the tangent's of its columns) on XLA's threads. float32
+// runs eight states at a time in vector registers (GCC / Clang vector extensions; GCC's
+// auto-vectoriser left the plain loop scalar), with exp and log by polynomials; float64 runs the
+// plain loop with std::exp / std::log.
 // maxent_jax/_kernels/__init__.py builds this file; maxent_jax/_backup.py and maxent_jax/_push.py
 // register it as the CPU lowering of JAX primitives whose jnp definitions are the reference.
 
@@ -117,6 +119,19 @@ struct Backup {
   bool terminal_per_column;
   int B;                 // successor slots (causal; ziebart2008 takes 1)
   bool per_state_discount;
+};
+
+// The reverse step's tangent (MjSoftBackupVjpTangent*): the step's cotangent, and K tangent
+// columns, each a plane of its own: dct [K, S], dv [K, R] (of v_next), dr [K, A, S] (of the
+// reward); d_ct_v [K, R] and d_ct_r [K, A, S] out.
+template <typename T>
+struct Tangent {
+  const T* ct;   // [S]
+  const T* dct;  // [K, S]
+  const T* dv;   // [K, R]
+  const T* dr;   // [K, A, S]
+  T* out_v;      // [K, R]
+  T* out_r;      // [K, A, S]
 };
 
 // Chunks of states for the kernels whose chunks each write their own states: ~32,768 gathers
@@ -274,15 +289,16 @@ struct StatesAt {
   using V = typename Ops::V;
   const Backup<T>& k;
   int64_t s;
+  const T* v;  // the values the continuation gathers: k.v_next, or a tangent of it
   V discount() const { return k.per_state_discount ? Ops::load(k.discount + s) : Ops::splat(k.discount[0]); }
   V reward(int a) const { return Ops::load(k.reward + a * k.S + s); }
   typename Ops::M policy_mask(int a) const { return Ops::mask(k.pmask + a * k.S + s); }
   V continuation(int a) const {
-    if (!kCausal) return Ops::gather(k.v_next, k.succ + a * k.S + s, k.R);
+    if (!kCausal) return Ops::gather(v, k.succ + a * k.S + s, k.R);
     V c = Ops::splat(0);
     for (int b = 0; b < k.B; ++b) {
       const int64_t i = (static_cast<int64_t>(b) * A + a) * k.S + s;
-      c = c + Ops::load(k.prob + i) * Ops::gather(k.v_next, k.succ + i, k.R);
+      c = c + Ops::load(k.prob + i) * Ops::gather(v, k.succ + i, k.R);
     }
     return c;
   }
@@ -312,7 +328,7 @@ struct ColumnsAt {
 template <typename Ops, typename T, int A, bool kCausal>
 inline void softmax(const Backup<T>& k, int64_t s, typename Ops::V* q, typename Ops::V* e,
                     typename Ops::V& m, typename Ops::V& total, typename Ops::V* x = nullptr) {
-  softmax_at<Ops, T, A>(StatesAt<Ops, T, A, kCausal>{k, s}, q, e, m, total, x);
+  softmax_at<Ops, T, A>(StatesAt<Ops, T, A, kCausal>{k, s, k.v_next}, q, e, m, total, x);
 }
 
 template <typename Ops, typename T, int A, bool kCausal>
@@ -486,6 +502,64 @@ struct Kernels {
       for (int a = 0; a < A; ++a) ct_r[a * S + s] = ct_r_s[a];
     }
   }
+
+  // The tangent of the reverse step at Ops::kWidth states from s, for tangent columns [k0, k1):
+  // the softmax once, then per column dq_a = [live] (dr_a + d dc_a) (dc_a: the continuation of
+  // dv'), dV = sum_a pi_a dq_a and dg_a = [live] pi_a (dct + ct (dq_a - dV)), ct and dct 0 at
+  // terminal states, into d_ct_r; live: the policy's action with q_a above IMPOSSIBLE.
+  template <typename Ops>
+  static void tangent_at(const Backup<T>& k, const Tangent<T>& t, int64_t s, int64_t k0, int64_t k1) {
+    using V = typename Ops::V;
+    using M = typename Ops::M;
+    V q[A], e[A], m, total, pi[A];
+    M live[A];
+    softmax<Ops, T, A, kCausal>(k, s, q, e, m, total);
+    const int64_t S = k.S;
+    const V zero = Ops::splat(0);
+    for (int a = 0; a < A; ++a) {
+      live[a] = Ops::and_not(Ops::mask(k.pmask + a * S + s), Ops::less_equal(q[a], static_cast<T>(kImpossible)));
+      pi[a] = e[a] / total;
+    }
+    const M terminal = Ops::mask(k.terminal + s);
+    const V g = Ops::select(terminal, zero, Ops::load(t.ct + s));
+    const V d = k.per_state_discount ? Ops::load(k.discount + s) : Ops::splat(k.discount[0]);
+    for (int64_t c = k0; c < k1; ++c) {
+      const StatesAt<Ops, T, A, kCausal> at{k, s, t.dv + c * k.R};
+      const T* dr = t.dr + c * A * S;
+      V dq[A];
+      for (int a = 0; a < A; ++a) dq[a] = Ops::select(live[a], Ops::load(dr + a * S + s) + d * at.continuation(a), zero);
+      V dv = pi[0] * dq[0];
+      for (int a = 1; a < A; ++a) dv = dv + pi[a] * dq[a];
+      const V dg0 = Ops::select(terminal, zero, Ops::load(t.dct + c * S + s));
+      T* out_r = t.out_r + c * A * S;
+      for (int a = 0; a < A; ++a) Ops::store(out_r + a * S + s, Ops::select(live[a], pi[a] * (dg0 + g * (dq[a] - dv)), zero));
+    }
+  }
+
+  // Columns [k0, k1) of one element's tangent: every state's dg into d_ct_r, then d dg pushed
+  // along the successors into d_ct_v (zeroed here), p_b (d dg_a) into row succ_b(a, s), in the
+  // order (b, a, s) of the push kernel.
+  static void tangent(const Backup<T>& k, const Tangent<T>& t, int64_t k0, int64_t k1) {
+    using Ops = Fast<T>;
+    const int64_t S = k.S, full = S - S % Ops::kWidth;
+    for (int64_t s = 0; s < full; s += Ops::kWidth) tangent_at<Ops>(k, t, s, k0, k1);
+    for (int64_t s = full; s < S; ++s) tangent_at<Scalar<T>>(k, t, s, k0, k1);
+    for (int64_t c = k0; c < k1; ++c) {
+      T* out_v = t.out_v + c * k.R;
+      for (int64_t r = 0; r < k.R; ++r) out_v[r] = 0;
+      for (int b = 0; b < (kCausal ? k.B : 1); ++b) {
+        for (int a = 0; a < A; ++a) {
+          const int64_t off = (static_cast<int64_t>(b) * A + a) * S;
+          const T* dg = t.out_r + c * A * S + a * S;
+          for (int64_t s = 0; s < S; ++s) {
+            const T d = k.per_state_discount ? k.discount[s] : k.discount[0];
+            int64_t r = k.succ[off + s];
+            if (scatter_row(r, k.R)) out_v[r] += (kCausal ? k.prob[off + s] : T(1)) * (dg[s] * d);
+          }
+        }
+      }
+    }
+  }
 };
 
 // Runs f.template run<Kernels<T, A, causal>>() for the runtime A <= 8.
@@ -525,6 +599,17 @@ struct RunVjp {
   void run() {
     if (k.G == 1) K::vjp(k, ct, lo, hi, ct_v, ct_r);
     else K::vjp_columns(k, ct, lo, hi, ct_v, ct_r);
+  }
+};
+
+template <typename T>
+struct RunTangent {
+  const Backup<T>& k;
+  const Tangent<T>& t;
+  int64_t k0, k1;
+  template <typename K>
+  void run() {
+    K::tangent(k, t, k0, k1);
   }
 };
 
@@ -744,6 +829,57 @@ ffi::Error VjpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> ct, ffi::Buffer<DT> v_n
   return ffi::Error::Success();
 }
 
+// The tangent of the reverse step (maxent_jax/_backup.py, backup_vjp_tangent: the step of
+// forward-over-reverse, hessian's) in its cotangent, V_{t+1} and the reward, for K tangent
+// columns per batch element sharing the element's primal step ([S] values only). The elements
+// and groups of columns run on XLA's threads; each column is computed as it would be alone (its
+// softmax recomputed per group), so the result does not depend on the threads.
+template <ffi::DataType DT>
+ffi::Error TangentImpl(ffi::ThreadPool pool, ffi::Buffer<DT> ct, ffi::Buffer<DT> v_next, ffi::Buffer<DT> reward,
+                       ffi::Buffer<DT> discount, ffi::Buffer<ffi::S32> succ, ffi::Buffer<DT> prob,
+                       ffi::Buffer<ffi::PRED> pmask, ffi::Buffer<ffi::PRED> terminal, ffi::Buffer<DT> dct,
+                       ffi::Buffer<DT> dv_next, ffi::Buffer<DT> dreward, int32_t causal, int32_t threads,
+                       int32_t batched, ffi::ResultBuffer<DT> d_ct_v, ffi::ResultBuffer<DT> d_ct_r) {
+  using T = ffi::NativeType<DT>;
+  const int64_t n =
+      batch_size(batched, ct, v_next, reward, discount, succ, prob, pmask, terminal, dct, dv_next, dreward);
+  if (n < 0) return ffi::Error::InvalidArgument("soft backup tangent kernel: inconsistent batch axes");
+  BatchedBackup<T> bk;
+  int a;
+  static constexpr int kPos[7] = {1, 2, 3, 4, 5, 6, 7};
+  ffi::Error err = make_backup<DT>(v_next, reward, discount, succ, prob, pmask, terminal, causal, batched, kPos, n, &bk, &a);
+  if (err.failure()) return err;
+  const Backup<T>& k0 = bk.base;
+  const int64_t S = k0.S, R = k0.R, AS = a * S;
+  const int64_t K = product(element_dims(dct, bit(batched, 8))) / S;
+  if (k0.G != 1 || K < 1 || product(element_dims(ct, bit(batched, 0))) != S ||
+      product(element_dims(dct, bit(batched, 8))) != K * S || product(element_dims(dv_next, bit(batched, 9))) != K * R ||
+      product(element_dims(dreward, bit(batched, 10))) != K * AS ||
+      static_cast<int64_t>(d_ct_v->element_count()) != n * K * R ||
+      static_cast<int64_t>(d_ct_r->element_count()) != n * K * AS)
+    return ffi::Error::InvalidArgument(
+        "soft backup tangent kernel: ct [S], v_next [R], dct [K, S], dv [K, R], dr [K, A, S] per element");
+  auto stride = [&](int i, int64_t size) { return bit(batched, i) ? size : int64_t{0}; };
+  const int64_t sct = stride(0, S), sdct = stride(8, K * S), sdv = stride(9, K * R), sdr = stride(10, K * AS);
+  // groups of columns: enough tasks for the threads where the batch is smaller than their count
+  int64_t workers = static_cast<int64_t>(pool.num_threads()) + 1;
+  if (threads > 0) workers = std::min<int64_t>(workers, threads);
+  const int64_t groups = std::min<int64_t>(K, std::max<int64_t>(1, (workers + n - 1) / n));
+  const int64_t per_group = (K + groups - 1) / groups;
+  parallel_chunks(pool, threads, n * groups, [&](int64_t c) {
+    const int64_t m = c / groups, j = c % groups;
+    const int64_t lo = std::min(K, j * per_group), hi = std::min(K, (j + 1) * per_group);
+    if (lo >= hi) return;
+    const Backup<T> k = bk.at(m);
+    const Tangent<T> t{ct.typed_data() + m * sct, dct.typed_data() + m * sdct, dv_next.typed_data() + m * sdv,
+                       dreward.typed_data() + m * sdr, d_ct_v->typed_data() + m * K * R,
+                       d_ct_r->typed_data() + m * K * AS};
+    RunTangent<T> f{k, t, lo, hi};
+    dispatch<T, 1>(a, causal != 0, f);
+  });
+  return ffi::Error::Success();
+}
+
 // dst[to[j]] += p[j] x[j] for j in [j0, j1), in that order (an index outside [0, rows) after
 // counting a negative one from the end adds nothing, as XLA's scatter drops it); float32 forms
 // eight products at a time in a vector register (the scalar loop, which GCC left scalar, took
@@ -902,6 +1038,21 @@ ffi::Error PushImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> pro
                                     .Ret<ffi::Buffer<DT>>() /* ct_reward */   \
                                     .Ret<ffi::Buffer<DT>>()) /* scratch */
 
+#define MJ_VJP_TANGENT(name, DT)                                               \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, TangentImpl<DT>,                         \
+                                ffi::Ffi::Bind()                               \
+                                    .Ctx<ffi::ThreadPool>()                    \
+                                    .Arg<ffi::Buffer<DT>>() /* ct */           \
+                                    MJ_STEP_ARGS(DT) MJ_MDP_ARGS(DT)           \
+                                    .Arg<ffi::Buffer<DT>>() /* dct */          \
+                                    .Arg<ffi::Buffer<DT>>() /* dv_next */      \
+                                    .Arg<ffi::Buffer<DT>>() /* dreward */      \
+                                    .Attr<int32_t>("causal")                   \
+                                    .Attr<int32_t>("threads")                  \
+                                    .Attr<int32_t>("batched")                  \
+                                    .Ret<ffi::Buffer<DT>>() /* d_ct_v_next */  \
+                                    .Ret<ffi::Buffer<DT>>()) /* d_ct_reward */
+
 #define MJ_POLICY(name, DT)                                                                 \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(name, PolicyImpl<DT>,                                       \
                                 ffi::Ffi::Bind()                                            \
@@ -932,12 +1083,14 @@ ffi::Error PushImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> pro
 #if !defined(MJ_DTYPE_F64) || defined(MJ_DTYPE_F32)
 MJ_VALUE(MjSoftBackupValueF32, ffi::F32);
 MJ_VJP(MjSoftBackupVjpF32, ffi::F32);
+MJ_VJP_TANGENT(MjSoftBackupVjpTangentF32, ffi::F32);
 MJ_POLICY(MjSoftBackupPolicyF32, ffi::F32);
 MJ_PUSH(MjPushF32, ffi::F32);
 #endif
 #if !defined(MJ_DTYPE_F32) || defined(MJ_DTYPE_F64)
 MJ_VALUE(MjSoftBackupValueF64, ffi::F64);
 MJ_VJP(MjSoftBackupVjpF64, ffi::F64);
+MJ_VJP_TANGENT(MjSoftBackupVjpTangentF64, ffi::F64);
 MJ_POLICY(MjSoftBackupPolicyF64, ffi::F64);
 MJ_PUSH(MjPushF64, ffi::F64);
 #endif
