@@ -161,6 +161,19 @@ EIGHT_DEVICES = textwrap.dedent(
     n = check_goal_placement(f.lower(r).compile().as_text(), S, G, ("SoftBackupValue", "SoftBackupVjp"))
     close(f(r), jax.jit(lambda r: goal_grad(r, None))(r), "goal-sharded log-likelihood and gradient")
     print("ok: goal-sharded log-likelihood and gradient", n, "kernel calls", flush=True)
+
+    # the Hessian in 3 weights on the state-sharded graph: its reverse step's tangent lowers the
+    # jnp form there (XLA's partitioner splits it; the tangent kernel has no partitioning rule),
+    # on one device the kernel; both equal
+    def hessian(m, th):
+        return jax.hessian(lambda th: mj.log_likelihood(m, m.features @ th, demos, horizon=T))(th)
+
+    th = jnp.asarray([0.3, -0.2, 0.5])
+    f = jax.jit(hessian)
+    assert "MjSoftBackupVjpTangent" not in f.lower(sharded, th).compile().as_text()
+    assert "MjSoftBackupVjpTangent" in f.lower(mdp, th).as_text()
+    close(f(sharded, th), f(mdp, th), "state-sharded Hessian")
+    print("ok: state-sharded Hessian", flush=True)
     print("ALL OK")
     """
 )

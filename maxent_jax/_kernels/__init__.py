@@ -446,7 +446,7 @@ def _build_locked(command, flags, directory: Path, out: Path, existing, failed) 
             return out
         _note(
             f"maxent_jax: building the native CPU kernels with {shlex.join(command)} into {directory} "
-            "(once per machine and compiler, ~20 s; MAXENT_JAX_NATIVE=0 skips them)"
+            "(once per machine and compiler, ~30 s; MAXENT_JAX_NATIVE=0 skips them)"
         )
         # Built under a temporary name and renamed, so a library under the final name is complete.
         with tempfile.TemporaryDirectory(dir=directory) as tmp:
