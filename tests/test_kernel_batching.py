@@ -250,6 +250,26 @@ def test_the_tangent_kernel_takes_columns_of_tangents_sharing_a_step(dtype, x64,
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=tol, atol=tol), got, plain)
 
 
+def test_the_tangent_kernel_takes_empty_batches_and_no_columns(x64):
+    """No tangent columns (``jacfwd`` in zero weights) and an empty batch: empty results of the
+    right shapes from the kernel's program, as jnp gives (the kernel writes nothing)."""
+    p = _problem(9, 37, 3, 2, dtype="float64", N=4)
+    cols = {k: jnp.zeros((0,) + p[k].shape) for k in ("dct", "dv", "dr")}
+    q = dict(p, **cols)
+    primal_keys = ("v_next", "reward", "discount", "ct")
+
+    def columns(x):
+        return jax.vmap(_tangent, in_axes=({k: (0 if k in cols else None) for k in x},))(x)
+
+    f = jax.jit(jax.vmap(columns, in_axes=({k: (1 if k in cols else 0 if k in primal_keys else None) for k in q},)))
+    assert "MjSoftBackupVjpTangent" in f.lower(q).as_text()
+    assert [o.shape for o in f(q)] == [(4, 0, 37), (4, 0, 3, 37)]
+    empty = {k: (v[:0] if k in BATCHED_KEYS else v) for k, v in p.items()}
+    g = jax.jit(jax.vmap(_tangent, in_axes=({k: (0 if k in BATCHED_KEYS else None) for k in empty},)))
+    assert "MjSoftBackupVjpTangent" in g.lower(empty).as_text()
+    assert [o.shape for o in g(empty)] == [(0, 37), (0, 3, 37)]
+
+
 def _kernels_off(monkeypatch, fn, *args):
     monkeypatch.setenv("MAXENT_JAX_NATIVE", "0")
     try:

@@ -851,6 +851,11 @@ ffi::Error TangentImpl(ffi::ThreadPool pool, ffi::Buffer<DT> ct, ffi::Buffer<DT>
   if (err.failure()) return err;
   const Backup<T>& k0 = bk.base;
   const int64_t S = k0.S, R = k0.R, AS = a * S;
+  // an empty batch, no states or no tangent columns (jacfwd of zero weights): nothing to write
+  if (n == 0 || S == 0 || dct.element_count() == 0) {
+    if (d_ct_v->element_count() == 0 && d_ct_r->element_count() == 0) return ffi::Error::Success();
+    return ffi::Error::InvalidArgument("soft backup tangent kernel: empty tangents with non-empty outputs");
+  }
   const int64_t K = product(element_dims(dct, bit(batched, 8))) / S;
   if (k0.G != 1 || K < 1 || product(element_dims(ct, bit(batched, 0))) != S ||
       product(element_dims(dct, bit(batched, 8))) != K * S || product(element_dims(dv_next, bit(batched, 9))) != K * R ||
