@@ -866,10 +866,14 @@ ffi::Error TangentImpl(ffi::ThreadPool pool, ffi::Buffer<DT> ct, ffi::Buffer<DT>
         "soft backup tangent kernel: ct [S], v_next [R], dct [K, S], dv [K, R], dr [K, A, S] per element");
   auto stride = [&](int i, int64_t size) { return bit(batched, i) ? size : int64_t{0}; };
   const int64_t sct = stride(0, S), sdct = stride(8, K * S), sdv = stride(9, K * R), sdr = stride(10, K * AS);
-  // groups of columns: enough tasks for the threads where the batch is smaller than their count
+  // groups of columns: enough tasks for the threads where the batch is smaller than their count,
+  // from as much work on as the reverse step splits its states at (a task handed to a busy pool
+  // thread costs more than a small step: the suite's small Hessians took ~15 % more CPU)
   int64_t workers = static_cast<int64_t>(pool.num_threads()) + 1;
   if (threads > 0) workers = std::min<int64_t>(workers, threads);
-  const int64_t groups = std::min<int64_t>(K, std::max<int64_t>(1, (workers + n - 1) / n));
+  const int64_t updates = S * K * a * (causal ? k0.B : 1);
+  const bool split = S * K >= 16384 && updates >= 65536;
+  const int64_t groups = split ? std::min<int64_t>(K, std::max<int64_t>(1, (workers + n - 1) / n)) : 1;
   const int64_t per_group = (K + groups - 1) / groups;
   parallel_chunks(pool, threads, n * groups, [&](int64_t c) {
     const int64_t m = c / groups, j = c % groups;
